@@ -1,0 +1,28 @@
+"""wm_core: the WorldMirror engine (model, weights, reconstruction, exporters, CLI).
+
+``import wm_core`` does not import torch: the torch-based names below are resolved lazily, so
+numpy-only modules (formats, camera maths) stay usable from Blender's Python.
+"""
+
+_LAZY = {
+    "build_model": "wm_core.weights",
+    "load_weights": "wm_core.weights",
+    "load_pretrained": "wm_core.weights",
+    "CheckpointError": "wm_core.weights",
+    "WorldMirror": "wm_core.models.worldmirror",
+    "InputError": "wm_core.models.worldmirror",
+}
+
+__all__ = sorted(_LAZY) + ["ConfigError", "parse_config"]
+
+from .config import ConfigError, parse_config  # noqa: E402  (pure Python)
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'wm_core' has no attribute {name!r}")

@@ -1,0 +1,236 @@
+"""Model configuration: the official constructor arguments plus the hyper-parameters that the
+official code hard-codes, with their official values as defaults.
+
+Pure Python (no torch) so that configuration files can be checked without loading torch.
+
+Two on-disk forms are accepted:
+
+* the flat official constructor kwargs (the released ``config.json``), and
+* the fixture form ``{"worldmirror": {...official kwargs...}, "overrides": {...}}``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+# Image-encoder variants: name -> (width, depth, heads); all use patch 14, 4 registers, MLP FFN.
+DINOV2_VARIANTS = {
+    "dinov2_vitl14_reg": (1024, 24, 16),
+    "dinov2_vitb14_reg": (768, 12, 12),
+    "dinov2_vits14_reg": (384, 12, 6),
+    "dinov2_vitg2_reg": (1536, 40, 24),
+}
+
+OFFICIAL_CONDITION_STRATEGY = ("token", "pow3r", "token")
+
+
+class ConfigError(ValueError):
+    """A model configuration that cannot be built, with the offending key in the message."""
+
+
+@dataclass(frozen=True)
+class AggregatorConfig:
+    depth: int = 24  # frame blocks = global blocks
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    num_register_tokens: int = 4  # also used by the DINOv2 encoder
+    intermediate_idxs: tuple = (4, 11, 17, 23)
+    rope_freq: float = 100.0  # <= 0 disables RoPE
+    init_values: float = 0.01
+    qk_norm: bool = True
+
+
+@dataclass(frozen=True)
+class Dinov2Config:
+    embed_dim: int = 1024
+    depth: int = 24
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+
+
+@dataclass(frozen=True)
+class CameraHeadConfig:
+    trunk_depth: int = 4
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    init_values: float = 0.01
+    num_iterations: int = 4
+    trans_act: str = "linear"
+    quat_act: str = "linear"
+    fov_act: str = "relu"
+
+
+@dataclass(frozen=True)
+class DPTConfig:
+    features: int = 256
+    out_channels: tuple = (256, 512, 1024, 1024)
+    hidden_features: int = 32  # width before the last 1x1 conv
+    pos_embed: bool = True
+    frames_chunk_size: int = 8  # views per chunk; numerically irrelevant
+
+
+@dataclass(frozen=True)
+class GSDPTConfig:
+    out_channels: tuple = (256, 512, 1024, 1024)
+
+
+@dataclass(frozen=True)
+class GSRendererConfig:
+    feature_dim: int | None = None  # official 256; tied to gs_dim here (SPEC ODDITY-1)
+    sh_degree: int = 0
+    voxel_size: float = 0.002
+    enable_prune: bool = True
+
+
+@dataclass(frozen=True)
+class WorldMirrorConfig:
+    img_size: int = 518
+    patch_size: int = 14
+    embed_dim: int = 1024
+    gs_dim: int = 256
+    enable_cond: bool = True
+    enable_cam: bool = True
+    enable_pts: bool = True
+    enable_depth: bool = True
+    enable_norm: bool = True
+    enable_gs: bool = True
+    patch_embed: str = "dinov2_vitl14_reg"
+    fixed_patch_embed: bool = False
+    sampling_strategy: str = "uniform"  # stored only, as in the official model
+    dpt_gradient_checkpoint: bool = False  # stored only
+    condition_strategy: tuple = OFFICIAL_CONDITION_STRATEGY
+    aggregator: AggregatorConfig = field(default_factory=AggregatorConfig)
+    dinov2: Dinov2Config = field(default_factory=Dinov2Config)
+    camera_head: CameraHeadConfig = field(default_factory=CameraHeadConfig)
+    dpt: DPTConfig = field(default_factory=DPTConfig)
+    gs_dpt: GSDPTConfig = field(default_factory=GSDPTConfig)
+    gs_renderer: GSRendererConfig = field(default_factory=GSRendererConfig)
+
+    @property
+    def uses_dinov2(self) -> bool:
+        return self.patch_embed.startswith("dinov2_")
+
+    @property
+    def patch_start_idx(self) -> int:
+        """Index of the first patch token: camera + registers (+ pose and intrinsics tokens)."""
+        return 1 + self.aggregator.num_register_tokens + (2 if self.enable_cond else 0)
+
+    @property
+    def gs_feature_dim(self) -> int:
+        return self.gs_dim if self.gs_renderer.feature_dim is None else self.gs_renderer.feature_dim
+
+    def to_dict(self) -> dict:
+        """The fixture form: official kwargs under ``worldmirror``, the rest under ``overrides``."""
+        data = dataclasses.asdict(self)
+        overrides = {name: data.pop(name) for name in _SECTIONS}
+        return {"worldmirror": data, "overrides": overrides}
+
+
+_SECTIONS = {
+    "aggregator": AggregatorConfig,
+    "dinov2": Dinov2Config,
+    "camera_head": CameraHeadConfig,
+    "dpt": DPTConfig,
+    "gs_dpt": GSDPTConfig,
+    "gs_renderer": GSRendererConfig,
+}
+_OFFICIAL_KWARGS = {f.name for f in dataclasses.fields(WorldMirrorConfig)} - set(_SECTIONS)
+
+
+def _section(cls, values: Mapping[str, Any], where: str, defaults=None):
+    if not isinstance(values, Mapping):
+        raise ConfigError(f"{where} must be a mapping, got {type(values).__name__}")
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise ConfigError(f"unknown key(s) {unknown} in {where}; known keys: {sorted(known)}")
+    base = defaults or cls()
+    converted = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    return dataclasses.replace(base, **converted)
+
+
+def parse_config(config: Mapping[str, Any] | None) -> WorldMirrorConfig:
+    """Build a :class:`WorldMirrorConfig` from either on-disk form (``None`` or ``{}`` = official)."""
+    config = dict(config or {})
+    if "worldmirror" in config or "overrides" in config:
+        extra = sorted(set(config) - {"worldmirror", "overrides"})
+        if extra:
+            raise ConfigError(f"unknown top-level key(s) {extra}; expected 'worldmirror' and 'overrides'")
+        kwargs = dict(config.get("worldmirror") or {})
+        overrides = dict(config.get("overrides") or {})
+    else:
+        kwargs, overrides = config, {}
+
+    unknown = sorted(set(kwargs) - _OFFICIAL_KWARGS)
+    if unknown:
+        # The released config.json may carry bookkeeping keys; the official constructor takes none of them.
+        warnings.warn(f"ignoring unknown WorldMirror constructor argument(s) {unknown}", stacklevel=2)
+    cfg = _section(WorldMirrorConfig, {k: v for k, v in kwargs.items() if k in _OFFICIAL_KWARGS}, "worldmirror")
+
+    unknown = sorted(set(overrides) - set(_SECTIONS))
+    if unknown:
+        raise ConfigError(f"unknown overrides section(s) {unknown}; known: {sorted(_SECTIONS)}")
+    sections = {}
+    dinov2_default = None
+    if cfg.patch_embed in DINOV2_VARIANTS:
+        width, depth, heads = DINOV2_VARIANTS[cfg.patch_embed]
+        dinov2_default = Dinov2Config(embed_dim=width, depth=depth, num_heads=heads)
+    for name, cls in _SECTIONS.items():
+        default = dinov2_default if name == "dinov2" else None
+        sections[name] = _section(cls, overrides.get(name, {}), f"overrides.{name}", default)
+    cfg = dataclasses.replace(cfg, **sections)
+    validate_config(cfg)
+    return cfg
+
+
+def validate_config(cfg: WorldMirrorConfig) -> None:
+    """Refuse configurations that the official code would fail on at run time (or silently mis-build)."""
+    if tuple(cfg.condition_strategy) != OFFICIAL_CONDITION_STRATEGY:
+        raise ConfigError(
+            f"condition_strategy must be {list(OFFICIAL_CONDITION_STRATEGY)} (pose, depth, intrinsics), "
+            f"got {list(cfg.condition_strategy)}"
+        )
+    pe = cfg.patch_embed
+    if pe.startswith("dinov2_"):
+        if pe not in DINOV2_VARIANTS:
+            raise ConfigError(f"unknown patch_embed {pe!r}; known: {sorted(DINOV2_VARIANTS)}, 'conv', 'conv+mlp'")
+        if cfg.dinov2.embed_dim != cfg.embed_dim:
+            raise ConfigError(
+                f"the DINOv2 width (overrides.dinov2.embed_dim = {cfg.dinov2.embed_dim}) must equal "
+                f"worldmirror.embed_dim = {cfg.embed_dim}"
+            )
+        if cfg.img_size % cfg.patch_size:
+            raise ConfigError(f"img_size {cfg.img_size} must be a multiple of patch_size {cfg.patch_size}")
+    elif "conv" not in pe:
+        raise ConfigError(f"unknown patch_embed {pe!r}; known: {sorted(DINOV2_VARIANTS)}, 'conv', 'conv+mlp'")
+    agg = cfg.aggregator
+    if cfg.embed_dim % agg.num_heads:
+        raise ConfigError(f"embed_dim {cfg.embed_dim} is not divisible by aggregator.num_heads {agg.num_heads}")
+    head_dim = cfg.embed_dim // agg.num_heads
+    if agg.rope_freq > 0 and head_dim % 4:
+        raise ConfigError(f"2-D RoPE needs a head dim divisible by 4, got {head_dim}")
+    if len(agg.intermediate_idxs) != 4 or not all(0 <= i < agg.depth for i in agg.intermediate_idxs):
+        raise ConfigError(
+            f"aggregator.intermediate_idxs must be 4 block indices in [0, {agg.depth}), got {list(agg.intermediate_idxs)}"
+        )
+    if (2 * cfg.embed_dim) % cfg.camera_head.num_heads:
+        raise ConfigError(f"camera head width {2 * cfg.embed_dim} is not divisible by camera_head.num_heads")
+    for name, section in (("dpt", cfg.dpt), ("gs_dpt", cfg.gs_dpt)):
+        if len(section.out_channels) != 4:
+            raise ConfigError(f"overrides.{name}.out_channels must have 4 entries, got {list(section.out_channels)}")
+    for name, width in (("dpt.features", cfg.dpt.features), ("gs_dim", cfg.gs_dim)):
+        if width % 8:  # features/2 channels carry a 4-way sin-cos positional embedding
+            raise ConfigError(f"{name} = {width} must be a multiple of 8")
+    if cfg.gs_feature_dim != cfg.gs_dim:
+        raise ConfigError(
+            f"overrides.gs_renderer.feature_dim ({cfg.gs_feature_dim}) must equal gs_dim ({cfg.gs_dim}): the "
+            "Gaussian head reads the GS DPT's gs_dim/2-channel features (the official code fails at run time)"
+        )
+    if cfg.enable_gs and not cfg.enable_cam:
+        raise ConfigError("enable_gs needs enable_cam: Gaussian centres are placed with the predicted cameras")
+    for act in (cfg.camera_head.trans_act, cfg.camera_head.quat_act, cfg.camera_head.fov_act):
+        if act not in ("linear", "relu", "exp"):
+            raise ConfigError(f"camera head activation {act!r} is not one of 'linear', 'relu', 'exp'")

@@ -1,0 +1,1 @@
+"""The WorldMirror network: image encoder, aggregator and the top-level model."""

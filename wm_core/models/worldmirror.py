@@ -1,0 +1,147 @@
+"""The WorldMirror model: images + any subset of priors -> cameras, depth, points, normals, Gaussians.
+
+Input (``views``): ``img`` [B,S,3,H,W] in [0,1] (H, W multiples of the patch size);
+``camera_poses`` [B,S,4,4] camera-to-world, OpenCV axes (x right, y down, z forward), relative to
+the first view for in-distribution results; ``camera_intrs`` [B,S,3,3] in pixels of the model input;
+``depthmap`` [B,S,h,w] z-depth, 0 = invalid, any resolution. ``cond_flags`` = [pose, depth,
+intrinsics]; a prior is used only when its flag is 1 (a present prior with flag 0 is ignored).
+
+Output keys and conventions: see :meth:`WorldMirror.forward`.
+"""
+
+import difflib
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..config import WorldMirrorConfig
+from ..heads.camera_head import CameraHead
+from ..heads.dpt_head import DPTHead
+from ..heads.gaussian_head import GaussianHead
+from .aggregator import Aggregator
+from .cameras import camera_params_to_matrices
+
+PRIOR_KEYS = ("camera_poses", "depthmap", "camera_intrs")  # in cond_flags order
+VIEW_KEYS = ("img",) + PRIOR_KEYS
+
+
+class InputError(ValueError):
+    """A ``views`` dict or ``cond_flags`` that the model cannot take, with the reason."""
+
+
+def _as_tensor(name: str, value) -> torch.Tensor:
+    if isinstance(value, np.ndarray):
+        value = torch.from_numpy(value)
+    if not isinstance(value, torch.Tensor):
+        raise InputError(f"views[{name!r}] must be a torch tensor (or numpy array), got {type(value).__name__}")
+    if not value.is_floating_point():
+        raise InputError(f"views[{name!r}] must have a floating dtype (float32 is the reference), got {value.dtype}")
+    return value
+
+
+def _parse_flags(cond_flags) -> list[int]:
+    flags = cond_flags.tolist() if isinstance(cond_flags, (torch.Tensor, np.ndarray)) else cond_flags
+    try:
+        flags = [int(f) for f in flags]
+    except (TypeError, ValueError):
+        raise InputError(f"cond_flags must be 3 values [pose, depth, intrinsics] of 0/1, got {cond_flags!r}") from None
+    if len(flags) != 3 or any(f not in (0, 1) for f in flags):
+        raise InputError(f"cond_flags must be 3 values [pose, depth, intrinsics] of 0/1, got {cond_flags!r}")
+    return flags
+
+
+class WorldMirror(nn.Module):
+    def __init__(self, cfg: WorldMirrorConfig):
+        super().__init__()
+        self.config = cfg
+        self.patch_size = cfg.patch_size
+        D2 = 2 * cfg.embed_dim
+        self.visual_geometry_transformer = Aggregator(cfg)
+        if cfg.enable_cam:
+            self.cam_head = CameraHead(D2, cfg.camera_head)
+        dpt = lambda out_dim, act: DPTHead(D2, cfg.patch_size, cfg.dpt, cfg.dpt.features, cfg.dpt.out_channels,
+                                           out_dim, act)
+        if cfg.enable_pts:
+            self.pts_head = dpt(4, "inv_log")
+        if cfg.enable_depth:
+            self.depth_head = dpt(2, "exp")
+        if cfg.enable_norm:
+            self.norm_head = dpt(4, "norm")
+        if cfg.enable_gs:
+            self.gs_head = DPTHead(D2, cfg.patch_size, cfg.dpt, cfg.gs_dim, cfg.gs_dpt.out_channels, 2, "exp",
+                                   with_gs_features=True)
+            g = cfg.gs_renderer
+            self.gs_renderer = GaussianHead(cfg.gs_feature_dim, g.sh_degree, g.voxel_size, g.enable_prune)
+
+    @property
+    def _param(self) -> torch.Tensor:
+        return next(self.parameters())
+
+    def check_inputs(self, views, cond_flags) -> tuple[torch.Tensor, dict]:
+        """Validate ``views``/``cond_flags``; return the image and the priors in use, on the model's device."""
+        if not isinstance(views, dict):
+            raise InputError(f"views must be a dict with keys among {list(VIEW_KEYS)}, got {type(views).__name__}")
+        for key in views:
+            if key not in VIEW_KEYS:
+                hint = difflib.get_close_matches(str(key), VIEW_KEYS, n=1)
+                raise InputError(f"unknown views key {key!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                                 + f"; accepted keys: {list(VIEW_KEYS)}")
+        if "img" not in views:
+            raise InputError("views must contain 'img' [B, S, 3, H, W] in [0, 1]")
+        flags = _parse_flags(cond_flags)
+        img = _as_tensor("img", views["img"])
+        if img.dim() != 5 or img.shape[2] != 3:
+            raise InputError(f"views['img'] must be [B, S, 3, H, W], got shape {list(img.shape)}")
+        B, S, _, H, W = img.shape
+        p = self.patch_size
+        if B == 0 or S == 0 or H == 0 or W == 0 or H % p or W % p:
+            raise InputError(f"image height and width must be positive multiples of {p}, got H={H}, W={W} "
+                             f"(B={B}, S={S})")
+        expected = {"camera_poses": (B, S, 4, 4), "camera_intrs": (B, S, 3, 3)}
+        priors = {}
+        for key, flag in zip(PRIOR_KEYS, flags):
+            if flag and not self.config.enable_cond:
+                raise InputError(f"cond_flags asks for {key!r} but this model was built with enable_cond=False")
+            if flag and key not in views:
+                raise InputError(f"cond_flags asks for {key!r} (flag {PRIOR_KEYS.index(key)} = 1) but views has no {key!r}")
+            if key not in views:
+                continue
+            value = _as_tensor(key, views[key])
+            if key == "depthmap":
+                if value.dim() != 4 or tuple(value.shape[:2]) != (B, S) or 0 in value.shape[2:]:
+                    raise InputError(f"views['depthmap'] must be [B={B}, S={S}, h, w], got shape {list(value.shape)}")
+            elif tuple(value.shape) != expected[key]:
+                raise InputError(f"views[{key!r}] must have shape {list(expected[key])}, got {list(value.shape)}")
+            if flag:
+                priors[key] = value.to(self._param.device)
+        return img.to(device=self._param.device, dtype=self._param.dtype), priors
+
+    def forward(self, views: dict, cond_flags=(0, 0, 0)) -> dict:
+        """Run the model. All outputs are per view, in the frame of the predicted cameras:
+
+        * ``camera_params`` [B,S,9]: world-to-camera ``[t, q (x,y,z,w), fov_v, fov_u]`` (radians)
+        * ``camera_poses`` [B,S,4,4]: camera-to-world, OpenCV axes
+        * ``camera_intrs`` [B,S,3,3]: pixels of the model input, principal point at (W/2, H/2)
+        * ``depth`` [B,S,H,W,1] camera z-depth, ``pts3d`` [B,S,H,W,3] world points,
+          ``normals`` [B,S,H,W,3] unit camera-frame normals, ``gs_depth`` [B,S,H,W,1];
+          each with ``<key>_conf`` [B,S,H,W] >= 1
+        * ``splats``: a list of B dicts ``means [K,3]``, ``sh [K,(d+1)²,3]``, ``opacities [K]``,
+          ``scales [K,3]`` (linear), ``quats [K,4]`` (w,x,y,z), after the voxel merge
+        """
+        img, priors = self.check_inputs(views, cond_flags)
+        H, W = img.shape[-2:]
+        agg = self.visual_geometry_transformer
+        token_list = agg(img, priors)
+        start = agg.patch_start_idx
+        out = {}
+        if self.config.enable_cam:
+            out["camera_params"] = self.cam_head(token_list[-1])[-1]
+            out["camera_poses"], out["camera_intrs"] = camera_params_to_matrices(out["camera_params"], H, W)
+        for name, key in (("pts_head", "pts3d"), ("depth_head", "depth"), ("norm_head", "normals")):
+            if hasattr(self, name):
+                out[key], out[key + "_conf"] = getattr(self, name)(token_list, img, start)
+        if self.config.enable_gs:
+            out["gs_depth"], out["gs_depth_conf"], gs_feat = self.gs_head(token_list, img, start)
+            out["splats"] = self.gs_renderer(gs_feat, img, out["gs_depth"], out["camera_poses"], out["camera_intrs"])
+        return out

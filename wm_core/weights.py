@@ -1,0 +1,168 @@
+"""Building models and loading checkpoints (safetensors only: nothing is ever unpickled).
+
+Checkpoint layouts accepted by :func:`load_weights` and :func:`load_pretrained`:
+
+* a single ``.safetensors`` file with the official key names;
+* a directory in the HuggingFace layout: ``config.json`` + ``model.safetensors`` (or a sharded
+  ``model.safetensors.index.json`` with its shards).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError, safe_open
+
+from .config import ConfigError, parse_config
+from .models.worldmirror import WorldMirror
+
+OFFICIAL_HUB_ID = "tencent/HunyuanWorld-Mirror"
+CHECKPOINT_FILES = ("config.json", "model.safetensors")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that is missing, unreadable or does not fit the model; the message names the file."""
+
+
+def build_model(config: dict | None = None, device=None, dtype=None) -> WorldMirror:
+    """Build a WorldMirror from a config dict (fixture form or flat official kwargs; ``{}`` = official).
+
+    The model is returned in eval mode with gradients off, ready for inference; training code
+    switches on what it trains. ``device="meta"`` builds without allocating weights.
+    """
+    cfg = parse_config(config)
+    with torch.device(device or "cpu"):
+        model = WorldMirror(cfg)
+    if dtype is not None:
+        model.to(dtype)
+    return model.eval().requires_grad_(False)
+
+
+def _safetensors_files(path: Path) -> list[Path]:
+    if path.is_dir():
+        index = path / "model.safetensors.index.json"
+        if (path / "model.safetensors").is_file():
+            return [path / "model.safetensors"]
+        if index.is_file():
+            try:
+                shards = sorted(set(json.loads(index.read_text())["weight_map"].values()))
+            except (ValueError, KeyError) as e:
+                raise CheckpointError(f"{index}: not a valid safetensors index ({e})") from None
+            return [path / s for s in shards]
+        raise CheckpointError(f"{path}: no model.safetensors (or model.safetensors.index.json) in this directory")
+    if not path.exists():
+        raise CheckpointError(f"{path}: checkpoint file does not exist")
+    if path.suffix != ".safetensors":
+        raise CheckpointError(f"{path}: expected a .safetensors file or a directory holding model.safetensors "
+                              "(pickled checkpoints are never loaded)")
+    return [path]
+
+
+def _open(file: Path):
+    if not file.is_file():
+        raise CheckpointError(f"{file}: checkpoint shard does not exist")
+    try:
+        return safe_open(str(file), framework="pt", device="cpu")
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{file}: not a readable safetensors file (truncated or corrupt?): {e}") from None
+
+
+def _first(names, n=5) -> str:
+    names = sorted(names)
+    return ", ".join(names[:n]) + (f" ... ({len(names)} in all)" if len(names) > n else "")
+
+
+def load_weights(model: torch.nn.Module, path) -> torch.nn.Module:
+    """Load a checkpoint strictly into ``model`` (in place; returns it).
+
+    Every tensor of the model must be present with the same shape and no extra tensor may exist;
+    otherwise a :class:`CheckpointError` names the file and the first missing / unexpected /
+    mis-shaped tensors. Tensors are cast to each parameter's dtype. A model on the meta device
+    gets its tensors assigned (no second copy of the weights).
+    """
+    path = Path(path)
+    expected = model.state_dict()
+    files = _safetensors_files(path)
+    handles = {f: _open(f) for f in files}
+    where = {name: f for f, h in handles.items() for name in h.keys()}
+    missing = set(expected) - set(where)
+    unexpected = set(where) - set(expected)
+    shapes = {}
+    for name in set(expected) & set(where):
+        shape = tuple(handles[where[name]].get_slice(name).get_shape())
+        if shape != tuple(expected[name].shape):
+            shapes[name] = (shape, tuple(expected[name].shape))
+    problems = []
+    if missing:
+        problems.append(f"missing tensors: {_first(missing)}")
+    if unexpected:
+        problems.append(f"unexpected tensors: {_first(unexpected)}")
+    if shapes:
+        shown = sorted(shapes)[:5]
+        problems.append("mis-shaped tensors: " + ", ".join(f"{n} {list(shapes[n][0])} (model expects "
+                                                            f"{list(shapes[n][1])})" for n in shown))
+    if problems:
+        raise CheckpointError(f"{path}: checkpoint does not fit the model; " + "; ".join(problems))
+
+    meta = any(t.is_meta for t in expected.values())
+    state = {}
+    for name, target in expected.items():
+        file = where[name]
+        try:
+            tensor = handles[file].get_tensor(name)
+        except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+            raise CheckpointError(f"{file}: cannot read tensor {name} (truncated file?): {e}") from None
+        state[name] = tensor.to(target.dtype) if meta else tensor
+    model.load_state_dict(state, strict=True, assign=meta)
+    return model
+
+
+def _read_config(directory: Path) -> dict:
+    file = directory / "config.json"
+    if not file.is_file():
+        raise CheckpointError(f"{directory}: no config.json; a model directory holds {' + '.join(CHECKPOINT_FILES)}")
+    try:
+        return json.loads(file.read_text())
+    except ValueError as e:
+        raise CheckpointError(f"{file}: not valid JSON ({e})") from None
+
+
+def _download(repo_id: str) -> Path:
+    instructions = (
+        f"put {' and '.join(CHECKPOINT_FILES)} from https://huggingface.co/{repo_id} into one directory "
+        "and pass that directory's path"
+    )
+    try:
+        from huggingface_hub import snapshot_download
+    except ImportError:
+        raise CheckpointError(f"{repo_id!r} is not a local path and huggingface_hub is not installed; "
+                              f"{instructions}") from None
+    try:
+        return Path(snapshot_download(repo_id, allow_patterns=["config.json", "*.safetensors", "*.safetensors.index.json"]))
+    except Exception as e:  # offline, unknown repo, gated, ...: the hub raises many types
+        raise CheckpointError(f"could not download {repo_id!r} ({type(e).__name__}: {e}); {instructions}") from None
+
+
+def load_pretrained(name_or_path, device="cpu", dtype=torch.float32) -> WorldMirror:
+    """Build and load a model from a HuggingFace-layout directory (``config.json`` + weights) or a hub id.
+
+    ``config.json`` may hold the official flat constructor kwargs or the fixture form
+    (``worldmirror``/``overrides``). A hub id is fetched with ``huggingface_hub`` only when it is
+    installed and online; otherwise the error says which files to put where.
+    """
+    path = Path(name_or_path).expanduser()
+    if not path.exists():
+        if str(name_or_path).count("/") != 1 or str(name_or_path).startswith((".", "/", "~")):
+            raise CheckpointError(f"{name_or_path}: no such file or directory")
+        path = _download(str(name_or_path))
+    if path.is_file():
+        raise CheckpointError(f"{path}: load_pretrained needs a directory with {' + '.join(CHECKPOINT_FILES)}; "
+                              "to load a bare .safetensors file use build_model + load_weights")
+    try:
+        model = build_model(_read_config(path), device="meta", dtype=dtype)
+    except ConfigError as e:
+        raise CheckpointError(f"{path / 'config.json'}: {e}") from None
+    load_weights(model, path)
+    return model.to(device)
