@@ -1,0 +1,1 @@
+from .worldmirror_blender import register, unregister  # noqa: F401
