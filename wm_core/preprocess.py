@@ -1,38 +1,111 @@
-"""Image loading and resizing to the model's input size.
+"""Resampling of images and priors to the model's input size, with the exact pixel mapping.
 
-"crop" mode (the official default, target 518): width -> target, height -> the nearest multiple of
-14 of the scaled height (``round(h * target / w / 14) * 14``, Python rounding), then the central
-``target`` rows if taller. Images are RGB float32 in [0, 1], [3, H, W].
+Modes (``target`` a multiple of 14, default 518):
+
+* ``crop`` (the official default): width -> target, height -> ``round(h * target / w / 14) * 14``
+  (Python rounding), then the central ``target`` rows when taller (portrait -> square crop).
+* ``pad``: the longer side -> target, the shorter rounded to a multiple of 14 the same way, then
+  centred white padding to ``target x target``.
+* ``resize``: the longer side -> target, the shorter rounded to a multiple of 14; no crop or pad
+  (the rounding stretches by under 7 px, and K records it).
+
+Mixed sizes: all views go to the processed size of the most common original size (ties: the
+first view's). Views of that size follow the mode's formula exactly; others are scaled uniformly
+to cover (crop), fit inside (pad) or stretched to (resize) that size and centred. Every view's
+mapping is an exact :class:`~wm_core.geometry.ViewTransform` (integer resize, integer offsets),
+so K maps exactly: ``K_processed = A @ K_original``.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
+from collections import Counter
 
 import cv2
 import numpy as np
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
+from .geometry import ViewTransform
+
+MODES = ("crop", "pad", "resize")
+PATCH = 14
+PAD_VALUE = 1.0  # white, as the official pad mode
 
 
-def crop_mode_size(width: int, height: int, target: int = 518, patch: int = 14) -> tuple[int, int]:
-    """(resized width, resized height) before the centre crop, in "crop" mode."""
-    return target, round(height * (target / width) / patch) * patch
+def _round14(x: float) -> int:
+    return max(PATCH, round(x / PATCH) * PATCH)
 
 
-def list_images(folder: Path) -> list[Path]:
-    """Image files of a folder (any case of suffix), sorted by name."""
-    return sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+def _own_layout(width: int, height: int, mode: str, target: int):
+    """(resized w, h) and (processed W, H) of one view by the mode's formula."""
+    if mode == "crop":
+        rw, rh = target, _round14(height * (target / width))
+        return (rw, rh), (target, min(rh, target))
+    if width >= height:
+        rw, rh = target, _round14(height * (target / width))
+    else:
+        rw, rh = _round14(width * (target / height)), target
+    return (rw, rh), ((target, target) if mode == "pad" else (rw, rh))
 
 
-def load_crop_mode(path: Path, target: int = 518) -> np.ndarray:
-    """Read an image file and preprocess it in "crop" mode -> [3, H, W] float32 RGB in [0, 1]."""
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f"{path}: not a readable image")
-    h, w = bgr.shape[:2]
-    new_w, new_h = crop_mode_size(w, h, target)
-    rgb = cv2.resize(bgr, (new_w, new_h), interpolation=cv2.INTER_AREA if new_w < w else cv2.INTER_CUBIC)[..., ::-1]
-    top = max(0, (new_h - target) // 2)
-    rgb = rgb[top:top + target]
-    return np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32) / 255.0
+def check_mode(mode: str, target: int) -> None:
+    if mode not in MODES:
+        raise ValueError(f"unknown preprocessing mode {mode!r}; expected one of {list(MODES)}")
+    if target < PATCH or target % PATCH:
+        raise ValueError(f"target size {target} must be a positive multiple of {PATCH}")
+
+
+def processed_size(sizes: list[tuple[int, int]], mode: str = "crop", target: int = 518) -> tuple[int, int]:
+    """The one (W, H) all views go to: that of the most common original (width, height)."""
+    check_mode(mode, target)
+    counts = Counter(sizes)
+    reference = max(sizes, key=lambda s: (counts[s], -sizes.index(s)))
+    return _own_layout(*reference, mode, target)[1]
+
+
+def view_transform(width: int, height: int, size: tuple[int, int], mode: str = "crop",
+                   target: int = 518) -> ViewTransform:
+    """The exact original -> processed pixel map of one view of ``width x height`` into ``size``."""
+    W, H = size
+    (rw, rh), own = _own_layout(width, height, mode, target)
+    if own != (W, H):
+        if mode == "resize":
+            rw, rh = W, H
+        else:
+            pick = max if mode == "crop" else min  # cover or fit inside
+            s = pick(W / width, H / height)
+            rw, rh = pick(W, round(width * s)), pick(H, round(height * s))
+    return ViewTransform(rw / width, rh / height, float((W - rw) // 2 if rw <= W else -((rw - W) // 2)),
+                         float((H - rh) // 2 if rh <= H else -((rh - H) // 2)), (W, H))
+
+
+def _place(resized: np.ndarray, tf: ViewTransform, fill: float) -> np.ndarray:
+    """Crop or pad a resized array into the processed frame by the transform's integer offsets."""
+    W, H = tf.processed_size
+    out = np.full((H, W) + resized.shape[2:], fill, dtype=resized.dtype)
+    tx, ty = int(tf.tx), int(tf.ty)
+    src = resized[max(0, -ty):, max(0, -tx):]
+    h, w = min(H - max(0, ty), src.shape[0]), min(W - max(0, tx), src.shape[1])
+    out[max(0, ty):max(0, ty) + h, max(0, tx):max(0, tx) + w] = src[:h, :w]
+    return out
+
+
+def _resized_size(tf: ViewTransform, width: int, height: int) -> tuple[int, int]:
+    return round(tf.sx * width), round(tf.sy * height)
+
+
+def resample_image(image: np.ndarray, tf: ViewTransform) -> np.ndarray:
+    """[h, w, 3] float32 in [0, 1] -> [H, W, 3] on the processed grid (area filter when shrinking,
+    bicubic when enlarging; white padding)."""
+    h, w = image.shape[:2]
+    rw, rh = _resized_size(tf, w, h)
+    interp = cv2.INTER_AREA if rw * rh < w * h else cv2.INTER_CUBIC
+    resized = np.clip(cv2.resize(image, (rw, rh), interpolation=interp), 0.0, 1.0)
+    return _place(resized, tf, PAD_VALUE)
+
+
+def resample_depth(depth: np.ndarray, tf: ViewTransform, width: int, height: int) -> np.ndarray:
+    """A depth map [dh, dw] covering the original ``width x height`` image (any resolution of the
+    same aspect) -> [H, W] on the processed grid, nearest-neighbour (centre-aligned) so invalid
+    zeros never blend into valid depths; padding is invalid (0)."""
+    rw, rh = _resized_size(tf, width, height)
+    resized = cv2.resize(depth.astype(np.float32), (rw, rh), interpolation=cv2.INTER_NEAREST_EXACT)
+    return _place(resized, tf, 0.0)

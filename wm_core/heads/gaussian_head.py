@@ -79,9 +79,10 @@ class GaussianHead(nn.Module):
         """[B, S, C, H, W] -> [B*S, channels, H, W] un-activated parameters."""
         return self.gs_head(gs_feat.flatten(0, 1))
 
-    def forward(self, gs_feat, images, gs_depth, c2w, K) -> list[dict]:
+    def forward(self, gs_feat, images, gs_depth, c2w, K, merge: bool = True) -> list[dict]:
         """gs_feat [B,S,C,H,W], images [B,S,3,H,W] in [0,1], gs_depth [B,S,H,W,1], c2w [B,S,4,4], K [B,S,3,3]
-        -> one dict per batch item (merged when ``enable_prune``)."""
+        -> one dict per batch item: merged when ``enable_prune`` and ``merge``, else per pixel with
+        the merge ``weights``."""
         B, S, _, H, W = images.shape
         raw = self.raw_params(gs_feat).unflatten(0, (B, S)).permute(0, 1, 3, 4, 2).reshape(B, S * H * W, -1)
         q, s, o, res, w = raw.split([4, 3, 1, 3 * self.sh_coeffs, 1], dim=-1)
@@ -97,7 +98,9 @@ class GaussianHead(nn.Module):
         for b in range(B):
             item = {"means": means[b], "quats": quats[b], "scales": scales[b], "opacities": opacities[b],
                     "sh": sh[b]}
-            if self.enable_prune:
+            if self.enable_prune and merge:
                 item = voxel_merge(weights=weights[b], voxel_size=self.voxel_size, **item)
+            else:
+                item["weights"] = weights[b]
             splats.append(item)
         return splats

@@ -117,7 +117,7 @@ class WorldMirror(nn.Module):
                 priors[key] = value.to(self._param.device)
         return img.to(device=self._param.device, dtype=self._param.dtype), priors
 
-    def forward(self, views: dict, cond_flags=(0, 0, 0)) -> dict:
+    def forward(self, views: dict, cond_flags=(0, 0, 0), merge_gaussians: bool = True, progress=None) -> dict:
         """Run the model. All outputs are per view, in the frame of the predicted cameras:
 
         * ``camera_params`` [B,S,9]: world-to-camera ``[t, q (x,y,z,w), fov_v, fov_u]`` (radians)
@@ -127,21 +127,32 @@ class WorldMirror(nn.Module):
           ``normals`` [B,S,H,W,3] unit camera-frame normals, ``gs_depth`` [B,S,H,W,1];
           each with ``<key>_conf`` [B,S,H,W] >= 1
         * ``splats``: a list of B dicts ``means [K,3]``, ``sh [K,(d+1)²,3]``, ``opacities [K]``,
-          ``scales [K,3]`` (linear), ``quats [K,4]`` (w,x,y,z), after the voxel merge
+          ``scales [K,3]`` (linear), ``quats [K,4]`` (w,x,y,z), after the voxel merge; with
+          ``merge_gaussians=False`` one Gaussian per pixel in (view, row, column) order, plus the
+          merge ``weights [N]``
+
+        ``progress(stage, fraction)``, if given, is called as stages start: "encoding", "heads"
+        (fraction = heads done / heads), "merging".
         """
+        report = progress or (lambda stage, fraction: None)
         img, priors = self.check_inputs(views, cond_flags)
         H, W = img.shape[-2:]
         agg = self.visual_geometry_transformer
+        report("encoding", 0.0)
         token_list = agg(img, priors)
         start = agg.patch_start_idx
+        dense = [(name, key) for name, key in (("pts_head", "pts3d"), ("depth_head", "depth"),
+                                               ("norm_head", "normals"), ("gs_head", "gs_depth")) if hasattr(self, name)]
         out = {}
         if self.config.enable_cam:
+            report("heads", 0.0)
             out["camera_params"] = self.cam_head(token_list[-1])[-1]
             out["camera_poses"], out["camera_intrs"] = camera_params_to_matrices(out["camera_params"], H, W)
-        for name, key in (("pts_head", "pts3d"), ("depth_head", "depth"), ("norm_head", "normals")):
-            if hasattr(self, name):
-                out[key], out[key + "_conf"] = getattr(self, name)(token_list, img, start)
+        for done, (name, key) in enumerate(dense):
+            report("heads", done / len(dense))
+            out[key], out[key + "_conf"], *gs_feat = getattr(self, name)(token_list, img, start)
         if self.config.enable_gs:
-            out["gs_depth"], out["gs_depth_conf"], gs_feat = self.gs_head(token_list, img, start)
-            out["splats"] = self.gs_renderer(gs_feat, img, out["gs_depth"], out["camera_poses"], out["camera_intrs"])
+            report("merging", 0.0)
+            out["splats"] = self.gs_renderer(gs_feat[0], img, out["gs_depth"], out["camera_poses"],
+                                             out["camera_intrs"], merge=merge_gaussians)
         return out

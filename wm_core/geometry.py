@@ -1,0 +1,219 @@
+"""Camera and frame maths in numpy (no torch: the Blender add-on uses this module too).
+
+Conventions: camera frames are OpenCV (x right, y down, z forward); ``c2w`` is camera-to-world
+4x4; K is in pixels with the pixel-centre convention of COLMAP (pixel (i, j) covers
+[i, i+1] x [j, j+1], a centred principal point is (W/2, H/2)); quaternions are (w, x, y, z).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# The engine unprojects integer pixel coordinates (SPEC §8.1): its pixel u sits where this layer
+# puts u + 0.5. Model K = layer K - 0.5 on the principal point; converted only here.
+MODEL_PIXEL_OFFSET = 0.5
+
+
+def K_to_model(K: np.ndarray) -> np.ndarray:
+    """Pixel-centre-convention K -> the engine's integer-pixel K (principal point - 0.5)."""
+    out = np.array(K, dtype=np.float64, copy=True)
+    out[..., 0, 2] -= MODEL_PIXEL_OFFSET
+    out[..., 1, 2] -= MODEL_PIXEL_OFFSET
+    return out
+
+
+def K_from_model(K: np.ndarray) -> np.ndarray:
+    """The engine's integer-pixel K -> pixel-centre-convention K (principal point + 0.5)."""
+    out = np.array(K, dtype=np.float64, copy=True)
+    out[..., 0, 2] += MODEL_PIXEL_OFFSET
+    out[..., 1, 2] += MODEL_PIXEL_OFFSET
+    return out
+
+
+@dataclass(frozen=True)
+class ViewTransform:
+    """Affine map from original-image pixel coordinates to processed ones: ``x_p = sx * x_o + tx``.
+
+    It describes a resize (sx, sy) followed by a crop (tx, ty < 0) or a pad (> 0), exactly as the
+    pixels were resampled; ``processed_size`` = (W, H) of the model input.
+    """
+
+    sx: float
+    sy: float
+    tx: float
+    ty: float
+    processed_size: tuple
+
+    @property
+    def matrix(self) -> np.ndarray:
+        return np.array([[self.sx, 0.0, self.tx], [0.0, self.sy, self.ty], [0.0, 0.0, 1.0]])
+
+    def K_to_processed(self, K: np.ndarray) -> np.ndarray:
+        return self.matrix @ np.asarray(K, dtype=np.float64)
+
+    def K_to_original(self, K: np.ndarray) -> np.ndarray:
+        return np.linalg.inv(self.matrix) @ np.asarray(K, dtype=np.float64)
+
+    def to_processed(self, xy: np.ndarray) -> np.ndarray:
+        xy = np.asarray(xy, dtype=np.float64)
+        return xy * [self.sx, self.sy] + [self.tx, self.ty]
+
+    def to_original(self, xy: np.ndarray) -> np.ndarray:
+        xy = np.asarray(xy, dtype=np.float64)
+        return (xy - [self.tx, self.ty]) / [self.sx, self.sy]
+
+    @property
+    def crop_box(self) -> tuple:
+        """(x0, y0, x1, y1) in original pixels: the region that fills the processed image (beyond the
+        image for padding)."""
+        W, H = self.processed_size
+        (x0, y0), (x1, y1) = self.to_original([[0.0, 0.0], [W, H]])
+        return float(x0), float(y0), float(x1), float(y1)
+
+
+def project(points: np.ndarray, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
+    """World points [N, 3] -> pixel coordinates [N, 2] (pixel-centre convention) and depth [N]."""
+    w2c = np.linalg.inv(c2w)
+    cam = points @ w2c[:3, :3].T + w2c[:3, 3]
+    uvw = cam @ np.asarray(K, dtype=np.float64).T
+    return uvw[:, :2] / uvw[:, 2:3], cam[:, 2]
+
+
+def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
+    """[..., 4] (w, x, y, z) -> [..., 3, 3] (normalised first)."""
+    q = np.asarray(q, dtype=np.float64)
+    w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
+    return np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+    ], axis=-1).reshape(q.shape[:-1] + (3, 3))
+
+
+def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
+    """[..., 3, 3] rotation -> [..., 4] unit quaternion (w, x, y, z) with w >= 0 (Shepperd's method)."""
+    R = np.asarray(R, dtype=np.float64)
+    m = R.reshape(-1, 3, 3)
+    out = np.empty((len(m), 4))
+    for i, r in enumerate(m):
+        diag = np.array([r[0, 0] + r[1, 1] + r[2, 2], r[0, 0], r[1, 1], r[2, 2]])
+        k = int(np.argmax(diag))
+        if k == 0:
+            s = 2 * np.sqrt(1 + diag[0])
+            q = [s / 4, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
+        elif k == 1:
+            s = 2 * np.sqrt(1 + r[0, 0] - r[1, 1] - r[2, 2])
+            q = [(r[2, 1] - r[1, 2]) / s, s / 4, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
+        elif k == 2:
+            s = 2 * np.sqrt(1 + r[1, 1] - r[0, 0] - r[2, 2])
+            q = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, s / 4, (r[1, 2] + r[2, 1]) / s]
+        else:
+            s = 2 * np.sqrt(1 + r[2, 2] - r[0, 0] - r[1, 1])
+            q = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, s / 4]
+        q = np.asarray(q) / np.linalg.norm(q)
+        out[i] = -q if q[0] < 0 else q
+    return out.reshape(R.shape[:-2] + (4,))
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of (w, x, y, z) quaternions, broadcasting: the rotation ``a`` after ``b``."""
+    aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+
+
+def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+    """Angle of rotation matrices [..., 3, 3] in degrees."""
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def project_to_so3(M: np.ndarray) -> np.ndarray:
+    """Nearest rotation to a 3x3 matrix (SVD, reflection fixed)."""
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """``x -> scale * R @ x + t``; maps model-frame coordinates into the caller's frame.
+
+    ``method`` says how it was fitted; ``rotation_residual_deg`` and ``centre_residual`` (RMS, in the
+    caller's units) measure how well the mapped predicted cameras meet the priors.
+    """
+
+    scale: float = 1.0
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    method: str = "identity"
+    rotation_residual_deg: float = 0.0
+    centre_residual: float = 0.0
+
+    @property
+    def matrix(self) -> np.ndarray:
+        M = np.eye(4)
+        M[:3, :3] = self.scale * self.R
+        M[:3, 3] = self.t
+        return M
+
+    def points(self, x: np.ndarray) -> np.ndarray:
+        return (np.asarray(x, dtype=np.float64) @ (self.scale * self.R).T + self.t).astype(np.asarray(x).dtype)
+
+    def directions(self, d: np.ndarray) -> np.ndarray:
+        return (np.asarray(d, dtype=np.float64) @ self.R.T).astype(np.asarray(d).dtype)
+
+    def cameras(self, c2w: np.ndarray) -> np.ndarray:
+        """Camera-to-world poses [..., 4, 4]: rotation R @ R_i, centre mapped as a point (no scale in R)."""
+        out = np.array(c2w, dtype=np.float64, copy=True)
+        out[..., :3, :3] = self.R @ out[..., :3, :3]
+        out[..., :3, 3] = out[..., :3, 3] @ (self.scale * self.R).T + self.t
+        return out
+
+    def quaternions(self, q: np.ndarray) -> np.ndarray:
+        """(w, x, y, z) orientations rotated by R."""
+        return quat_multiply(rotmat_to_quat(self.R), q).astype(np.asarray(q).dtype)
+
+
+def _spread(centres: np.ndarray) -> float:
+    """RMS distance of points from their mean."""
+    return float(np.sqrt(((centres - centres.mean(axis=0)) ** 2).sum(axis=1).mean()))
+
+
+def fit_similarity(pred_c2w: np.ndarray, prior_c2w: np.ndarray, fallback_scale: float | None = None,
+                   min_relative_spread: float = 1e-3) -> Similarity:
+    """Similarity that maps predicted cameras [S, 4, 4] onto prior cameras [S, 4, 4] (both OpenCV c2w).
+
+    The rotation is the chordal mean of ``R_prior,i @ R_pred,i^T`` over all views (sound for one
+    view, a nodal pan or a dolly), then scale and translation are fitted to the camera centres by
+    least squares given that rotation. When the centres cannot fix the scale (one view, or centres
+    that coincide relative to the scene: pure rotation), ``fallback_scale`` is used (e.g. from a
+    depth prior) or else 1, and ``method`` says so.
+    """
+    pred_c2w = np.asarray(pred_c2w, dtype=np.float64)
+    prior_c2w = np.asarray(prior_c2w, dtype=np.float64)
+    R = project_to_so3(np.einsum("sij,skj->ik", prior_c2w[:, :3, :3], pred_c2w[:, :3, :3]))
+    cp, cq = pred_c2w[:, :3, 3], prior_c2w[:, :3, 3]
+    dp = (cp - cp.mean(axis=0)) @ R.T
+    dq = cq - cq.mean(axis=0)
+    # Relative to the predicted scene scale (cameras sit ~1 unit from the content in the model frame).
+    pred_scale = max(_spread(cp), np.linalg.norm(cp, axis=1).max(), 1e-9)
+    if len(cp) >= 2 and _spread(cp) > min_relative_spread * pred_scale and _spread(cq) > 0:
+        scale = float((dp * dq).sum() / (dp * dp).sum())
+        method = "rotations+centres"
+        if scale <= 0:  # centres contradict the rotations: keep the rotations, refuse a mirrored scale
+            scale = fallback_scale if fallback_scale is not None else 1.0
+            method = "rotations (centres inconsistent; scale from " + ("depth prior)" if fallback_scale else "default 1)")
+    else:
+        scale = fallback_scale if fallback_scale is not None else 1.0
+        reason = "one view" if len(cp) < 2 else "camera centres coincide"
+        method = f"rotations ({reason}; scale from " + ("depth prior)" if fallback_scale is not None else "default 1)")
+    t = cq.mean(axis=0) - scale * R @ cp.mean(axis=0)
+    sim = Similarity(scale=scale, R=R, t=t, method=method)
+    mapped = sim.cameras(pred_c2w)
+    rot_res = rotation_angle_deg(np.einsum("sji,sjk->sik", mapped[:, :3, :3], prior_c2w[:, :3, :3]))
+    centre_res = np.sqrt(((mapped[:, :3, 3] - cq) ** 2).sum(axis=1).mean())
+    return Similarity(scale, R, t, method, float(np.sqrt((rot_res ** 2).mean())), float(centre_res))
