@@ -34,6 +34,8 @@ def voxel_merge(means, quats, scales, opacities, sh, weights, voxel_size: float)
     is accepted but unused. Output order: voxels sorted by flattened key (SPEC ODDITY-18).
     """
     del opacities
+    if len(means) == 0:
+        return {"means": means, "sh": sh, "opacities": weights, "scales": scales, "quats": quats}
     keys = torch.floor(means / voxel_size).to(torch.int64)
     keys = keys - keys.min(dim=0).values
     n = keys.max(dim=0).values + 1

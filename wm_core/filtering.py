@@ -1,0 +1,70 @@
+"""Per-pixel filters shared by points, depth meshes and Gaussians (numpy + OpenCV).
+
+Official defaults (SPEC §10.2): drop the lowest 10 % point confidences of each view; drop pixels
+that are both a depth edge (3x3 relative depth range > 0.03) and a normal edge (largest angle to
+a 3x3 neighbour, max-pooled over 3x3, > 5 degrees). The official normal-edge code transposes its
+mask window (SPEC ODDITY-A7); here the window is the same for normals and mask.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+_KERNEL = np.ones((3, 3), np.uint8)
+_OFFSETS = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)]
+
+
+@dataclass(frozen=True)
+class FilterOptions:
+    confidence_percentile: float = 10.0  # per view, of the point confidence; 0 keeps all
+    edge_filter: bool = True
+    depth_edge_threshold: float = 0.03  # relative 3x3 depth range
+    normal_edge_threshold_deg: float = 5.0
+    min_depth: float = 0.0  # in model units (before any scale alignment)
+
+    def __post_init__(self):
+        if not 0 <= self.confidence_percentile < 100:
+            raise ValueError(f"confidence percentile must be in [0, 100), got {self.confidence_percentile}")
+        if self.min_depth < 0 or self.depth_edge_threshold <= 0 or self.normal_edge_threshold_deg <= 0:
+            raise ValueError("min depth must be >= 0 and edge thresholds > 0")
+
+
+def depth_edges(depth: np.ndarray, valid: np.ndarray, threshold: float) -> np.ndarray:
+    """[H, W] bool: 3x3 range of valid depths relative to the depth exceeds ``threshold``."""
+    d = depth.astype(np.float32)
+    hi = cv2.dilate(np.where(valid, d, -np.inf).astype(np.float32), _KERNEL, borderType=cv2.BORDER_REPLICATE)
+    lo = cv2.erode(np.where(valid, d, np.inf).astype(np.float32), _KERNEL, borderType=cv2.BORDER_REPLICATE)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return valid & ((hi - lo) / d > threshold)
+
+
+def normal_edges(normals: np.ndarray, valid: np.ndarray, threshold_deg: float) -> np.ndarray:
+    """[H, W] bool: largest angle between a pixel's normal and its valid 3x3 neighbours (edge-padded),
+    max-pooled over 3x3, exceeds ``threshold_deg``."""
+    n = np.pad(normals, ((1, 1), (1, 1), (0, 0)), mode="edge")
+    v = np.pad(valid, 1, mode="edge")
+    H, W = valid.shape
+    angle = np.zeros((H, W), np.float32)
+    for dy, dx in _OFFSETS:
+        nb = n[1 + dy:1 + dy + H, 1 + dx:1 + dx + W]
+        ok = v[1 + dy:1 + dy + H, 1 + dx:1 + dx + W] & valid
+        a = np.degrees(np.arccos(np.clip((normals * nb).sum(-1), -1.0, 1.0)))
+        angle = np.maximum(angle, np.where(ok, a, 0.0))
+    return cv2.dilate(angle, _KERNEL, borderType=cv2.BORDER_REPLICATE) > threshold_deg
+
+
+def keep_mask(depth, points_conf, normals, options: FilterOptions) -> np.ndarray:
+    """[S, H, W] bool of the pixels kept, from depth [S,H,W], point confidence [S,H,W] and
+    camera-frame normals [S,H,W,3]."""
+    masks = []
+    for d, conf, nrm in zip(depth, points_conf, normals):
+        m = np.isfinite(d) & (d > options.min_depth) & np.isfinite(conf)
+        if options.confidence_percentile > 0 and m.any():
+            m &= conf >= np.quantile(conf[m], options.confidence_percentile / 100.0)
+        if options.edge_filter:
+            m &= ~(depth_edges(d, m, options.depth_edge_threshold) & normal_edges(nrm, m, options.normal_edge_threshold_deg))
+        masks.append(m)
+    return np.stack(masks)

@@ -1,0 +1,127 @@
+"""The result of a reconstruction, as numpy arrays, and its exchange files ``result.npz`` +
+``result.json`` (read by the Blender add-on without torch).
+
+Conventions (also written into ``result.json``):
+
+* camera frames OpenCV (x right, y down, z forward); ``c2w`` camera-to-world 4x4;
+* pixels: pixel (i, j) covers [i, i+1] x [j, j+1], so a centred principal point is (W/2, H/2);
+* K in pixels of the ORIGINAL image as displayed (after EXIF rotation) (``K``) and of the
+  processed model input (``K_processed``); ``K_processed = A @ K`` with A from ``transforms``;
+* dense maps are on the processed grid [S, H, W]; lengths in the result frame's units;
+* Gaussians after the voxel merge: linear scales, quaternions (w, x, y, z), opacities in [0, 1],
+  colour as SH DC coefficients (rgb = 0.5 + 0.28209479177387814 * sh_dc);
+* ``frame``: "first_camera" (no pose prior: the first predicted camera is exactly the identity, at
+  the model's scale, or the depth prior's when given) or "prior" (the caller's world and scale).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+RESULT_SCHEMA = 1
+CONVENTIONS = {
+    "camera": "OpenCV: x right, y down, z forward; c2w = camera-to-world",
+    "pixels": "pixel (i, j) covers [i, i+1] x [j, j+1]; centred principal point = (W/2, H/2)",
+    "K": "K in original-image pixels (as displayed, after EXIF rotation); K_processed = A @ K",
+    "quaternions": "w, x, y, z",
+    "gaussians": "scales linear; opacities in [0, 1]; rgb = 0.5 + 0.28209479177387814 * sh_dc",
+    "dense": "[S, H, W] on the processed grid; normals_cam in each camera's frame, normals_world in the result frame",
+}
+
+
+@dataclass
+class Reconstruction:
+    """Everything a reconstruction produced (see the module docstring for conventions).
+
+    Per view (S views): ``names`` (image file names), ``original_sizes`` [S, 2] (width, height),
+    ``transforms`` [S, 4] (sx, sy, tx, ty: ``x_processed = s * x_original + t``), ``crop_boxes``
+    [S, 4] (x0, y0, x1, y1 in original pixels), ``c2w`` [S, 4, 4], ``K`` [S, 3, 3] and
+    ``K_processed`` [S, 3, 3]; dense maps on the processed grid: ``images`` [S, H, W, 3] uint8 (the
+    model input), ``depth``/``depth_conf`` [S, H, W], ``points``/``points_conf`` [S, H, W, 3]/[S, H, W]
+    (world), ``normals_cam``/``normals_world`` [S, H, W, 3], ``normals_conf``, ``mask`` [S, H, W]
+    (pixels kept by the filters: applied to points, meshes and Gaussians). Gaussians (N):
+    ``gaussian_means`` [N, 3], ``gaussian_scales`` [N, 3], ``gaussian_quats`` [N, 4] (w, x, y, z),
+    ``gaussian_opacities`` [N], ``gaussian_sh_dc`` [N, 3]. ``info``: frame, priors used, alignment,
+    options.
+    """
+
+    names: list
+    original_sizes: np.ndarray
+    transforms: np.ndarray
+    crop_boxes: np.ndarray
+    c2w: np.ndarray
+    K: np.ndarray
+    K_processed: np.ndarray
+    images: np.ndarray
+    depth: np.ndarray
+    depth_conf: np.ndarray
+    points: np.ndarray
+    points_conf: np.ndarray
+    normals_cam: np.ndarray
+    normals_world: np.ndarray
+    normals_conf: np.ndarray
+    mask: np.ndarray
+    gaussian_means: np.ndarray
+    gaussian_scales: np.ndarray
+    gaussian_quats: np.ndarray
+    gaussian_opacities: np.ndarray
+    gaussian_sh_dc: np.ndarray
+    info: dict = field(default_factory=dict)
+
+    @property
+    def processed_size(self) -> tuple:
+        """(W, H) of the model input."""
+        return int(self.depth.shape[2]), int(self.depth.shape[1])
+
+    @property
+    def frame(self) -> str:
+        return self.info.get("frame", "first_camera")
+
+    def masked_points(self):
+        """Kept points of all views: (xyz [N, 3], rgb uint8 [N, 3], confidence [N], world normals [N, 3],
+        (view index, row, column) [N, 3])."""
+        m = self.mask
+        index = np.argwhere(m)
+        return self.points[m], self.images[m], self.points_conf[m], self.normals_world[m], index
+
+    def save(self, directory: Path, extra_files: dict | None = None) -> None:
+        """Write ``result.npz`` and ``result.json`` into ``directory`` (which must exist)."""
+        directory = Path(directory)
+        arrays = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("names", "info")}
+        np.savez(directory / "result.npz", **arrays)
+        meta = {
+            "schema": RESULT_SCHEMA,
+            "conventions": CONVENTIONS,
+            "names": list(self.names),
+            "processed_size": list(self.processed_size),
+            "num_gaussians": int(len(self.gaussian_means)),
+            "num_points": int(self.mask.sum()),
+            **self.info,
+            "files": dict(sorted((extra_files or {}).items())),
+        }
+        (directory / "result.json").write_text(json.dumps(meta, indent=1, default=_json_default))
+
+    @classmethod
+    def load(cls, directory: Path) -> "Reconstruction":
+        """Read a result folder written by :meth:`save` (numpy only)."""
+        directory = Path(directory)
+        meta = json.loads((directory / "result.json").read_text())
+        if meta.get("schema") != RESULT_SCHEMA:
+            raise ValueError(f"{directory / 'result.json'}: result schema {meta.get('schema')!r}, expected {RESULT_SCHEMA}")
+        with np.load(directory / "result.npz") as data:
+            arrays = {k: data[k] for k in data.files}
+        info = {k: v for k, v in meta.items() if k not in ("schema", "conventions", "names", "processed_size",
+                                                          "num_gaussians", "num_points")}
+        return cls(names=meta["names"], info=info, **arrays)
+
+
+def _json_default(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
