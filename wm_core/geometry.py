@@ -93,28 +93,56 @@ def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
 
 
 def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
-    """[..., 3, 3] rotation -> [..., 4] unit quaternion (w, x, y, z) with w >= 0 (Shepperd's method)."""
-    R = np.asarray(R, dtype=np.float64)
-    m = R.reshape(-1, 3, 3)
-    out = np.empty((len(m), 4))
-    for i, r in enumerate(m):
-        diag = np.array([r[0, 0] + r[1, 1] + r[2, 2], r[0, 0], r[1, 1], r[2, 2]])
-        k = int(np.argmax(diag))
-        if k == 0:
-            s = 2 * np.sqrt(1 + diag[0])
-            q = [s / 4, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
-        elif k == 1:
-            s = 2 * np.sqrt(1 + r[0, 0] - r[1, 1] - r[2, 2])
-            q = [(r[2, 1] - r[1, 2]) / s, s / 4, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
-        elif k == 2:
-            s = 2 * np.sqrt(1 + r[1, 1] - r[0, 0] - r[2, 2])
-            q = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, s / 4, (r[1, 2] + r[2, 1]) / s]
-        else:
-            s = 2 * np.sqrt(1 + r[2, 2] - r[0, 0] - r[1, 1])
-            q = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, s / 4]
-        q = np.asarray(q) / np.linalg.norm(q)
-        out[i] = -q if q[0] < 0 else q
-    return out.reshape(R.shape[:-2] + (4,))
+    """[..., 3, 3] rotations -> [..., 4] unit quaternions (w, x, y, z) with w >= 0.
+
+    Uses Q = 4 q q^T written out from R; its row with the largest diagonal is best conditioned.
+    """
+    m = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m[:, 0].T, m[:, 1].T, m[:, 2].T
+    Q = np.stack([
+        np.stack([1 + m00 + m11 + m22, m21 - m12, m02 - m20, m10 - m01], -1),
+        np.stack([m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20], -1),
+        np.stack([m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21], -1),
+        np.stack([m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22], -1),
+    ], 1)
+    k = np.argmax(np.diagonal(Q, axis1=1, axis2=2), axis=1)
+    q = Q[np.arange(len(m)), k]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    return q.reshape(np.shape(R)[:-2] + (4,))
+
+
+def pose_problem(c2w: np.ndarray) -> str | None:
+    """Why a camera-to-world 4x4 is unusable (None if fine): non-finite, rotation not orthonormal
+    (max |R^T R - I| >= 1e-4) or a reflection, last row not (0, 0, 0, 1)."""
+    c2w = np.asarray(c2w, dtype=np.float64)
+    if c2w.shape != (4, 4):
+        return f"c2w must be 4x4, got shape {list(c2w.shape)}"
+    if not np.isfinite(c2w).all():
+        return "c2w contains NaN or Inf"
+    if not np.array_equal(c2w[3], [0, 0, 0, 1]):
+        return f"c2w last row must be (0, 0, 0, 1), got {c2w[3].tolist()}"
+    R = c2w[:3, :3]
+    err = np.abs(R.T @ R - np.eye(3)).max()
+    if err >= 1e-4:
+        return f"c2w rotation is not orthonormal (max |R^T R - I| = {err:.3g}; no scale in the pose)"
+    if np.linalg.det(R) <= 0:
+        return "c2w rotation has det -1 (a reflection); it must be a proper rotation"
+    return None
+
+
+def intrinsics_problem(K: np.ndarray) -> str | None:
+    """Why a 3x3 K is unusable (None if fine): non-finite, focal <= 0, last row not (0, 0, 1)."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        return f"K must be 3x3, got shape {list(K.shape)}"
+    if not np.isfinite(K).all():
+        return "K contains NaN or Inf"
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        return f"K focal lengths must be > 0, got fx={K[0, 0]:g}, fy={K[1, 1]:g}"
+    if not np.array_equal(K[2], [0, 0, 1]):
+        return f"K last row must be (0, 0, 1), got {K[2].tolist()}"
+    return None
 
 
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -1,0 +1,179 @@
+"""PLY point clouds and 3D Gaussians (binary little-endian, written with numpy structured arrays).
+
+Gaussian files use the 3D Gaussian Splatting layout that splat viewers read, all float32:
+``x y z nx ny nz f_dc_0 f_dc_1 f_dc_2 opacity scale_0 scale_1 scale_2 rot_0 rot_1 rot_2 rot_3``
+with normals 0, ``scale_i = log(scale)``, ``opacity = logit(clip(alpha, 1e-6, 1 - 1e-6))``,
+``rot_0..3`` = the unit quaternion w, x, y, z, and ``f_dc`` the SH degree-0 coefficients
+(colour = 0.5 + 0.28209479177387814 * f_dc).
+"""
+
+from pathlib import Path
+
+import numpy as np
+
+from . import atomic_open, checked_array
+
+OPACITY_EPS = 1e-6  # opacities are clipped to [eps, 1 - eps] before the logit
+
+_GAUSSIAN_PROPS = (
+    ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity"]
+    + [f"scale_{i}" for i in range(3)]
+    + [f"rot_{i}" for i in range(4)]
+)
+_PLY_TO_NUMPY = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
+_NUMPY_TO_PLY = {"f4": "float", "u1": "uchar"}
+
+
+def _write_vertex_ply(path, props):
+    """Write ``props`` ({name: [N] float32 or uint8 array}, in order) as one vertex element."""
+    n = len(next(iter(props.values())))
+    dtype = np.dtype([(name, "<" + col.dtype.str[1:]) for name, col in props.items()])
+    data = np.empty(n, dtype)
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    for name, col in props.items():
+        data[name] = col
+        header.append(f"property {_NUMPY_TO_PLY[col.dtype.str[1:]]} {name}")
+    header.append("end_header\n")
+    with atomic_open(path) as f:
+        f.write("\n".join(header).encode("ascii"))
+        f.write(data)  # the structured array's buffer, no copy
+
+
+def write_points_ply(path, xyz, rgb, confidence, normals):
+    """Point cloud: ``x y z`` float, ``red green blue`` uchar, ``confidence`` float, ``nx ny nz``
+    float. xyz [N,3], rgb [N,3] uint8, confidence [N], normals [N,3]; N = 0 gives an empty PLY."""
+    xyz = checked_array("xyz", xyz, (None, 3))
+    n = len(xyz)
+    rgb = checked_array("rgb", rgb, (n, 3), np.uint8)
+    confidence = checked_array("confidence", confidence, (n,))
+    normals = checked_array("normals", normals, (n, 3))
+    props = {k: xyz[:, i] for i, k in enumerate("xyz")}
+    props |= {k: rgb[:, i] for i, k in enumerate(("red", "green", "blue"))}
+    props["confidence"] = confidence
+    props |= {k: normals[:, i] for i, k in enumerate(("nx", "ny", "nz"))}
+    _write_vertex_ply(path, props)
+
+
+def write_gaussians_ply(path, means, scales, quats, opacities, sh_dc):
+    """3D Gaussians in the 3DGS layout (module docstring). means [N,3]; scales [N,3] linear, > 0;
+    quats [N,4] w-x-y-z, any non-zero norm; opacities [N] in [0, 1]; sh_dc [N,3] or [N,1,3]."""
+    means = checked_array("means", means, (None, 3))
+    n = len(means)
+    scales = checked_array("scales", scales, (n, 3), np.float64)
+    quats = checked_array("quats", quats, (n, 4), np.float64)
+    opacities = checked_array("opacities", opacities, (n,), np.float64)
+    sh_dc = np.asarray(sh_dc)
+    sh_dc = sh_dc.reshape(n, 3) if sh_dc.shape == (n, 1, 3) else sh_dc
+    sh_dc = checked_array("sh_dc", sh_dc, (n, 3))
+    if (scales <= 0).any():
+        raise ValueError("scales: must be > 0 (linear scales; they are written as log)")
+    if ((opacities < 0) | (opacities > 1)).any():
+        raise ValueError("opacities: must lie in [0, 1] (they are written as logits)")
+    norm = np.linalg.norm(quats, axis=1, keepdims=True)
+    if (norm == 0).any():
+        raise ValueError("quats: zero quaternion")
+    alpha = np.clip(opacities, OPACITY_EPS, 1 - OPACITY_EPS)
+    zeros = np.zeros(n, np.float32)
+    props = {k: means[:, i] for i, k in enumerate("xyz")}
+    props |= {"nx": zeros, "ny": zeros, "nz": zeros}
+    props |= {f"f_dc_{i}": sh_dc[:, i] for i in range(3)}
+    props["opacity"] = np.log(alpha / (1 - alpha)).astype(np.float32)
+    props |= {f"scale_{i}": np.log(scales[:, i]).astype(np.float32) for i in range(3)}
+    props |= {f"rot_{i}": (quats / norm)[:, i].astype(np.float32) for i in range(4)}
+    _write_vertex_ply(path, props)
+
+
+def _read_header(f):
+    """-> (format, [(element name, count, [(property, numpy type, or None for a list)])])."""
+    if f.readline().rstrip(b"\r\n") != b"ply":
+        raise ValueError("not a PLY file")
+    fmt, elements = None, []
+    for _ in range(100_000):
+        words = f.readline().decode("ascii", "replace").split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "end_header":
+            if fmt is None:
+                raise ValueError("PLY header has no format line")
+            return fmt, elements
+        if words[0] == "format" and len(words) == 3:
+            fmt = words[1]
+        elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
+            elements.append((words[1], int(words[2]), []))
+        elif words[0] == "property" and elements and len(words) in (3, 5):
+            np_type = None if words[1] == "list" else _PLY_TO_NUMPY.get(words[1])
+            if words[1] != "list" and np_type is None:
+                raise ValueError(f"unknown PLY property type {words[1]!r}")
+            elements[-1][2].append((words[-1], np_type))
+        else:
+            raise ValueError(f"bad PLY header line {' '.join(words)!r}")
+    raise ValueError("PLY header has no end_header")
+
+
+def _read_vertices(f):
+    """The vertex element of an open PLY file as {property: float64 [N]} (binary or ascii)."""
+    fmt, elements = _read_header(f)
+    order = {"binary_little_endian": "<", "binary_big_endian": ">", "ascii": ""}
+    if fmt not in order:
+        raise ValueError(f"unknown PLY format {fmt!r}")
+    lines = f.read().splitlines() if fmt == "ascii" else None
+    skipped = 0
+    for name, count, props in elements:
+        has_list = any(t is None for _, t in props)
+        if has_list and (name == "vertex" or fmt != "ascii"):
+            raise ValueError(f"cannot read list properties of element {name!r}")
+        if fmt == "ascii" and name != "vertex":
+            skipped += count
+        elif fmt == "ascii":
+            rows = [r.split() for r in lines[skipped:skipped + count]]
+            if len(rows) != count or any(len(r) != len(props) for r in rows):
+                raise ValueError(f"vertex data truncated or malformed ({count} vertices expected)")
+            values = np.array(rows, np.float64).reshape(count, len(props))
+            return {p: values[:, i] for i, (p, _) in enumerate(props)}
+        else:
+            dtype = np.dtype([(p, order[fmt] + t) for p, t in props])
+            data = f.read(dtype.itemsize * count)
+            if name == "vertex":
+                if len(data) != dtype.itemsize * count:
+                    raise ValueError(f"truncated: {count} vertices expected")
+                data = np.frombuffer(data, dtype)
+                return {p: data[p].astype(np.float64) for p, _ in props}
+    raise ValueError("no vertex element")
+
+
+def read_gaussians_ply(path):
+    """Read a 3DGS-layout PLY (extra properties such as f_rest_* and any property order accepted)
+    -> dict of float32 arrays with ACTIVATED values: means [N,3], scales [N,3] = exp(scale_i),
+    quats [N,4] unit w-x-y-z, opacities [N] = sigmoid(opacity), sh_dc [N,3]."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        try:
+            v = _read_vertices(f)
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from e
+    for name in _GAUSSIAN_PROPS:
+        if name not in v:
+            raise ValueError(f"{path}: missing vertex property {name!r} (a 3D Gaussian "
+                             f"Splatting PLY needs {' '.join(_GAUSSIAN_PROPS)})")
+        if not np.isfinite(v[name]).all():
+            raise ValueError(f"{path}: vertex property {name!r} has NaN or Inf")
+
+    def cols(prefix, k):
+        return np.stack([v[f"{prefix}{i}"] for i in range(k)], axis=1)
+
+    quats = cols("rot_", 4)
+    norm = np.linalg.norm(quats, axis=1, keepdims=True)
+    if (norm == 0).any():
+        raise ValueError(f"{path}: zero quaternion in rot_0..rot_3")
+    return {
+        "means": np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float32),
+        "scales": np.exp(cols("scale_", 3)).astype(np.float32),
+        "quats": (quats / norm).astype(np.float32),
+        "opacities": (0.5 + 0.5 * np.tanh(0.5 * v["opacity"])).astype(np.float32),  # sigmoid
+        "sh_dc": cols("f_dc_", 3).astype(np.float32),
+    }
