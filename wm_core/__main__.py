@@ -1,8 +1,8 @@
-"""Command line: ``python -m wm_core <command> ...`` (``bench``)."""
+"""Command line: ``python -m wm_core <command> ...`` (``reconstruct``, ``bench``)."""
 
 import sys
 
-COMMANDS = {"bench": "wm_core.bench"}
+COMMANDS = {"reconstruct": "wm_core.cli", "bench": "wm_core.bench"}
 
 
 def main(argv=None) -> int:
