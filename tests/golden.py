@@ -43,3 +43,14 @@ def views_of(case: dict) -> dict:
 
 def flags_of(case: dict) -> list:
     return case["in_cond_flags"].tolist()
+
+
+def hf_layout(directory: Path, set_name: str = "public") -> Path:
+    """A model folder in the HuggingFace layout (config.json + model.safetensors) made of links to a
+    golden set, so that load_pretrained / --model can use the tiny golden model as it is."""
+    directory.mkdir(parents=True, exist_ok=True)
+    for name, target in (("config.json", "config.json"), ("model.safetensors", "weights.safetensors")):
+        link = directory / name
+        if not link.exists():
+            link.symlink_to(GOLDEN / set_name / target)
+    return directory

@@ -56,12 +56,13 @@ def normal_edges(normals: np.ndarray, valid: np.ndarray, threshold_deg: float) -
     return cv2.dilate(angle, _KERNEL, borderType=cv2.BORDER_REPLICATE) > threshold_deg
 
 
-def keep_mask(depth, points_conf, normals, options: FilterOptions) -> np.ndarray:
+def keep_mask(depth, points_conf, normals, options: FilterOptions, inside=None) -> np.ndarray:
     """[S, H, W] bool of the pixels kept, from depth [S,H,W], point confidence [S,H,W] and
-    camera-frame normals [S,H,W,3]."""
+    camera-frame normals [S,H,W,3]; ``inside`` [S,H,W] marks pixels that show the image (not padding)."""
     masks = []
-    for d, conf, nrm in zip(depth, points_conf, normals):
-        m = np.isfinite(d) & (d > options.min_depth) & np.isfinite(conf)
+    inside = np.ones(depth.shape, bool) if inside is None else inside
+    for d, conf, nrm, m in zip(depth, points_conf, normals, inside):
+        m = m & np.isfinite(d) & (d > options.min_depth) & np.isfinite(conf)
         if options.confidence_percentile > 0 and m.any():
             m &= conf >= np.quantile(conf[m], options.confidence_percentile / 100.0)
         if options.edge_filter:

@@ -73,6 +73,17 @@ class ViewTransform:
         return float(x0), float(y0), float(x1), float(y1)
 
 
+def c2w_from_camera_params(params: np.ndarray) -> np.ndarray:
+    """The engine's camera vectors [S, 9] (w2c ``[t, q (x, y, z, w), fov_v, fov_u]``) -> exact
+    float64 camera-to-world [S, 4, 4] (orthonormal rotations, closed-form inverse)."""
+    params = np.asarray(params, dtype=np.float64)
+    R = quat_to_rotmat(params[:, [6, 3, 4, 5]])
+    c2w = np.tile(np.eye(4), (len(params), 1, 1))
+    c2w[:, :3, :3] = np.swapaxes(R, 1, 2)
+    c2w[:, :3, 3] = -np.einsum("sji,sj->si", R, params[:, :3])
+    return c2w
+
+
 def project(points: np.ndarray, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
     """World points [N, 3] -> pixel coordinates [N, 2] (pixel-centre convention) and depth [N]."""
     w2c = np.linalg.inv(c2w)
@@ -217,9 +228,10 @@ def fit_similarity(pred_c2w: np.ndarray, prior_c2w: np.ndarray, fallback_scale: 
 
     The rotation is the chordal mean of ``R_prior,i @ R_pred,i^T`` over all views (sound for one
     view, a nodal pan or a dolly), then scale and translation are fitted to the camera centres by
-    least squares given that rotation. When the centres cannot fix the scale (one view, or centres
-    that coincide relative to the scene: pure rotation), ``fallback_scale`` is used (e.g. from a
-    depth prior) or else 1, and ``method`` says so.
+    least squares given that rotation (if that scale comes out negative, the ratio of the centres'
+    spreads is used). When the centres cannot fix the scale (one view, or centres that coincide
+    relative to the scene: pure rotation), ``fallback_scale`` is used (e.g. from a depth prior) or
+    else 1, and ``method`` says so.
     """
     pred_c2w = np.asarray(pred_c2w, dtype=np.float64)
     prior_c2w = np.asarray(prior_c2w, dtype=np.float64)
@@ -232,9 +244,9 @@ def fit_similarity(pred_c2w: np.ndarray, prior_c2w: np.ndarray, fallback_scale: 
     if len(cp) >= 2 and _spread(cp) > min_relative_spread * pred_scale and _spread(cq) > 0:
         scale = float((dp * dq).sum() / (dp * dp).sum())
         method = "rotations+centres"
-        if scale <= 0:  # centres contradict the rotations: keep the rotations, refuse a mirrored scale
-            scale = fallback_scale if fallback_scale is not None else 1.0
-            method = "rotations (centres inconsistent; scale from " + ("depth prior)" if fallback_scale else "default 1)")
+        if scale <= 0:  # centres contradict the rotations: no mirrored scale; take the spreads' ratio
+            scale = _spread(cq) / _spread(cp)
+            method = "rotations+centre spread (centres inconsistent with the rotations)"
     else:
         scale = fallback_scale if fallback_scale is not None else 1.0
         reason = "one view" if len(cp) < 2 else "camera centres coincide"

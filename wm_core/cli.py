@@ -1,0 +1,167 @@
+"""``python -m wm_core reconstruct INPUT --out DIR ...``: a reconstruction folder from images.
+
+The output folder is either complete or absent: everything is written into a temporary sibling
+that is renamed at the end. Exit code 0 only on success; errors print one line naming the file or
+value (with ``--json-progress``, as a JSON object ``{"error": ..., "type": ...}``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from .filtering import FilterOptions
+from .output import FORMATS
+
+EPILOG = """\
+priors: --cameras gives poses and/or intrinsics per image name (schema of the cameras.json this
+tool writes); --depth-dir gives depth maps matched by file stem (.npy float, 16-bit .png with
+--depth-scale metres per unit, .exr). With poses, every output lands in the cameras' frame and
+scale; without them, in the first camera's frame (OpenCV axes: x right, y down, z forward).
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m wm_core reconstruct", description=__doc__.splitlines()[0],
+                                epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("input", type=Path, help="a folder of images, one image, or a video file")
+    p.add_argument("--out", type=Path, required=True, help="output folder (refused if it exists, see --overwrite)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder (only on success)")
+    p.add_argument("--model", default=None,
+                   help="checkpoint folder (config.json + model.safetensors) or HuggingFace id "
+                        "(default: the official tencent/HunyuanWorld-Mirror)")
+    p.add_argument("--cameras", type=Path, help="cameras.json with pose and K priors per image name")
+    p.add_argument("--depth-dir", type=Path, help="folder of depth priors matched to images by file stem")
+    p.add_argument("--depth-scale", type=float, default=0.001,
+                   help="metres per unit of integer depth files (default 0.001: millimetres)")
+    p.add_argument("--no-poses", action="store_true", help="ignore pose priors from --cameras")
+    p.add_argument("--no-intrinsics", action="store_true", help="ignore intrinsics priors from --cameras")
+    p.add_argument("--pose-output", choices=["aligned", "prior"], default="aligned",
+                   help="cameras written: predicted ones aligned to the priors (default), or the prior poses")
+    p.add_argument("--intrinsics-output", choices=["prior", "predicted"], default="prior",
+                   help="K written when intrinsics are given: the given K (default) or the predicted one")
+    p.add_argument("--mode", choices=["crop", "pad", "resize"], default="crop",
+                   help="fit to the model size: centre crop (official default), white pad, or resize")
+    p.add_argument("--size", type=int, default=518, help="model input size, a multiple of 14 (default 518)")
+    p.add_argument("--fps", type=float, help="video input: frames per second to sample")
+    p.add_argument("--max-frames", type=int, help="video input: at most this many frames, evenly spread")
+    p.add_argument("--max-views", type=int, default=64, help="refuse more views than this (default 64)")
+    p.add_argument("--device", default="cpu", choices=["auto", "cpu", "cuda", "mps"], help="default cpu")
+    p.add_argument("--dtype", default="fp32", choices=["fp32"], help="precision (fp32, the reference path)")
+    d = FilterOptions()
+    p.add_argument("--conf-percentile", type=float, default=d.confidence_percentile,
+                   help=f"drop the lowest N %% point confidences per view (default {d.confidence_percentile})")
+    p.add_argument("--no-edge-filter", action="store_true", help="keep depth/normal edge pixels")
+    p.add_argument("--depth-edge", type=float, default=d.depth_edge_threshold,
+                   help=f"relative 3x3 depth range of an edge (default {d.depth_edge_threshold})")
+    p.add_argument("--normal-edge", type=float, default=d.normal_edge_threshold_deg,
+                   help=f"normal angle of an edge in degrees (default {d.normal_edge_threshold_deg})")
+    p.add_argument("--min-depth", type=float, default=d.min_depth, help="drop pixels nearer than this (model units)")
+    p.add_argument("--voxel-size", type=float, default=0.002,
+                   help="Gaussian merge voxel in model units (default 0.002, official; 0 = one per pixel)")
+    p.add_argument("--formats", nargs="+", choices=FORMATS, default=list(FORMATS), metavar="FORMAT",
+                   help=f"files to write besides result.npz/json: {' '.join(FORMATS)} (default all)")
+    p.add_argument("--json-progress", action="store_true", help="print one JSON object per line (for tools)")
+    return p
+
+
+class Progress:
+    """Stage reports as a text bar on stderr, or JSON lines on stdout."""
+
+    def __init__(self, as_json: bool):
+        self.as_json = as_json
+        self.start = time.perf_counter()
+
+    def __call__(self, stage: str, fraction: float):
+        if self.as_json:
+            print(json.dumps({"stage": stage, "fraction": round(float(fraction), 4),
+                              "elapsed": round(time.perf_counter() - self.start, 2)}), flush=True)
+        else:
+            bar = "#" * int(20 * fraction)
+            print(f"\r{stage:>9s} [{bar:<20s}] {100 * fraction:3.0f}% {time.perf_counter() - self.start:6.1f}s",
+                  end="", file=sys.stderr, flush=True)
+
+    def done(self, message: dict):
+        if self.as_json:
+            print(json.dumps({"stage": "done", **message}), flush=True)
+        else:
+            print(file=sys.stderr)
+            print(f"wrote {message['out']}: {message['num_points']} points, {message['num_gaussians']} Gaussians, "
+                  f"{message['num_views']} cameras (frame: {message['frame']})")
+
+    def fail(self, error: BaseException):
+        if self.as_json:
+            print(json.dumps({"error": str(error), "type": type(error).__name__}), flush=True)
+        else:
+            print(file=sys.stderr)
+            print(f"error: {error}", file=sys.stderr)
+
+
+def _prepare_out(out: Path, overwrite: bool) -> Path:
+    """A fresh temporary sibling of ``out`` to write into (checks that ``out`` can be created)."""
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out}: output folder exists; pass --overwrite to replace it")
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out}: exists and is not a folder")
+    parent = out.resolve().parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        return Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=parent))
+    except OSError as e:
+        raise PermissionError(f"{out}: cannot write the output folder here ({e.strerror or e})") from None
+
+
+def _publish(tmp: Path, out: Path) -> None:
+    """Move the finished folder into place; an existing one is replaced only now."""
+    old = None
+    if out.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.resolve().parent))
+        out.rename(old / "previous")
+    tmp.rename(out)
+    if old is not None:
+        shutil.rmtree(old)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    progress = Progress(args.json_progress)
+    tmp = None
+    try:
+        from .inputs import load_views
+        from .output import write_outputs
+        from .reconstruct import reconstruct
+        from .weights import OFFICIAL_HUB_ID
+
+        filters = FilterOptions(args.conf_percentile, not args.no_edge_filter, args.depth_edge, args.normal_edge,
+                                args.min_depth)
+        tmp = _prepare_out(args.out, args.overwrite)
+        views = load_views(args.input, fps=args.fps, max_frames=args.max_frames)
+        recon = reconstruct(
+            views, model=args.model or OFFICIAL_HUB_ID, cameras=args.cameras, depth=args.depth_dir,
+            depth_scale=args.depth_scale, use_poses=not args.no_poses, use_intrinsics=not args.no_intrinsics,
+            mode=args.mode, target_size=args.size, fps=args.fps, max_frames=args.max_frames,
+            max_views=args.max_views, device=args.device, dtype=args.dtype, filters=filters,
+            voxel_size=args.voxel_size, pose_output=args.pose_output, intrinsics_output=args.intrinsics_output,
+            progress=progress)
+        progress("writing", 0.0)
+        write_outputs(recon, tmp, args.formats, original_images=views.images)
+        progress("writing", 1.0)
+        _publish(tmp, args.out)
+        tmp = None
+        progress.done({"out": str(args.out), "num_views": len(recon.names), "num_points": int(recon.mask.sum()),
+                       "num_gaussians": int(len(recon.gaussian_means)), "frame": recon.frame})
+        return 0
+    except KeyboardInterrupt:
+        progress.fail(RuntimeError("interrupted"))
+        return 130
+    except Exception as e:  # every failure ends as one clear line and a non-zero exit
+        progress.fail(e)
+        return 1
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
