@@ -137,7 +137,6 @@ def reconstruct(inputs, *, model=OFFICIAL_HUB_ID, cameras=None, poses=None, intr
         out = net(model_views, cond_flags=flags, merge_gaussians=False, progress=report)
     pred = {k: v[0].float().cpu().numpy() for k, v in out.items() if k != "splats"}
     pred_c2w = c2w_from_camera_params(pred["camera_params"])
-    pred_K = np.stack([tf.K_to_original(K) for tf, K in zip(tfs, K_from_model(pred["camera_intrs"]))])
     depth_pred = pred["depth"][..., 0]
 
     # Frame of the result.
@@ -149,7 +148,10 @@ def reconstruct(inputs, *, model=OFFICIAL_HUB_ID, cameras=None, poses=None, intr
         sim = _anchor_first_camera(pred_c2w, fallback if fallback is not None else 1.0)
         frame = "first_camera"
     c2w = priors.c2w if (pose_output == "prior" and priors.c2w is not None) else sim.cameras(pred_c2w)
-    K = priors.K if (intrinsics_output == "prior" and priors.K is not None) else pred_K
+    if intrinsics_output == "prior" and priors.K is not None:
+        K = priors.K
+    else:
+        K = np.stack([tf.K_to_original(k) for tf, k in zip(tfs, K_from_model(pred["camera_intrs"]))])
 
     mask = keep_mask(depth_pred, pred["pts3d_conf"], pred["normals"], filters,
                      inside=np.stack([_inside_image(tf, w, h) for tf, (w, h) in zip(tfs, views.sizes)]))
