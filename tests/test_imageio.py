@@ -238,7 +238,7 @@ def test_huge_png_refused_before_decoding(tmp_path):
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-    assert str(path) in str(err.value) and "400000000" in str(err.value) and "150,000,000" in str(err.value)
+    assert str(path) in str(err.value) and "20000x20000" in str(err.value) and "150,000,000" in str(err.value)
     assert peak < 50e6  # the pixels (400 MB as 8-bit) were never allocated
 
 

@@ -102,12 +102,18 @@ class Progress:
             print(f"error: {error}", file=sys.stderr)
 
 
-def _prepare_out(out: Path, overwrite: bool) -> Path:
-    """A fresh temporary sibling of ``out`` to write into (checks that ``out`` can be created)."""
+def _prepare_out(out: Path, overwrite: bool, inputs: list) -> Path:
+    """A fresh temporary sibling of ``out`` to write into (checks that ``out`` can be created and
+    that replacing it deletes none of ``inputs``)."""
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out}: output folder exists; pass --overwrite to replace it")
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"{out}: exists and is not a folder")
+    if out.exists():
+        target = out.resolve()
+        for path in inputs:
+            if path is not None and (path.resolve() == target or target in path.resolve().parents):
+                raise FileExistsError(f"{out}: --overwrite would delete the input {path}; choose another --out")
     parent = out.resolve().parent
     try:
         parent.mkdir(parents=True, exist_ok=True)
@@ -122,7 +128,12 @@ def _publish(tmp: Path, out: Path) -> None:
     if out.exists():
         old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.resolve().parent))
         out.rename(old / "previous")
-    tmp.rename(out)
+    try:
+        tmp.rename(out)
+    except OSError:
+        if old is not None:
+            (old / "previous").rename(out)  # put the previous result back
+        raise
     if old is not None:
         shutil.rmtree(old)
 
@@ -139,7 +150,7 @@ def main(argv=None) -> int:
 
         filters = FilterOptions(args.conf_percentile, not args.no_edge_filter, args.depth_edge, args.normal_edge,
                                 args.min_depth)
-        tmp = _prepare_out(args.out, args.overwrite)
+        tmp = _prepare_out(args.out, args.overwrite, [args.input, args.cameras, args.depth_dir])
         views = load_views(args.input, fps=args.fps, max_frames=args.max_frames)
         recon = reconstruct(
             views, model=args.model or OFFICIAL_HUB_ID, cameras=args.cameras, depth=args.depth_dir,

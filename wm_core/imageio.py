@@ -114,16 +114,27 @@ def _tiff_header(path: Path, data: bytes) -> tuple[int, int, bool]:
     return (height, width, premultiplied) if transposed else (width, height, premultiplied)
 
 
+def _pillow_size(data: bytes) -> str:
+    """'W x H' from a header Pillow refuses to open (its decompression-bomb guard)."""
+    previous, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
+    try:
+        w, h = Image.open(io.BytesIO(data)).size
+        return f"{w}x{h} = {w * h:,} pixels"
+    finally:
+        Image.MAX_IMAGE_PIXELS = previous
+
+
 def _pillow_open(path: Path, data: bytes) -> Image.Image:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", Image.DecompressionBombWarning)
         try:
             im = Image.open(io.BytesIO(data))
         except Image.DecompressionBombError as e:
-            raise InputFileError(f"{path}: image too large ({e}); the limit is {MAX_IMAGE_PIXELS:,} pixels "
+            raise InputFileError(f"{path}: image too large ({_pillow_size(data)}); the limit is {MAX_IMAGE_PIXELS:,} pixels "
                                  f"and {MAX_IMAGE_SIDE} pixels per side; downscale it") from e
         except (OSError, SyntaxError, ValueError) as e:
-            raise InputFileError(f"{path}: not a readable image ({e}); expected "
+            reason = "unknown format" if isinstance(e, Image.UnidentifiedImageError) else str(e)
+            raise InputFileError(f"{path}: not a readable image ({reason}); expected "
                                  f"PNG, JPEG, WEBP, BMP, TIFF or OpenEXR content") from e
     if im.format not in _PILLOW_FORMATS:
         raise InputFileError(f"{path}: {im.format} content is not supported; expected PNG, JPEG, WEBP, BMP, "
