@@ -1,0 +1,1 @@
+"""Building Blender data from reconstruction arrays (bpy + numpy; no torch)."""

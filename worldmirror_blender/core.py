@@ -1,0 +1,12 @@
+"""wm_core's numpy-only modules for the add-on (never its torch parts).
+
+In the installed extension wm_core travels inside the zip, beside this package; from a source
+checkout (tests, tools) it is the top-level ``wm_core`` package of the repo.
+"""
+
+try:
+    from ..wm_core import exporters, geometry, reconstruction  # installed extension
+except ImportError:  # source checkout: worldmirror_blender is a top-level package
+    from wm_core import exporters, geometry, reconstruction  # noqa: F401
+
+__all__ = ["exporters", "geometry", "reconstruction"]
