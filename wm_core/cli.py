@@ -26,10 +26,23 @@ scale; without them, in the first camera's frame (OpenCV axes: x right, y down, 
 """
 
 
+def _frame_range(text: str) -> range:
+    try:
+        parts = [int(p) for p in text.split(":")]
+        if len(parts) not in (2, 3):
+            raise ValueError
+        frames = range(*parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:STOP[:STEP] integers, got {text!r}") from None
+    if len(frames) == 0 or frames.start < 0 or frames.step < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} selects no frame (need 0 <= START < STOP, STEP >= 1)")
+    return frames
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m wm_core reconstruct", description=__doc__.splitlines()[0],
                                 epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("input", type=Path, help="a folder of images, one image, or a video file")
+    p.add_argument("input", type=Path, nargs="+", help="a folder of images, image files, or a video file")
     p.add_argument("--out", type=Path, required=True, help="output folder (refused if it exists, see --overwrite)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder (only on success)")
     p.add_argument("--model", default=None,
@@ -50,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, default=518, help="model input size, a multiple of 14 (default 518)")
     p.add_argument("--fps", type=float, help="video input: frames per second to sample")
     p.add_argument("--max-frames", type=int, help="video input: at most this many frames, evenly spread")
+    p.add_argument("--frames", type=_frame_range, metavar="START:STOP[:STEP]",
+                   help="video input: exactly these 0-based frame indices (STOP excluded), instead of --fps")
     p.add_argument("--max-views", type=int, default=64, help="refuse more views than this (default 64)")
     p.add_argument("--device", default="cpu", choices=["auto", "cpu", "cuda", "mps"], help="default cpu")
     p.add_argument("--dtype", default="fp32", choices=["fp32"], help="precision (fp32, the reference path)")
@@ -64,8 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-depth", type=float, default=d.min_depth, help="drop pixels nearer than this (model units)")
     p.add_argument("--voxel-size", type=float, default=0.002,
                    help="Gaussian merge voxel in model units (default 0.002, official; 0 = one per pixel)")
-    p.add_argument("--formats", nargs="+", choices=FORMATS, default=list(FORMATS), metavar="FORMAT",
-                   help=f"files to write besides result.npz/json: {' '.join(FORMATS)} (default all)")
+    p.add_argument("--formats", nargs="*", choices=FORMATS, default=list(FORMATS), metavar="FORMAT",
+                   help=f"files to write besides result.npz/json: {' '.join(FORMATS)} (default all; "
+                        "none after --formats writes only the result files)")
     p.add_argument("--json-progress", action="store_true", help="print one JSON object per line (for tools)")
     return p
 
@@ -150,8 +166,9 @@ def main(argv=None) -> int:
 
         filters = FilterOptions(args.conf_percentile, not args.no_edge_filter, args.depth_edge, args.normal_edge,
                                 args.min_depth)
-        tmp = _prepare_out(args.out, args.overwrite, [args.input, args.cameras, args.depth_dir])
-        views = load_views(args.input, fps=args.fps, max_frames=args.max_frames)
+        tmp = _prepare_out(args.out, args.overwrite, [*args.input, args.cameras, args.depth_dir])
+        source = args.input[0] if len(args.input) == 1 else args.input
+        views = load_views(source, fps=args.fps, max_frames=args.max_frames, frames=args.frames)
         recon = reconstruct(
             views, model=args.model or OFFICIAL_HUB_ID, cameras=args.cameras, depth=args.depth_dir,
             depth_scale=args.depth_scale, use_poses=not args.no_poses, use_intrinsics=not args.no_intrinsics,

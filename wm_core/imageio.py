@@ -269,14 +269,18 @@ def _spread(items: list, n: int) -> list:
     return [items[i] for i in np.round(np.linspace(0, len(items) - 1, n)).astype(int)]
 
 
-def read_video_frames(path, fps: float | None = None, max_frames: int | None = None) -> list[tuple[str, np.ndarray]]:
+def read_video_frames(path, fps: float | None = None, max_frames: int | None = None,
+                      frames: range | None = None) -> list[tuple[str, np.ndarray]]:
     """Decode a video -> [("frame_000123.png", RGB float32 [H, W, 3] in [0, 1]), ...].
 
-    The number is the 0-based index of the frame in the video. fps: keep every
-    max(1, round(source_fps / fps))-th frame; max_frames: then at most that many, evenly spread over
-    the whole video (from the container's frame count; when it is unknown, all frames are decoded
-    first). Rotation metadata is applied by OpenCV's FFmpeg backend.
+    The number is the 0-based index of the frame in the video. ``frames``: exactly these indices
+    (a range: start, stop, step — e.g. a Blender strip's frame range), instead of fps; fps: keep
+    every max(1, round(source_fps / fps))-th frame; max_frames: then at most that many, evenly
+    spread over the whole video (from the container's frame count; when it is unknown, all frames
+    are decoded first). Rotation metadata is applied by OpenCV's FFmpeg backend.
     """
+    if frames is not None and (fps is not None or len(frames) == 0 or frames.start < 0 or frames.step < 1):
+        raise ValueError(f"frames must be a non-empty range of indices >= 0 with step >= 1, without fps; got {frames}")
     path = Path(path)
     _check_suffix(path, VIDEO_SUFFIXES, "video")
     if fps is not None and not fps > 0:
@@ -297,22 +301,26 @@ def read_video_frames(path, fps: float | None = None, max_frames: int | None = N
                                      f"at {fps} fps; expected a frame rate in the file, or pass fps=None")
             step = max(1, round(source_fps / fps))
         count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-        wanted = set(_spread(range(0, count, step), max_frames)) if max_frames and count > 0 else None
+        candidates = frames if frames is not None else range(0, count if count > 0 else 0, step)
+        wanted = set(candidates) if frames is not None else None
+        if max_frames and len(candidates):
+            wanted = set(_spread(candidates, max_frames))
         last = max(wanted) if wanted else math.inf
-        frames, index = [], 0
+        decoded, index = [], 0
         while index <= last and cap.grab():
-            if index % step == 0 and (wanted is None or index in wanted):
+            if (wanted is None and index % step == 0) or (wanted is not None and index in wanted):
                 ok, bgr = cap.retrieve()
                 if ok:
-                    frames.append((index, bgr))
+                    decoded.append((index, bgr))
             index += 1
     finally:
         cap.release()
-    if not frames:
-        raise InputFileError(f"{path}: no decodable video frame; expected a video with at least one frame")
+    if not decoded:
+        raise InputFileError(f"{path}: no decodable video frame; expected a video with at least one frame"
+                             + (f" in frames {frames.start}..{frames.stop - 1}" if frames is not None else ""))
     if max_frames:
-        frames = _spread(frames, max_frames)
-    return [(f"frame_{i:06d}.png", bgr[..., ::-1].astype(np.float32) / 255) for i, bgr in frames]
+        decoded = _spread(decoded, max_frames)
+    return [(f"frame_{i:06d}.png", bgr[..., ::-1].astype(np.float32) / 255) for i, bgr in decoded]
 
 
 def _validate_depth(path: Path, depth: np.ndarray) -> np.ndarray:

@@ -55,7 +55,7 @@ def _array_image(a, name) -> np.ndarray:
     return np.clip(a, 0.0, 1.0)
 
 
-def load_views(inputs, fps: float | None = None, max_frames: int | None = None) -> Views:
+def load_views(inputs, fps: float | None = None, max_frames: int | None = None, frames: range | None = None) -> Views:
     """Read the images of ``inputs`` (see the module docstring; a :class:`Views` is returned as is);
     raises InputFileError naming the file."""
     if isinstance(inputs, Views):
@@ -69,8 +69,8 @@ def load_views(inputs, fps: float | None = None, max_frames: int | None = None) 
         elif not path.exists():
             raise InputFileError(f"{path}: no such file or directory")
         elif path.suffix.lower() in VIDEO_SUFFIXES:
-            frames = read_video_frames(path, fps=fps, max_frames=max_frames)
-            return Views([n for n, _ in frames], [im for _, im in frames], [path] * len(frames))
+            decoded = read_video_frames(path, fps=fps, max_frames=max_frames, frames=frames)
+            return Views([n for n, _ in decoded], [im for _, im in decoded], [path] * len(decoded))
         else:
             files = [path]
         return Views([f.name for f in files], [read_image(f) for f in files], files)
