@@ -163,3 +163,13 @@ def test_bad_config_is_named(tmp_path):
     cfg["overrides"]["aggregator"]["depht"] = 3
     with pytest.raises(wm_core.CheckpointError, match=r"config.json: unknown key\(s\) \['depht'\] in overrides.aggregator"):
         wm_core.load_pretrained(hf_dir(tmp_path, cfg))
+
+
+def test_verify_checkpoint_reads_headers_only(tmp_path):
+    d = hf_dir(tmp_path, fixture_config())
+    assert wm_core.verify_checkpoint(d) == 1_152_290
+    cfg = fixture_config()
+    cfg["overrides"]["dpt"]["features"] = 24
+    (d / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(wm_core.CheckpointError, match="mis-shaped tensors"):
+        wm_core.verify_checkpoint(d)

@@ -9,6 +9,7 @@ _LAZY = {
     "load_weights": "wm_core.weights",
     "load_pretrained": "wm_core.weights",
     "CheckpointError": "wm_core.weights",
+    "verify_checkpoint": "wm_core.weights",
     "WorldMirror": "wm_core.models.worldmirror",
     "InputError": "wm_core.models.worldmirror",
 }

@@ -74,15 +74,8 @@ def _first(names, n=5) -> str:
     return ", ".join(names[:n]) + (f" ... ({len(names)} in all)" if len(names) > n else "")
 
 
-def load_weights(model: torch.nn.Module, path) -> torch.nn.Module:
-    """Load a checkpoint strictly into ``model`` (in place; returns it).
-
-    Every tensor of the model must be present with the same shape and no extra tensor may exist;
-    otherwise a :class:`CheckpointError` names the file and the first missing / unexpected /
-    mis-shaped tensors. Tensors are cast to each parameter's dtype. A model on the meta device
-    gets its tensors assigned (no second copy of the weights).
-    """
-    path = Path(path)
+def _checked_handles(model: torch.nn.Module, path: Path):
+    """Open the checkpoint's files and compare every tensor name and shape with ``model`` (headers only)."""
     expected = model.state_dict()
     files = _safetensors_files(path)
     handles = {f: _open(f) for f in files}
@@ -105,7 +98,19 @@ def load_weights(model: torch.nn.Module, path) -> torch.nn.Module:
                                                             f"{list(shapes[n][1])})" for n in shown))
     if problems:
         raise CheckpointError(f"{path}: checkpoint does not fit the model; " + "; ".join(problems))
+    return expected, handles, where
 
+
+def load_weights(model: torch.nn.Module, path) -> torch.nn.Module:
+    """Load a checkpoint strictly into ``model`` (in place; returns it).
+
+    Every tensor of the model must be present with the same shape and no extra tensor may exist;
+    otherwise a :class:`CheckpointError` names the file and the first missing / unexpected /
+    mis-shaped tensors. Tensors are cast to each parameter's dtype. A model on the meta device
+    gets its tensors assigned (no second copy of the weights).
+    """
+    path = Path(path)
+    expected, handles, where = _checked_handles(model, path)
     meta = any(t.is_meta for t in expected.values())
     state = {}
     for name, target in expected.items():
@@ -117,6 +122,18 @@ def load_weights(model: torch.nn.Module, path) -> torch.nn.Module:
         state[name] = tensor.to(target.dtype) if meta else tensor
     model.load_state_dict(state, strict=True, assign=meta)
     return model
+
+
+def verify_checkpoint(directory) -> int:
+    """Check a HuggingFace-layout folder without loading its weights: config parses, every tensor name
+    and shape fits. Returns the number of parameters; raises CheckpointError otherwise."""
+    directory = Path(directory)
+    try:
+        model = build_model(_read_config(directory), device="meta")
+    except ConfigError as e:
+        raise CheckpointError(f"{directory / 'config.json'}: {e}") from None
+    _checked_handles(model, directory)
+    return sum(p.numel() for p in model.parameters())
 
 
 def _read_config(directory: Path) -> dict:
