@@ -302,7 +302,7 @@ def read_video_frames(path, fps: float | None = None, max_frames: int | None = N
             step = max(1, round(source_fps / fps))
         count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
         candidates = frames if frames is not None else range(0, count if count > 0 else 0, step)
-        wanted = set(candidates) if frames is not None else None
+        wanted = frames  # a range: membership is O(1)
         if max_frames and len(candidates):
             wanted = set(_spread(candidates, max_frames))
         last = max(wanted) if wanted else math.inf

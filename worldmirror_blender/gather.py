@@ -1,0 +1,168 @@
+"""What to reconstruct, from the settings: input files, their frames and the camera priors."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import bpy
+
+from .build.cameras import animated_camera_priors, camera_priors
+from .core import exporters
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff", ".exr")
+VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".gif")
+
+
+class GatherError(ValueError):
+    """Nothing usable to reconstruct, with the reason for the user."""
+
+
+@dataclass
+class Job:
+    """Worker inputs: files (images, or one video with 0-based ``video_frames``), scene frames per view."""
+
+    inputs: list
+    names: list
+    scene_frames: list
+    video_frames: range | None = None
+    clip_path: str | None = None
+    camera_objects: list = field(default_factory=list)
+
+
+def natural_key(text: str):
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", text)]
+
+
+def _frame_filter(settings, frames):
+    if not settings.use_frame_range:
+        return list(frames)[::settings.frame_step]
+    return [f for f in frames if settings.frame_start <= f <= settings.frame_end][::settings.frame_step]
+
+
+def _sequence_job(directory: Path, files: list, first_frame: int, settings, clip_path=None) -> Job:
+    frames = _frame_filter(settings, range(first_frame, first_frame + len(files)))
+    picked = [files[f - first_frame] for f in frames]
+    return Job([str(directory / f) for f in picked], [Path(f).name for f in picked], frames, clip_path=clip_path)
+
+
+def _video_job(path: str, first_frame: int, duration: int, settings) -> Job:
+    frames = _frame_filter(settings, range(first_frame, first_frame + duration))
+    if not frames:
+        raise GatherError("the frame range selects no frame of the video")
+    offsets = range(frames[0] - first_frame, frames[-1] - first_frame + 1, settings.frame_step)
+    return Job([path], [f"frame_{o:06d}.png" for o in offsets], frames, video_frames=offsets, clip_path=path)
+
+
+def gather_job(context) -> Job:
+    """The images to reconstruct for the scene's WorldMirror settings; GatherError explains what is missing."""
+    s = context.scene.worldmirror
+    if s.source == "FOLDER":
+        folder = Path(bpy.path.abspath(s.folder))
+        if not s.folder or not folder.is_dir():
+            raise GatherError(f"choose an image folder (now {s.folder or 'empty'})")
+        files = sorted((p.name for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=natural_key)
+        if not files:
+            raise GatherError(f"no images in {folder}")
+        job = _sequence_job(folder, files, 1, s)
+    elif s.source == "VIDEO":
+        path = bpy.path.abspath(s.video)
+        if not s.video or not Path(path).is_file():
+            raise GatherError(f"choose a video file (now {s.video or 'empty'})")
+        # A bare video file has no scene placement: its frame 1 is the scene's frame 1, over Start..End.
+        job = _video_job(path, 1, s.frame_end, s)
+    elif s.source == "CLIP":
+        clip = s.clip
+        if clip is None:
+            raise GatherError("choose a Movie Clip")
+        path = Path(bpy.path.abspath(clip.filepath))
+        if clip.source == "SEQUENCE":
+            files = sorted((p.name for p in path.parent.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=natural_key)
+            job = _sequence_job(path.parent, files, clip.frame_start, s, clip_path=str(path))
+        else:
+            job = _video_job(str(path), clip.frame_start, clip.frame_duration, s)
+    else:
+        job = _strips_job(context, s)
+    if len(job.inputs) == 0 or len(job.names) == 0:
+        raise GatherError("the inputs select no frame")
+    if len(job.names) > s.max_views:
+        raise GatherError(f"{len(job.names)} views exceed Max views ({s.max_views}); raise it or use a stride")
+    return job
+
+
+def _strips_job(context, settings) -> Job:
+    editor = context.scene.sequence_editor
+    strips = [] if editor is None else [st for st in _all_strips(editor) if st.select and st.type in ("IMAGE", "MOVIE")]
+    if not strips:
+        raise GatherError("select image or movie strips in the Video Sequencer")
+    if len(strips) == 1 and strips[0].type == "MOVIE":
+        st = strips[0]
+        job = _video_job(bpy.path.abspath(st.filepath), int(st.frame_start), int(st.frame_duration), settings)
+        return job
+    inputs, names, frames = [], [], []
+    for st in sorted(strips, key=lambda x: (x.frame_final_start, x.channel)):
+        if st.type != "IMAGE":
+            raise GatherError(f"strip {st.name!r}: mix movie strips one at a time, or convert them to images")
+        directory = Path(bpy.path.abspath(st.directory))
+        for offset, element in enumerate(st.elements):
+            frame = int(st.frame_start) + offset
+            if st.frame_final_start <= frame < st.frame_final_end:
+                inputs.append(str(directory / element.filename))
+                names.append(element.filename)
+                frames.append(frame)
+    keep = _frame_filter(settings, frames)
+    picked = [i for i, f in enumerate(frames) if f in set(keep)]
+    return Job([inputs[i] for i in picked], [names[i] for i in picked], [frames[i] for i in picked])
+
+
+def _all_strips(editor):
+    return editor.strips_all if hasattr(editor, "strips_all") else editor.sequences_all
+
+
+def write_camera_priors(context, job: Job, path: Path) -> bool:
+    """cameras.json for the job from the chosen scene cameras; False when no camera priors are asked for."""
+    s = context.scene.worldmirror
+    if s.camera_priors == "NONE" or not (s.use_poses or s.use_lenses):
+        return False
+    if s.camera_priors == "SELECTED":
+        cams = sorted((o for o in context.selected_objects if o.type == "CAMERA"), key=lambda o: natural_key(o.name))
+        if len(cams) != len(job.names):
+            raise GatherError(f"{len(cams)} cameras selected for {len(job.names)} images; select one per image")
+        c2w, K, (w, h) = camera_priors(cams, context.scene)
+    else:
+        cam = context.scene.camera
+        if cam is None:
+            raise GatherError("the scene has no camera to take priors from")
+        c2w, K, (w, h) = animated_camera_priors(cam, context.scene, job.scene_frames)
+    exporters.write_cameras_json(path, job.names, [(w, h)] * len(job.names), K, c2w, "blender_world")
+    return True
+
+
+def prior_arguments(settings, cameras_json: Path | None) -> list:
+    """The worker options for the priors chosen in the settings."""
+    args = []
+    if cameras_json is not None:
+        args += ["--cameras", str(cameras_json), "--pose-output", "prior"]
+        args += [] if settings.use_poses else ["--no-poses"]
+        args += [] if settings.use_lenses else ["--no-intrinsics"]
+    if settings.depth_folder:
+        args += ["--depth-dir", bpy.path.abspath(settings.depth_folder), "--depth-scale", str(settings.depth_scale)]
+    return args
+
+
+def estimate(num_views: int) -> str:
+    """A rough time and memory estimate for the full fp32 model on a laptop-class CPU."""
+    seconds = 5 + 22 * num_views
+    memory = 5.5 + 0.45 * num_views
+    return f"~{seconds:.0f} s on CPU (full model, fp32), ~{memory:.1f} GB RAM"
+
+
+def clip_distortion_warning(clip) -> str | None:
+    """A warning when a Movie Clip's tracking camera has lens distortion (the model assumes a pinhole)."""
+    cam = clip.tracking.camera
+    coefficients = [getattr(cam, k, 0.0) for k in ("k1", "k2", "k3", "k4", "brown_k1", "brown_k2", "brown_k3")]
+    if any(abs(c) > 1e-9 for c in coefficients):
+        return (f"clip {clip.name!r} has lens distortion: WorldMirror assumes a pinhole camera; undistort the "
+                "footage first (Movie Clip Editor > Clip > Render Undistorted) for accurate cameras")
+    return None

@@ -1,0 +1,136 @@
+"""The "WorldMirror" tab of the 3D viewport's sidebar (N-panel)."""
+
+import bpy
+
+from . import gather
+from .operators import _RUNNING, reconstruction_root
+
+
+class _Panel:
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "WorldMirror"
+
+
+class WORLDMIRROR_PT_main(_Panel, bpy.types.Panel):
+    bl_label = "WorldMirror"
+
+    def draw(self, context):
+        s = context.scene.worldmirror
+        layout = self.layout
+        layout.prop(s, "source")
+        if s.source == "FOLDER":
+            layout.prop(s, "folder")
+        elif s.source == "VIDEO":
+            layout.prop(s, "video")
+        elif s.source == "CLIP":
+            layout.prop(s, "clip")
+            warning = s.clip and gather.clip_distortion_warning(s.clip)
+            if warning:
+                layout.label(text=warning, icon="ERROR")
+        row = layout.row(align=True)
+        row.prop(s, "use_frame_range")
+        sub = row.row(align=True)
+        sub.active = s.use_frame_range
+        sub.prop(s, "frame_start")
+        sub.prop(s, "frame_end")
+        layout.prop(s, "frame_step")
+        layout.prop(s, "max_views")
+        try:
+            job = gather.gather_job(context)
+            layout.label(text=f"{len(job.names)} views -> 518 px wide model input", icon="IMAGE_DATA")
+            layout.label(text=gather.estimate(len(job.names)), icon="TIME")
+        except gather.GatherError as e:
+            layout.label(text=str(e), icon="INFO")
+
+
+class WORLDMIRROR_PT_priors(_Panel, bpy.types.Panel):
+    bl_label = "Priors"
+    bl_parent_id = "WORLDMIRROR_PT_main"
+
+    def draw(self, context):
+        s = context.scene.worldmirror
+        self.layout.prop(s, "camera_priors")
+        row = self.layout.row()
+        row.active = s.camera_priors != "NONE"
+        row.prop(s, "use_poses")
+        row.prop(s, "use_lenses")
+        self.layout.prop(s, "depth_folder")
+        if s.depth_folder:
+            self.layout.prop(s, "depth_scale")
+
+
+class WORLDMIRROR_PT_model(_Panel, bpy.types.Panel):
+    bl_label = "Model"
+    bl_parent_id = "WORLDMIRROR_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        from .preferences import preferences
+
+        prefs = preferences(context)
+        self.layout.prop(prefs, "model_source")
+        self.layout.prop(prefs, "checkpoint_path" if prefs.model_source == "CHECKPOINT" else "hub_id")
+        self.layout.prop(prefs, "device")
+        self.layout.label(text=f"Runtime: {prefs.runtime_status}")
+
+
+class WORLDMIRROR_PT_run(_Panel, bpy.types.Panel):
+    bl_label = "Run"
+    bl_parent_id = "WORLDMIRROR_PT_main"
+
+    def draw(self, context):
+        s = context.scene.worldmirror
+        row = self.layout.row(align=True)
+        row.scale_y = 1.4
+        row.operator("worldmirror.reconstruct", icon="PLAY")
+        if context.scene.name in _RUNNING:
+            row.operator("worldmirror.cancel", icon="CANCEL")
+            self.layout.prop(s, "progress", text=s.status)
+        elif s.status:
+            self.layout.label(text=s.status)
+
+
+class WORLDMIRROR_PT_outputs(_Panel, bpy.types.Panel):
+    bl_label = "Outputs"
+    bl_parent_id = "WORLDMIRROR_PT_main"
+
+    def draw(self, context):
+        s = context.scene.worldmirror
+        col = self.layout.column(align=True)
+        for prop in ("import_points", "import_gaussians", "import_cameras", "import_shot_camera", "import_depth_meshes"):
+            col.prop(s, prop)
+        self.layout.prop(s, "scale")
+        self.layout.prop(s, "replace_selected")
+
+
+class WORLDMIRROR_PT_live(_Panel, bpy.types.Panel):
+    """Modifier inputs of the selected reconstruction: changes apply live, without re-running the model."""
+
+    bl_label = "Selected reconstruction"
+    bl_parent_id = "WORLDMIRROR_PT_main"
+
+    @classmethod
+    def poll(cls, context):
+        return reconstruction_root(context.active_object) is not None
+
+    def draw(self, context):
+        root = reconstruction_root(context.active_object)
+        layout = self.layout
+        layout.label(text=root.name, icon="EMPTY_ARROWS")
+        for obj in root.children_recursive:
+            for md in obj.modifiers:
+                if md.type == "NODES" and md.node_group and md.node_group.name.startswith("WorldMirror"):
+                    box = layout.box()
+                    box.label(text=obj.name)
+                    for item in md.node_group.interface.items_tree:
+                        if getattr(item, "in_out", None) == "INPUT" and item.socket_type != "NodeSocketGeometry":
+                            box.prop(md, f'["{item.identifier}"]', text=item.name)
+        row = layout.row()
+        row.operator("worldmirror.align_to_floor", icon="AXIS_TOP")
+        row.operator("worldmirror.set_active_camera", icon="CAMERA_DATA")
+        layout.operator("worldmirror.export", icon="EXPORT")
+
+
+CLASSES = (WORLDMIRROR_PT_main, WORLDMIRROR_PT_priors, WORLDMIRROR_PT_model, WORLDMIRROR_PT_run,
+           WORLDMIRROR_PT_outputs, WORLDMIRROR_PT_live)

@@ -1,0 +1,178 @@
+"""Add-on preferences: where the model and the worker runtime come from (stored in userpref.blend)."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import bpy
+
+from . import worker
+
+ADDON_ID = __package__.rpartition(".")[0] or __package__  # the extension module (bl_ext.<repo>.worldmirror)
+OFFICIAL_HUB_ID = "tencent/HunyuanWorld-Mirror"
+OFFICIAL_MODEL_NOTE = ("~5 GB (1.26 B parameters, safetensors). Licence: Tencent Hunyuan Community License; it "
+                       "does not apply in the European Union, the United Kingdom and South Korea. Read it at "
+                       f"https://huggingface.co/{OFFICIAL_HUB_ID} before downloading.")
+
+
+def preferences(context=None) -> "WorldMirrorPreferences":
+    return (context or bpy.context).preferences.addons[ADDON_ID].preferences
+
+
+def user_dir(sub: str) -> Path:
+    """A writable folder of this extension that survives upgrades (extension_path_user)."""
+    try:
+        return Path(bpy.utils.extension_path_user(ADDON_ID, path=sub, create=True))
+    except ValueError:  # loaded as a legacy add-on / from a checkout: no extension user path
+        path = Path(bpy.utils.user_resource("SCRIPTS", path="worldmirror")) / sub
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+
+
+def requirements_file() -> Path:
+    return worker.PACKAGE_ROOT / "requirements" / "worker.txt"
+
+
+class WorldMirrorPreferences(bpy.types.AddonPreferences):
+    bl_idname = ADDON_ID
+
+    model_source: bpy.props.EnumProperty(
+        name="Model", items=[("CHECKPOINT", "Checkpoint folder", "A folder with config.json + model.safetensors"),
+                             ("HUB", "Hugging Face id", "Downloaded by the worker (needs online access)")],
+        default="HUB")
+    checkpoint_path: bpy.props.StringProperty(name="Checkpoint folder", subtype="DIR_PATH")
+    hub_id: bpy.props.StringProperty(name="Hub id", default=OFFICIAL_HUB_ID)
+    worker_python: bpy.props.StringProperty(
+        name="Worker Python", subtype="FILE_PATH",
+        description="A Python with torch (or its virtual environment folder); empty: $WORLDMIRROR_PYTHON")
+    device: bpy.props.EnumProperty(name="Device", items=[(d, d.upper(), "") for d in ("auto", "cpu", "cuda", "mps")],
+                                   default="auto")
+    precision: bpy.props.EnumProperty(name="Precision", items=[("fp32", "FP32", "Reference precision")])
+    runtime_status: bpy.props.StringProperty(name="Runtime", default="not tested")
+
+    def model_argument(self) -> str:
+        if self.model_source == "CHECKPOINT":
+            if not self.checkpoint_path:
+                raise worker.WorkerError("no checkpoint folder is set in the WorldMirror preferences")
+            return bpy.path.abspath(self.checkpoint_path)
+        return self.hub_id
+
+    def draw(self, context):
+        layout = self.layout
+        col = layout.column()
+        col.prop(self, "model_source")
+        col.prop(self, "checkpoint_path" if self.model_source == "CHECKPOINT" else "hub_id")
+        row = col.row()
+        row.operator("worldmirror.get_model_weights", icon="IMPORT")
+        col.separator()
+        col.prop(self, "worker_python")
+        row = col.row()
+        row.operator("worldmirror.setup_runtime", icon="CONSOLE")
+        row.operator("worldmirror.test_runtime", icon="CHECKMARK")
+        col.label(text=f"Runtime: {self.runtime_status}")
+        col.prop(self, "device")
+        col.prop(self, "precision")
+
+
+class WORLDMIRROR_OT_test_runtime(bpy.types.Operator):
+    """Report the worker Python's torch version and devices"""
+
+    bl_idname = "worldmirror.test_runtime"
+    bl_label = "Test runtime"
+
+    def execute(self, context):
+        prefs = preferences(context)
+        try:
+            info = worker.check_runtime(worker.resolve_python(prefs.worker_python))
+        except worker.WorkerError as e:
+            prefs.runtime_status = str(e)
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        prefs.runtime_status = f"torch {info['torch']} ({', '.join(info['devices'])})"
+        self.report({"INFO"}, prefs.runtime_status)
+        return {"FINISHED"}
+
+
+class WORLDMIRROR_OT_setup_runtime(bpy.types.Operator):
+    """Create a virtual environment for the worker and install its requirements (needs online access)"""
+
+    bl_idname = "worldmirror.setup_runtime"
+    bl_label = "Set up runtime"
+
+    base_python: bpy.props.StringProperty(name="Base Python", subtype="FILE_PATH",
+                                          description="A Python 3.11 to create the environment with")
+
+    def commands(self):
+        return worker.setup_commands(user_dir("runtime") / "venv", requirements_file(), self.base_python or "python3")
+
+    def invoke(self, context, event):
+        return context.window_manager.invoke_props_dialog(self, width=600)
+
+    def draw(self, context):
+        for cmd in self.commands():
+            self.layout.label(text=" ".join(cmd))
+
+    def execute(self, context):
+        commands = self.commands()
+        for cmd in commands:
+            print("WorldMirror:", " ".join(cmd))
+        if not bpy.app.online_access:
+            self.report({"ERROR"}, "online access is disabled in Blender's preferences (System > Network); run "
+                                   "these commands yourself: " + " && ".join(" ".join(c) for c in commands))
+            return {"CANCELLED"}
+        for cmd in commands:
+            done = subprocess.run(cmd, capture_output=True, text=True)
+            if done.returncode != 0:
+                self.report({"ERROR"}, f"{' '.join(cmd)} failed: {(done.stderr.strip().splitlines() or ['?'])[-1]}")
+                return {"CANCELLED"}
+        preferences(context).worker_python = str(worker.venv_python(user_dir("runtime") / "venv"))
+        return bpy.ops.worldmirror.test_runtime()
+
+
+class WORLDMIRROR_OT_get_model_weights(bpy.types.Operator):
+    """Download the official checkpoint into the extension's user folder (shows size and licence first)"""
+
+    bl_idname = "worldmirror.get_model_weights"
+    bl_label = "Get model weights"
+
+    accept_licence: bpy.props.BoolProperty(name="I have read and accept the licence terms")
+
+    def invoke(self, context, event):
+        return context.window_manager.invoke_props_dialog(self, width=600)
+
+    def draw(self, context):
+        for line in (OFFICIAL_HUB_ID, *OFFICIAL_MODEL_NOTE.split(". ")):
+            self.layout.label(text=line)
+        self.layout.prop(self, "accept_licence")
+
+    def execute(self, context):
+        print("WorldMirror:", OFFICIAL_MODEL_NOTE)
+        if not self.accept_licence:
+            self.report({"ERROR"}, "accept the licence terms first: " + OFFICIAL_MODEL_NOTE)
+            return {"CANCELLED"}
+        if not bpy.app.online_access:
+            self.report({"ERROR"}, "online access is disabled in Blender's preferences (System > Network)")
+            return {"CANCELLED"}
+        prefs = preferences(context)
+        target = user_dir("models") / "HunyuanWorld-Mirror"
+        code = ("import sys; from huggingface_hub import snapshot_download; import wm_core; "
+                f"p = snapshot_download({OFFICIAL_HUB_ID!r}, local_dir={str(target)!r}, "
+                "allow_patterns=['config.json', '*.safetensors', '*.safetensors.index.json']); "
+                "print(wm_core.verify_checkpoint(p))")  # every tensor name and shape, without loading
+        try:
+            python = worker.resolve_python(prefs.worker_python)
+        except worker.WorkerError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        done = subprocess.run([str(python), "-c", code], capture_output=True, text=True, env=worker.worker_env())
+        if done.returncode != 0:
+            self.report({"ERROR"}, f"download failed: {(done.stderr.strip().splitlines() or ['?'])[-1]}")
+            return {"CANCELLED"}
+        prefs.model_source, prefs.checkpoint_path = "CHECKPOINT", str(target)
+        self.report({"INFO"}, f"model verified and stored in {target}")
+        return {"FINISHED"}
+
+
+CLASSES = (WorldMirrorPreferences, WORLDMIRROR_OT_test_runtime, WORLDMIRROR_OT_setup_runtime,
+           WORLDMIRROR_OT_get_model_weights)

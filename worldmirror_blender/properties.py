@@ -1,0 +1,48 @@
+"""Per-file settings: one PropertyGroup on the Scene (saved in the .blend)."""
+
+import bpy
+
+
+class WorldMirrorSettings(bpy.types.PropertyGroup):
+    source: bpy.props.EnumProperty(
+        name="Source",
+        items=[("STRIPS", "Selected strips", "Selected image or movie strips of the Video Sequencer"),
+               ("CLIP", "Movie Clip", "A Movie Clip (video or image sequence)"),
+               ("FOLDER", "Folder", "A folder of images"),
+               ("VIDEO", "Video file", "A video file")],
+        default="FOLDER")
+    folder: bpy.props.StringProperty(name="Folder", subtype="DIR_PATH")
+    video: bpy.props.StringProperty(name="Video", subtype="FILE_PATH")
+    clip: bpy.props.PointerProperty(name="Clip", type=bpy.types.MovieClip)
+    use_frame_range: bpy.props.BoolProperty(name="Frame range", description="Only frames in this range (sequences)")
+    frame_start: bpy.props.IntProperty(name="Start", default=1)
+    frame_end: bpy.props.IntProperty(name="End", default=250)
+    frame_step: bpy.props.IntProperty(name="Stride", default=1, min=1)
+    max_views: bpy.props.IntProperty(name="Max views", default=32, min=1, max=1024)
+
+    camera_priors: bpy.props.EnumProperty(
+        name="Camera priors",
+        items=[("NONE", "None", "Let the model estimate the cameras"),
+               ("SELECTED", "Selected cameras", "One selected camera per image, in name order"),
+               ("SCENE_CAMERA", "Scene camera", "The scene camera, animated over the input frames")],
+        default="NONE")
+    use_poses: bpy.props.BoolProperty(name="Poses", default=True, description="Use the cameras' poses")
+    use_lenses: bpy.props.BoolProperty(name="Lenses", default=True, description="Use the cameras' focal and shift")
+    depth_folder: bpy.props.StringProperty(name="Depth priors", subtype="DIR_PATH",
+                                           description="Depth maps matched to the images by file stem")
+    depth_scale: bpy.props.FloatProperty(name="Depth scale", default=0.001, min=1e-9,
+                                         description="Metres per unit of 16-bit depth images")
+
+    import_points: bpy.props.BoolProperty(name="Points", default=True)
+    import_gaussians: bpy.props.BoolProperty(name="Gaussians", default=True)
+    import_cameras: bpy.props.BoolProperty(name="Cameras", default=True)
+    import_shot_camera: bpy.props.BoolProperty(name="Shot camera", default=True)
+    import_depth_meshes: bpy.props.BoolProperty(name="Depth meshes", default=False)
+    scale: bpy.props.FloatProperty(name="Scale", default=1.0, min=1e-6, description="Scale of results without poses")
+    replace_selected: bpy.props.BoolProperty(name="Replace selected", description="Replace the selected reconstruction")
+
+    status: bpy.props.StringProperty(name="Status", default="")
+    progress: bpy.props.FloatProperty(name="Progress", subtype="FACTOR", min=0, max=1)
+
+
+CLASSES = (WorldMirrorSettings,)
