@@ -65,13 +65,14 @@ def gather_job(context) -> Job:
         files = sorted((p.name for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=natural_key)
         if not files:
             raise GatherError(f"no images in {folder}")
-        job = _sequence_job(folder, files, 1, s)
+        job = _sequence_job(folder, files, context.scene.frame_start, s)  # image i <-> scene frame start + i
     elif s.source == "VIDEO":
         path = bpy.path.abspath(s.video)
         if not s.video or not Path(path).is_file():
             raise GatherError(f"choose a video file (now {s.video or 'empty'})")
-        # A bare video file has no scene placement: its frame 1 is the scene's frame 1, over Start..End.
-        job = _video_job(path, 1, s.frame_end, s)
+        # A bare video has no scene placement: its first frame is the scene's start frame.
+        start = context.scene.frame_start
+        job = _video_job(path, start, (s.frame_end if s.use_frame_range else context.scene.frame_end) - start + 1, s)
     elif s.source == "CLIP":
         clip = s.clip
         if clip is None:
@@ -121,17 +122,23 @@ def _all_strips(editor):
 
 
 def write_camera_priors(context, job: Job, path: Path) -> bool:
-    """cameras.json for the job from the chosen scene cameras; False when no camera priors are asked for."""
+    """cameras.json for the job from the chosen scene cameras; False when no camera priors are asked for.
+
+    SELECTED: one camera per image, ``job.camera_objects`` in order if given, else the selected
+    cameras in natural name order. SCENE_CAMERA: ``job.camera_objects[0]`` or the scene camera,
+    evaluated at each view's scene frame.
+    """
     s = context.scene.worldmirror
     if s.camera_priors == "NONE" or not (s.use_poses or s.use_lenses):
         return False
     if s.camera_priors == "SELECTED":
-        cams = sorted((o for o in context.selected_objects if o.type == "CAMERA"), key=lambda o: natural_key(o.name))
+        cams = job.camera_objects or sorted((o for o in context.selected_objects if o.type == "CAMERA"),
+                                            key=lambda o: natural_key(o.name))
         if len(cams) != len(job.names):
-            raise GatherError(f"{len(cams)} cameras selected for {len(job.names)} images; select one per image")
+            raise GatherError(f"{len(cams)} cameras for {len(job.names)} images; give one camera per image")
         c2w, K, (w, h) = camera_priors(cams, context.scene)
     else:
-        cam = context.scene.camera
+        cam = job.camera_objects[0] if job.camera_objects else context.scene.camera
         if cam is None:
             raise GatherError("the scene has no camera to take priors from")
         c2w, K, (w, h) = animated_camera_priors(cam, context.scene, job.scene_frames)

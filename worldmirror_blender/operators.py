@@ -52,7 +52,7 @@ def _pool_of(block):
 class _Run:
     """A reconstruction in progress: the worker and what the import needs afterwards."""
 
-    def __init__(self, context, job: gather.Job):
+    def __init__(self, context, job: gather.Job, python: str = ""):
         settings = context.scene.worldmirror
         prefs = preferences(context)
         self.job = job
@@ -64,7 +64,7 @@ class _Run:
                 *gather.prior_arguments(settings, cameras_json if cameras_json.exists() else None)]
         if job.video_frames is not None:
             args += ["--frames", f"{job.video_frames.start}:{job.video_frames.stop}:{job.video_frames.step}"]
-        self.worker = worker.WorkerRun(worker.resolve_python(prefs.worker_python), args)
+        self.worker = worker.WorkerRun(worker.resolve_python(python or prefs.worker_python), args)
 
     def finish(self, context, name: str):
         """Import the result on the main thread; always removes the work folder."""
@@ -84,6 +84,13 @@ class _Run:
             shutil.rmtree(self.workdir, ignore_errors=True)
 
 
+def _camera(name: str):
+    obj = bpy.data.objects.get(name)
+    if obj is None or obj.type != "CAMERA":
+        raise gather.GatherError(f"no camera object named {name!r} in this file")
+    return obj
+
+
 def _unique_name(base: str) -> str:
     name, i = base, 1
     while name in bpy.data.objects:
@@ -98,6 +105,11 @@ class WORLDMIRROR_OT_reconstruct(bpy.types.Operator):
     bl_idname = "worldmirror.reconstruct"
     bl_label = "Reconstruct"
     bl_options = {"REGISTER", "UNDO"}
+
+    python_exe: bpy.props.StringProperty(name="Worker Python", options={"SKIP_SAVE", "HIDDEN"},
+                                         description="Overrides the preference (batch mode)")
+    cameras: bpy.props.StringProperty(name="Prior cameras", options={"SKIP_SAVE", "HIDDEN"},
+                                      description="Comma-separated camera object names, in image order (batch mode)")
 
     @classmethod
     def poll(cls, context):
@@ -114,7 +126,9 @@ class WORLDMIRROR_OT_reconstruct(bpy.types.Operator):
     def _start(self, context):
         settings = context.scene.worldmirror
         try:
-            run = _Run(context, gather.gather_job(context))
+            job = gather.gather_job(context)
+            job.camera_objects = [_camera(name) for name in self.cameras.split(",") if name]
+            run = _Run(context, job, self.python_exe)
         except (gather.GatherError, worker.WorkerError, ValueError) as e:
             self.report({"ERROR"}, str(e))
             return None
