@@ -12,8 +12,9 @@ ENVIRONMENTS = {"bpy-5.0": REPO / ".venv", "bpy-4.2": REPO / ".venv-bpy42"}
 
 
 @pytest.mark.parametrize("name", [n for n in ENVIRONMENTS if not os.environ.get("BLENDER") or n == "bpy-5.0"])
-def test_addon_suite_inside_blender(name):
-    env = dict(os.environ, WM_BPY_VENV=str(ENVIRONMENTS[name]), WORLDMIRROR_PYTHON=str(REPO / ".venv" / "bin" / "python"))
+def test_addon_suite_inside_blender(name, tmp_path):
+    env = dict(os.environ, WM_BPY_VENV=str(ENVIRONMENTS[name]), WORLDMIRROR_PYTHON=str(REPO / ".venv" / "bin" / "python"),
+               BLENDER_USER_RESOURCES=str(tmp_path / "profile"))  # a fresh user profile for the installed zip
     cmd = [str(REPO / "tools" / "blender"), "-b", "--factory-startup", "--python-exit-code", "1",
            "--python", str(REPO / "tests" / "blender" / "run.py"), "--", "-q"]
     out = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)

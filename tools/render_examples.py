@@ -20,6 +20,9 @@ import _cycles
 import bpy
 from mathutils import Matrix, Vector
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo root, for the add-on
+from worldmirror_blender.camera_math import K_from_camera_settings  # noqa: E402
+
 WIDTH, HEIGHT = 518, 392
 VIEW_COUNT = 6
 SAMPLES = 16
@@ -144,24 +147,12 @@ def configure_render(scene):
 
 
 def intrinsics(camera, render):
-    """Pinhole K in pixels of a Blender perspective camera (pixel i spans [i, i+1]).
-
-    Mirrors Blender's view plane: the fitted dimension (AUTO picks the larger one, after pixel
-    aspect) spans the sensor size, which is sensor_width unless the fit is VERTICAL."""
-    width = render.resolution_x * render.resolution_percentage // 100
-    height = render.resolution_y * render.resolution_percentage // 100
-    aspect_x, aspect_y = render.pixel_aspect_x, render.pixel_aspect_y
-    fit = camera.sensor_fit
-    if fit == "AUTO":
-        fit = "HORIZONTAL" if width * aspect_x >= height * aspect_y else "VERTICAL"
-    sensor = camera.sensor_height if camera.sensor_fit == "VERTICAL" else camera.sensor_width
-    y_over_x = aspect_y / aspect_x
-    fitted_pixels = width if fit == "HORIZONTAL" else height * y_over_x
-    fx = camera.lens * fitted_pixels / sensor
-    fy = fx / y_over_x
-    cx = width / 2 - camera.shift_x * fitted_pixels
-    cy = height / 2 + camera.shift_y * fitted_pixels / y_over_x
-    return [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
+    """K (nested lists, pixels; pixel i spans [i, i+1]) of a Blender perspective camera."""
+    return K_from_camera_settings(
+        camera.lens, camera.sensor_width, camera.sensor_height, camera.sensor_fit,
+        camera.shift_x, camera.shift_y, render.resolution_x * render.resolution_percentage // 100,
+        render.resolution_y * render.resolution_percentage // 100, render.pixel_aspect_x,
+        render.pixel_aspect_y).tolist()
 
 
 def camera_to_world_opencv(camera_object):

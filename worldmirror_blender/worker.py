@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import re
 import subprocess
 import sys
 import threading
@@ -80,6 +81,7 @@ class WorkerRun:
     """One reconstruction in a child process; poll it (UI) or wait for it (background mode)."""
 
     def __init__(self, python: Path, args: list[str]):
+        self.python = python
         self.command = [str(python), "-m", "wm_core", "reconstruct", *args, "--json-progress"]
         self.events: queue.Queue = queue.Queue()
         self.done: dict | None = None
@@ -137,11 +139,16 @@ class WorkerRun:
             raise WorkerError(self.error)
         if code is not None and code < 0:
             raise WorkerError(f"the worker was killed (signal {-code})")
+        missing = next((m.group(1) for line in self._stderr if (m := re.search(r"No module named '([\w.]+)'", line))), None)
+        if missing:
+            raise WorkerError(f"the worker Python {self.python} lacks the runtime (no module {missing!r}): use "
+                              "'Set up runtime', or point the preference to a Python with torch and "
+                              "requirements/worker.txt installed")
         tail = "; ".join(self._stderr[-3:]) or "no output"
         raise WorkerError(f"the worker exited with code {code}: {tail}")
 
-    def wait(self, on_event=None) -> dict:
-        """Block until the run ends, passing events to ``on_event``; returns ``outcome()``."""
+    def wait(self, on_event=None) -> None:
+        """Block until the run ends, passing events to ``on_event``; then read ``outcome()``."""
         report = on_event or (lambda event: None)
         while not self.finished:
             for event in self.poll():
@@ -149,7 +156,6 @@ class WorkerRun:
             time.sleep(0.05)
         for event in self.poll():
             report(event)
-        return self.outcome()
 
     def cancel(self):
         """End the child (terminate, then kill)."""

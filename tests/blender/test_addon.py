@@ -1,0 +1,200 @@
+"""The built extension, installed into a fresh user profile, reconstructs headless with the real
+worker and the tiny golden model; failures leave the scene exactly as it was."""
+
+import json
+import os
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import bpy
+import numpy as np
+import pytest
+from bpy_extras.object_utils import world_to_camera_view
+from mathutils import Vector
+
+from addon import MODULE, REPO, built_zip, configure, install, scene_state, tiny_model_dir
+
+EXAMPLES = REPO / "examples" / "images"
+CAMERAS = json.loads((REPO / "examples" / "cameras.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def addon(tmp_path_factory):
+    assert os.environ.get("BLENDER_USER_RESOURCES"), "run through tests/test_blender_suite.py (isolated profile)"
+    module = install(built_zip(str(tmp_path_factory.mktemp("zip"))))
+    configure(tiny_model_dir(tmp_path_factory.mktemp("model")))
+    return module
+
+
+@pytest.fixture
+def scene(addon, empty_scene):
+    s = empty_scene.worldmirror
+    s.source, s.folder = "FOLDER", str(EXAMPLES)
+    empty_scene.frame_start = 1
+    return empty_scene
+
+
+def user_cameras(scene):
+    """Cameras as a user would have them: Blender cameras built from the examples' true cameras."""
+    cams = []
+    scene.render.resolution_x, scene.render.resolution_y = CAMERAS["views"][0]["width"], CAMERAS["views"][0]["height"]
+    for view in CAMERAS["views"]:
+        data = bpy.data.cameras.new(view["name"])
+        K = np.array(view["K"])
+        data.sensor_fit, data.sensor_width = "HORIZONTAL", 36.0
+        data.lens = K[0, 0] * 36.0 / view["width"]
+        obj = bpy.data.objects.new(f"Shot {view['name']}", data)
+        obj.matrix_world = [list(r) for r in np.array(view["c2w"]) @ np.diag([1.0, -1, -1, 1])]
+        scene.collection.objects.link(obj)
+        cams.append(obj)
+    return cams
+
+
+def test_extension_is_installed_from_the_zip(addon):
+    assert addon.__name__ == MODULE
+    assert Path(addon.__file__).parent != REPO  # the installed copy, not the checkout
+    assert (Path(addon.__file__).parent / "wm_core" / "reconstruction.py").is_file()
+    assert not (Path(addon.__file__).parent / "tests").exists()
+
+
+def test_reconstruct_without_priors_builds_every_output(scene):
+    s = scene.worldmirror
+    s.import_depth_meshes = True
+    assert bpy.ops.worldmirror.reconstruct() == {"FINISHED"}
+    root = bpy.data.objects[s.status.removeprefix("done: ")]
+    children = {o.name: o for o in root.children_recursive}
+    points = children[f"{root.name} Points"]
+    for name, domain, kind in (("wm_color", "POINT", "FLOAT_COLOR"), ("wm_confidence", "POINT", "FLOAT"),
+                               ("wm_normal", "POINT", "FLOAT_VECTOR"), ("wm_view", "POINT", "INT")):
+        attr = points.data.attributes[name]
+        assert (attr.domain, attr.data_type) == (domain, kind), name
+    modifier = next(m for m in points.modifiers if m.type == "NODES")
+    inputs = {i.name for i in modifier.node_group.interface.items_tree if getattr(i, "in_out", "") == "INPUT"}
+    assert {"Confidence Threshold", "Point Radius", "Viewport Density"} <= inputs
+    splats = children[f"{root.name} Gaussians"]
+    assert splats.data.attributes["wm_rotation"].data_type == "QUATERNION"
+    cams = sorted((o for o in root.children_recursive if o.type == "CAMERA" and "wm_view_index" in o),
+                  key=lambda o: o["wm_view_index"])
+    assert len(cams) == 6 and all(c.data.background_images for c in cams)
+    assert len([o for o in root.children_recursive if o.name.startswith(f"{root.name} Depth ")]) == 6
+    # Without pose priors the root turns the first camera's OpenCV frame into Blender's: the first
+    # camera looks along +Y with Z up.
+    forward = cams[0].matrix_world.to_3x3() @ Vector((0, 0, -1))
+    assert forward.y > 0.999
+    # Every imported camera sees the points where the result says they are.
+    check_reprojection(scene, root, cams, points)
+
+
+def check_reprojection(scene, root, cams, points):
+    """Pixels lifted through each view's K and pose (from the result) land back on themselves in
+    Blender's own projection of the imported camera, after Set Active Camera applied its resolution."""
+    rng = np.random.default_rng(0)
+    for cam in cams:
+        bpy.context.view_layer.objects.active = cam
+        assert bpy.ops.worldmirror.set_active_camera() == {"FINISHED"}
+        W, H = scene.render.resolution_x, scene.render.resolution_y
+        K = np.reshape(cam["wm_K"], (3, 3))
+        c2w = np.array(root.matrix_world) @ np.reshape(cam["wm_c2w_cv"], (4, 4))  # scene world
+        pixels = rng.uniform([0, 0], [W, H], (50, 2))
+        rays = np.linalg.inv(K) @ np.vstack([pixels.T, np.ones(50)])
+        world = (c2w[:3, :3] @ (rays * rng.uniform(1, 5, 50)) + c2w[:3, 3:4]).T
+        got = np.array([(lambda v: (v.x * W, (1 - v.y) * H))(world_to_camera_view(scene, cam, Vector(q)))
+                        for q in world])
+        assert np.abs(got - pixels).max() <= 0.01, f"{cam.name}: {np.abs(got - pixels).max()} px"
+    assert len(points.data.vertices) > 0
+
+
+def test_priors_from_scene_cameras_land_on_them(scene):
+    cams = user_cameras(scene)
+    for c in cams:
+        c.select_set(True)
+    s = scene.worldmirror
+    s.camera_priors = "SELECTED"
+    assert bpy.ops.worldmirror.reconstruct() == {"FINISHED"}
+    root = bpy.data.objects[s.status.removeprefix("done: ")]
+    assert np.allclose(np.array(root.matrix_world), np.eye(4))  # already in the scene's world
+    info = json.loads(root["wm_reconstruction"])
+    assert info["frame"] == "prior" and info["priors_used"]["poses"] and info["priors_used"]["intrinsics"]
+    made = sorted((o for o in root.children_recursive if "wm_view_index" in o), key=lambda o: o["wm_view_index"])
+    for mine, theirs in zip(made, sorted(cams, key=lambda o: o.name)):
+        assert np.allclose(np.array(mine.matrix_world), np.array(theirs.matrix_world), atol=1e-5)
+        assert abs(mine.data.angle_x - theirs.data.angle_x) < 1e-6  # the same lens
+
+
+@pytest.mark.parametrize("breakage", ["checkpoint", "interpreter", "no torch", "killed"])
+def test_worker_failures_leave_the_scene_unchanged(scene, breakage):
+    prefs = bpy.context.preferences.addons[MODULE].preferences
+    saved = prefs.checkpoint_path, prefs.worker_python
+    before = scene_state()
+    killer = None
+    if breakage == "checkpoint":
+        prefs.checkpoint_path = "/nonexistent/checkpoint"
+    elif breakage == "interpreter":
+        prefs.worker_python = "/nonexistent/python"
+    elif breakage == "no torch":
+        prefs.worker_python = str(REPO / ".venv-bpy42" / "bin" / "python")
+    else:
+        killer = threading.Thread(target=kill_worker_when_started, args=(scene.name,), daemon=True)
+        killer.start()
+    try:
+        with pytest.raises(RuntimeError) as err:
+            bpy.ops.worldmirror.reconstruct()
+    finally:
+        prefs.checkpoint_path, prefs.worker_python = saved
+    message = str(err.value)
+    expected = {"checkpoint": "/nonexistent/checkpoint", "interpreter": "/nonexistent/python",
+                "no torch": "lacks the runtime", "killed": "killed"}[breakage]
+    assert expected in message, message
+    assert scene_state() == before
+
+
+def kill_worker_when_started(scene_name):
+    operators = __import__(f"{MODULE}.worldmirror_blender.operators", fromlist=["_RUNNING"])
+    for _ in range(400):
+        run = operators._RUNNING.get(scene_name)
+        if run is not None:
+            time.sleep(0.5)
+            run.worker.process.send_signal(signal.SIGKILL)
+            return
+        time.sleep(0.05)
+
+
+def test_result_survives_save_and_reopen(scene, tmp_path):
+    assert bpy.ops.worldmirror.reconstruct() == {"FINISHED"}
+    root_name = scene.worldmirror.status.removeprefix("done: ")
+    path = tmp_path / "saved.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    root = bpy.data.objects[root_name]
+    points = next(o for o in root.children_recursive if o.name.endswith("Points"))
+    assert len(points.data.vertices) > 1000 and "wm_confidence" in points.data.attributes
+    assert any(m.type == "NODES" and m.node_group for m in points.modifiers)
+    assert json.loads(root["wm_reconstruction"])["frame"] == "first_camera"
+
+
+def test_batch_mode(addon, tmp_path):
+    """blender -b scene.blend --python <extension>/worldmirror_blender/batch.py -- ..."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    cams = user_cameras(bpy.context.scene)
+    names = ",".join(c.name for c in cams)
+    scene_file = tmp_path / "scene.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(scene_file))
+    before = scene_file.read_bytes()
+    prefs = bpy.context.preferences.addons[MODULE].preferences
+    batch = Path(addon.__file__).parent / "worldmirror_blender" / "batch.py"
+    cmd = [str(REPO / "tools" / "blender"), "-b", str(scene_file), "--python", str(batch), "--",
+           "--input", str(EXAMPLES), "--out", str(tmp_path / "result.blend"), "--priors-from-cameras", names,
+           "--model", prefs.checkpoint_path, "--python-exe", prefs.worker_python, "--export-dir", str(tmp_path / "export")]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert (tmp_path / "result.blend").is_file()
+    assert (tmp_path / "export" / "gaussians.ply").is_file() and (tmp_path / "export" / "cameras.json").is_file()
+    assert (tmp_path / "export" / "colmap" / "sparse" / "0" / "images.bin").is_file()
+    assert scene_file.read_bytes() == before  # the user's file is untouched
+    bad_cmd = [str(tmp_path / "missing") if c == str(EXAMPLES) else c for c in cmd]
+    bad = subprocess.run(bad_cmd, capture_output=True, text=True, env=dict(os.environ))
+    assert bad.returncode != 0 and "missing" in bad.stderr, bad.stderr[-2000:]

@@ -1,0 +1,148 @@
+"""3D Gaussians as vertex-only meshes drawn by the "WorldMirror Gaussians" modifier, and 3DGS
+PLY import / export (bpy + numpy).
+
+Point attributes (POINT domain; vertex positions = the means):
+``wm_scale`` FLOAT_VECTOR (linear standard deviations, object axes), ``wm_rotation`` QUATERNION
+(unit w, x, y, z), ``wm_opacity`` FLOAT in [0, 1], ``wm_color`` FLOAT_COLOR (linear RGBA, alpha 1:
+sRGB ``clip(0.5 + SH_C0 * sh_dc, 0, 1)`` linearised), ``wm_sh_dc`` FLOAT_VECTOR (the SH degree-0
+coefficients, kept so export is exact).
+"""
+
+from pathlib import Path
+
+import numpy as np
+
+from .. import core
+from . import nodes
+from .points import add_attribute, linear_rgba, new_mesh, new_object, srgb_to_linear
+
+SH_C0 = 0.28209479177387814
+VIEWPORT_GAUSSIANS = 250_000  # default Viewport Density shows about this many splats
+
+
+def create_gaussians(name, means, scales, quats_wxyz, opacities, sh_dc, collection):
+    """A Gaussians object (module docstring) with the "WorldMirror Gaussians" modifier.
+
+    means [N, 3]; scales [N, 3] linear sigma; quats_wxyz [N, 4] (normalised here); opacities [N]
+    in [0, 1]; sh_dc [N, 3] or [N, 1, 3]. Modifier defaults: Opacity Threshold 0, Scale Factor 2,
+    Viewport Density min(1, VIEWPORT_GAUSSIANS / N), the Gaussian material.
+    """
+    check = core.exporters.checked_array
+    means = check("means", means, (None, 3))
+    n = len(means)
+    scales = check("scales", scales, (n, 3))
+    quats = check("quats_wxyz", quats_wxyz, (n, 4))
+    opacities = check("opacities", opacities, (n,))
+    sh_dc = check("sh_dc", np.reshape(sh_dc, (n, 3)) if np.shape(sh_dc) == (n, 1, 3) else sh_dc, (n, 3))
+    norm = np.linalg.norm(quats, axis=1, keepdims=True)
+    if (norm == 0).any():
+        raise ValueError("quats_wxyz: zero quaternion")
+    mesh = new_mesh(name, means)
+    add_attribute(mesh, "wm_scale", "FLOAT_VECTOR", "POINT", scales)
+    add_attribute(mesh, "wm_rotation", "QUATERNION", "POINT", quats / norm)
+    add_attribute(mesh, "wm_opacity", "FLOAT", "POINT", np.clip(opacities, 0.0, 1.0))
+    add_attribute(mesh, "wm_color", "FLOAT_COLOR", "POINT",
+                  linear_rgba(srgb_to_linear(np.clip(0.5 + SH_C0 * sh_dc, 0.0, 1.0))))
+    add_attribute(mesh, "wm_sh_dc", "FLOAT_VECTOR", "POINT", sh_dc)
+    obj = new_object(name, mesh, collection)
+    nodes.add_modifier(obj, nodes.gaussians_group(), {
+        "Opacity Threshold": 0.0,
+        "Scale Factor": 2.0,
+        "Viewport Density": min(1.0, VIEWPORT_GAUSSIANS / max(n, 1)),
+        "Material": nodes.gaussian_material(),
+    })
+    return obj
+
+
+def import_gaussian_ply(path, collection):
+    """A Gaussians object named after the file from a 3DGS-layout PLY (extra properties such as
+    f_rest_* are ignored)."""
+    g = core.exporters.read_gaussians_ply(path)
+    return create_gaussians(Path(path).stem, g["means"], g["scales"], g["quats"], g["opacities"],
+                            g["sh_dc"], collection)
+
+
+def export_gaussian_ply(obj, path):
+    """Write ``obj``'s Gaussians (its mesh attributes, not the modifier's output) as a 3DGS PLY in
+    Blender WORLD coordinates: with a non-identity ``matrix_world`` the means are transformed;
+    a rotation times a uniform scale (e.g. a parent carrying the OpenCV -> Z-up turn and a
+    scale) rotates the quaternions and scales the sigmas; any other matrix (non-uniform scale,
+    shear, mirror) maps each covariance A R S^2 R^T A^T exactly and re-factors it by SVD (axes
+    then come sorted by size). Colours are view-independent, so f_dc is written unchanged."""
+    mesh = obj.data
+    n = len(mesh.vertices)
+    means = _read(obj, "position", "FLOAT_VECTOR", 3, n)
+    scales = _read(obj, "wm_scale", "FLOAT_VECTOR", 3, n)
+    quats = _read(obj, "wm_rotation", "QUATERNION", 4, n)
+    opacities = _read(obj, "wm_opacity", "FLOAT", 1, n)[:, 0]
+    sh_dc = _read(obj, "wm_sh_dc", "FLOAT_VECTOR", 3, n)
+    matrix = np.array(obj.matrix_world, np.float64)
+    if not np.allclose(matrix, np.eye(4), rtol=0, atol=1e-7):
+        means, scales, quats = transform_gaussians(matrix, means, scales, quats)
+    core.exporters.write_gaussians_ply(path, means, scales, quats, opacities, sh_dc)
+
+
+def _read(obj, name, data_type, width, n):
+    attr = obj.data.attributes.get(name)
+    if attr is None or attr.data_type != data_type or attr.domain != "POINT":
+        raise ValueError(f"{obj.name}: no {data_type} point attribute {name!r} (not a WorldMirror Gaussians object)")
+    out = np.empty(n * width, np.float32)
+    attr.data.foreach_get("vector" if data_type == "FLOAT_VECTOR" else "value", out)
+    return out.reshape(n, width)
+
+
+def transform_gaussians(matrix, means, scales, quats):
+    """Gaussians (means [N, 3], linear scales [N, 3], unit quats w-x-y-z [N, 4]) under the affine
+    4x4 ``matrix`` -> (means, scales, quats) as float64 (see export_gaussian_ply)."""
+    a, t = matrix[:3, :3], matrix[:3, 3]
+    means = np.asarray(means, np.float64) @ a.T + t
+    det = np.linalg.det(a)
+    if det <= 0 or not np.allclose(a @ a.T, np.cbrt(det) ** 2 * np.eye(3), rtol=0, atol=1e-6 * np.cbrt(det) ** 2):
+        b = a @ quat_to_matrix(quats) * np.asarray(scales, np.float64)[:, None, :]  # A R diag(s)
+        u, sigma, _ = np.linalg.svd(b)
+        u[np.linalg.det(u) < 0, :, 2] *= -1  # a proper rotation; the covariance is unchanged
+        return means, sigma, matrix_to_quat(u)
+    s = np.cbrt(det)
+    return means, np.asarray(scales, np.float64) * s, quat_multiply(matrix_to_quat(a[None] / s), quats)
+
+
+def quat_to_matrix(q):
+    """Unit quaternions w-x-y-z [N, 4] -> rotation matrices [N, 3, 3]."""
+    w, x, y, z = np.asarray(q, np.float64).T
+    return np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], axis=1).reshape(-1, 3, 3)
+
+
+def matrix_to_quat(r):
+    """Rotation matrices [N, 3, 3] -> unit quaternions w-x-y-z [N, 4] (w >= 0), computed from the
+    largest of |w|, |x|, |y|, |z| for accuracy."""
+    r = np.asarray(r, np.float64)
+    m00, m01, m02 = r[:, 0, 0], r[:, 0, 1], r[:, 0, 2]
+    m10, m11, m12 = r[:, 1, 0], r[:, 1, 1], r[:, 1, 2]
+    m20, m21, m22 = r[:, 2, 0], r[:, 2, 1], r[:, 2, 2]
+    four = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], 1)
+    pick = np.argmax(four, axis=1)
+    candidates = np.stack([  # each row a quaternion times 4 * its largest component
+        np.stack([four[:, 0], m21 - m12, m02 - m20, m10 - m01], 1),
+        np.stack([m21 - m12, four[:, 1], m01 + m10, m02 + m20], 1),
+        np.stack([m02 - m20, m01 + m10, four[:, 2], m12 + m21], 1),
+        np.stack([m10 - m01, m02 + m20, m12 + m21, four[:, 3]], 1),
+    ], 1)
+    q = candidates[np.arange(len(r)), pick]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return np.where(q[:, :1] < 0, -q, q)
+
+
+def quat_multiply(p, q):
+    """Hamilton products p * q of w-x-y-z quaternions (broadcast over the first axis)."""
+    pw, px, py, pz = np.moveaxis(np.asarray(p, np.float64), -1, 0)
+    qw, qx, qy, qz = np.moveaxis(np.asarray(q, np.float64), -1, 0)
+    return np.stack([
+        pw * qw - px * qx - py * qy - pz * qz,
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+    ], axis=-1)
