@@ -198,3 +198,31 @@ def test_batch_mode(addon, tmp_path):
     bad_cmd = [str(tmp_path / "missing") if c == str(EXAMPLES) else c for c in cmd]
     bad = subprocess.run(bad_cmd, capture_output=True, text=True, env=dict(os.environ))
     assert bad.returncode != 0 and "missing" in bad.stderr, bad.stderr[-2000:]
+
+
+def test_runtime_actions(addon):
+    prefs = bpy.context.preferences.addons[MODULE].preferences
+    assert bpy.ops.worldmirror.test_runtime() == {"FINISHED"}
+    assert prefs.runtime_status.startswith("torch 2.") and "cpu" in prefs.runtime_status
+    assert not bpy.app.online_access  # the bpy module is offline: set-up stops before the network
+    with pytest.raises(RuntimeError) as err:
+        bpy.ops.worldmirror.setup_runtime(base_python="/usr/bin/python3.11")
+    message = str(err.value)
+    assert "online access is disabled" in message and "-m venv" in message and "worker.txt" in message
+    with pytest.raises(RuntimeError, match="accept the licence"):
+        bpy.ops.worldmirror.get_model_weights()
+
+
+def test_import_result_folder_and_gaussian_ply(addon, empty_scene, tmp_path):
+    result = tmp_path / "result"
+    cmd = [os.environ["WORLDMIRROR_PYTHON"], "-m", "wm_core", "reconstruct", str(EXAMPLES), "--out", str(result),
+           "--model", bpy.context.preferences.addons[MODULE].preferences.checkpoint_path, "--formats", "gaussians"]
+    subprocess.run(cmd, check=True, capture_output=True, cwd=REPO)
+    assert bpy.ops.worldmirror.import_result(filepath=str(result / "result.json")) == {"FINISHED"}
+    assert bpy.ops.worldmirror.import_result(filepath=str(result / "gaussians.ply")) == {"FINISHED"}
+    splats = [o for o in bpy.data.objects if o.type == "MESH" and "wm_rotation" in o.data.attributes]
+    assert len(splats) == 2 and len(splats[0].data.vertices) == len(splats[1].data.vertices)
+    before = scene_state()
+    with pytest.raises(RuntimeError, match="no result.json"):
+        bpy.ops.worldmirror.import_result(filepath=str(tmp_path))
+    assert scene_state() == before

@@ -17,7 +17,8 @@ HAS_GEOMETRY_SET = hasattr(bpy.types.Object, "evaluated_geometry")  # 4.3+
 
 def srgb_to_linear_reference(c):
     """The sRGB decoding formula, written independently of the add-on."""
-    return np.array([x / 12.92 if x <= 0.04045 else ((x + 0.055) / 1.055) ** 2.4 for x in np.ravel(c)]).reshape(np.shape(c))
+    values = [x / 12.92 if x <= 0.04045 else ((x + 0.055) / 1.055) ** 2.4 for x in np.ravel(c)]
+    return np.reshape(values, np.shape(c))
 
 
 def read(mesh, name, width, key="value"):
@@ -172,7 +173,8 @@ def test_gaussian_attributes(empty_scene):
     assert kinds["wm_sh_dc"] == ("POINT", "FLOAT_VECTOR")
     np.testing.assert_allclose(read(mesh, "position", 3, "vector"), means, rtol=1e-6)
     np.testing.assert_allclose(read(mesh, "wm_scale", 3, "vector"), scales, rtol=1e-6)
-    np.testing.assert_allclose(read(mesh, "wm_rotation", 4), quats / np.linalg.norm(quats, axis=1, keepdims=True), atol=1e-6)
+    unit = quats / np.linalg.norm(quats, axis=1, keepdims=True)
+    np.testing.assert_allclose(read(mesh, "wm_rotation", 4), unit, atol=1e-6)
     np.testing.assert_allclose(read(mesh, "wm_opacity", 1), opacities, atol=1e-7)
     np.testing.assert_allclose(read(mesh, "wm_sh_dc", 3, "vector"), sh_dc, rtol=1e-6)
     srgb = np.clip(0.5 + SH_C0 * sh_dc, 0, 1)
@@ -257,7 +259,8 @@ def test_ply_round_trip(empty_scene, tmp_path):
     assert back.name == "splats" and back.modifiers[0].node_group.name == nodes.GAUSSIANS_GROUP
     for name, width, key in [("position", 3, "vector"), ("wm_scale", 3, "vector"), ("wm_opacity", 1, "value"),
                              ("wm_sh_dc", 3, "vector"), ("wm_color", 4, "color")]:
-        np.testing.assert_allclose(read(back.data, name, width, key), read(obj.data, name, width, key), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(read(back.data, name, width, key), read(obj.data, name, width, key),
+                                   rtol=1e-5, atol=1e-6)
     q_in, q_out = read(obj.data, "wm_rotation", 4), read(back.data, "wm_rotation", 4)
     np.testing.assert_allclose(np.abs(np.sum(q_in * q_out, axis=1)), 1.0, atol=1e-6)  # q and -q are one rotation
 
@@ -278,7 +281,8 @@ def test_ply_export_applies_the_world_matrix(empty_scene, tmp_path):
         export_gaussian_ply(obj, tmp_path / "world.ply")
         back = import_gaussian_ply(tmp_path / "world.ply", empty_scene.collection)
         m = np.array(obj.matrix_world)
-        np.testing.assert_allclose(read(back.data, "position", 3, "vector"), means @ m[:3, :3].T + m[:3, 3], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(read(back.data, "position", 3, "vector"), means @ m[:3, :3].T + m[:3, 3],
+                                   rtol=1e-5, atol=1e-5)
         q_out, s_out = read(back.data, "wm_rotation", 4), read(back.data, "wm_scale", 3, "vector")
         expected = m[:3, :3] @ splat_covariances(scales, quats) @ m[:3, :3].T
         np.testing.assert_allclose(splat_covariances(s_out, q_out), expected, rtol=1e-4, atol=1e-6)

@@ -75,9 +75,9 @@ def create_depth_mesh(name, points, mask, depth, normals_world, confidence, imag
         mesh.polygons.foreach_set("loop_start", np.arange(0, corner_vertices.size, 4, dtype=np.int32))
     add_attribute(mesh, "wm_confidence", "FLOAT", "POINT", confidence[rows, cols])
     add_attribute(mesh, "wm_normal", "FLOAT_VECTOR", "POINT", normals_world[rows, cols])
-    uv = np.stack([(cols + 0.5) / w, 1.0 - (rows + 0.5) / h], 1)
+    uv = np.stack([(cols + 0.5) / w, 1.0 - (rows + 0.5) / h], 1).astype(np.float32)
     mesh.uv_layers.new(name="UVMap")
-    mesh.attributes["UVMap"].data.foreach_set("vector", np.ascontiguousarray(uv[corner_vertices.ravel()], np.float32).ravel())
+    mesh.attributes["UVMap"].data.foreach_set("vector", uv[corner_vertices.ravel()].ravel())
     mesh.update()
     if image_path is not None:
         mesh.materials.append(nodes.image_material(image_path))
