@@ -7,10 +7,13 @@ Works the same with a real Blender ($BLENDER) and with the bpy module behind too
 import sys
 from pathlib import Path
 
-import pytest
-
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
+try:
+    import pytest
+except ImportError:  # a real Blender's own Python: borrow pytest from the repo's environment
+    sys.path += [str(p) for p in (REPO / ".venv" / "lib").glob("python3.*/site-packages")]
+    import pytest
 sys.path[:0] = [str(REPO), str(HERE)]  # worldmirror_blender / wm_core from the repo, helpers beside
 args = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
 if not any(Path(a.split("::")[0]).exists() for a in args if not a.startswith("-")):
