@@ -214,17 +214,31 @@ def test_gaussian_instances_rotate_and_scale(empty_scene):
     assert len(instance_matrices(obj)) == 0  # viewport only; renders keep them (test_render_splats)
 
 
-@pytest.mark.skipif(not HAS_GEOMETRY_SET, reason="Object.evaluated_geometry() is 4.3+")
 def test_gaussian_instances_carry_colour_and_opacity(empty_scene):
+    """Realizing the instances (a test-only modifier) shows each instance's wm_color / wm_opacity."""
     rng = np.random.default_rng(5)
     means, scales, quats, opacities, sh_dc = random_gaussians(50, rng)
     obj = create_gaussians("Splats", means, scales, quats, opacities, sh_dc, empty_scene.collection)
-    geometry = obj.evaluated_get(bpy.context.evaluated_depsgraph_get()).evaluated_geometry()
-    instances = geometry.instances_pointcloud()
-    kinds = {a.name: a.data_type for a in instances.attributes}
-    assert kinds["wm_color"] == "FLOAT_COLOR" and kinds["wm_opacity"] == "FLOAT"
-    np.testing.assert_allclose(read(instances, "wm_opacity", 1), opacities, atol=1e-7)
-    np.testing.assert_allclose(read(instances, "wm_color", 4, "color"), read(obj.data, "wm_color", 4, "color"))
+    nodes.set_modifier_input(obj.modifiers[0], "Viewport Density", 1.0)
+    realize = bpy.data.node_groups.new("realize", "GeometryNodeTree")
+    realize.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+    realize.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    group_in, node, group_out = (realize.nodes.new(t) for t in ("NodeGroupInput", "GeometryNodeRealizeInstances",
+                                                                 "NodeGroupOutput"))
+    realize.links.new(group_in.outputs[0], node.inputs[0])
+    realize.links.new(node.outputs[0], group_out.inputs[0])
+    obj.modifiers.new("realize", "NODES").node_group = realize
+    evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    mesh = evaluated.to_mesh()
+    try:
+        kinds = {a.name: a.data_type for a in mesh.attributes}
+        assert kinds["wm_color"] == "FLOAT_COLOR" and kinds["wm_opacity"] == "FLOAT"
+        per_vertex = read(mesh, "wm_opacity", 1)
+        np.testing.assert_allclose(np.unique(per_vertex), np.unique(opacities.astype(np.float32)), atol=1e-7)
+        colours = np.unique(read(mesh, "wm_color", 4, "color").round(6), axis=0)
+        np.testing.assert_allclose(colours, np.unique(read(obj.data, "wm_color", 4, "color").round(6), axis=0))
+    finally:
+        evaluated.to_mesh_clear()
 
 
 def test_gaussian_material_reads_instancer_attributes(empty_scene):
@@ -351,6 +365,13 @@ def test_depth_mesh_cuts_depth_steps_and_masked_pixels(empty_scene):
     loop_pixels = np.array([pixel[v] for v in read(mesh, ".corner_vert", 1)])
     np.testing.assert_allclose(uv[:, 0], (loop_pixels[:, 1] + 0.5) / w, atol=1e-7)
     np.testing.assert_allclose(uv[:, 1], 1 - (loop_pixels[:, 0] + 0.5) / h, atol=1e-7)
+    # With the view's transform the UVs land on the original image (here: a 2x resize plus a
+    # 3-row crop), so the source file textures the mesh through any crop or pad.
+    cropped = create_depth_mesh("Depth crop", points, mask, depth, normals, conf, None, empty_scene.collection,
+                                image_transform=(0.5, 0.5, 0.0, -3.0, 2 * w, 2 * h + 12))
+    uv = read(cropped.data, "UVMap", 2, "vector")
+    np.testing.assert_allclose(uv[:, 0], (loop_pixels[:, 1] + 0.5) / 0.5 / (2 * w), atol=1e-6)
+    np.testing.assert_allclose(uv[:, 1], 1 - (loop_pixels[:, 0] + 0.5 + 3.0) / 0.5 / (2 * h + 12), atol=1e-6)
 
 
 def test_depth_mesh_threshold_and_invalid_depth(empty_scene):

@@ -4,8 +4,10 @@ Vertex (row, col) of view s sits at ``points[row, col]`` (world, result frame). 
 pixels (r, c), (r+1, c), (r+1, c+1), (r, c+1) (wound to face the camera) when all four are kept
 by ``mask`` with depth > 0 and their relative depth range ``(max - min) / min`` is at most
 ``depth_edge_threshold`` (0.03, the official edge threshold, SPEC §10.2); vertices no face uses
-are dropped. UV map "UVMap" puts each vertex on its pixel centre of the image on the processed
-grid: u = (col + 0.5) / W, v = 1 - (row + 0.5) / H. Point attributes ``wm_confidence`` FLOAT and
+are dropped. UV map "UVMap" puts each vertex on its pixel centre: on the processed grid,
+u = (col + 0.5) / W, v = 1 - (row + 0.5) / H; or, given ``image_transform`` = (sx, sy, tx, ty, width,
+height) of the view (x_processed = s * x_original + t), on the ORIGINAL image, so the source file
+textures the mesh exactly through any crop or pad. Point attributes ``wm_confidence`` FLOAT and
 ``wm_normal`` FLOAT_VECTOR (world normals).
 """
 
@@ -17,7 +19,7 @@ from .points import add_attribute, new_mesh, new_object
 
 
 def create_depth_mesh(name, points, mask, depth, normals_world, confidence, image_path, collection,
-                      depth_edge_threshold=0.03):
+                      depth_edge_threshold=0.03, image_transform=None):
     """A depth-mesh object (module docstring). points [H, W, 3], mask [H, W] bool, depth [H, W]
     z-depth, normals_world [H, W, 3], confidence [H, W]; ``image_path``: the view's image on the
     processed grid (e.g. the output's colmap/images/), textured through ``nodes.image_material``,
@@ -75,7 +77,11 @@ def create_depth_mesh(name, points, mask, depth, normals_world, confidence, imag
         mesh.polygons.foreach_set("loop_start", np.arange(0, corner_vertices.size, 4, dtype=np.int32))
     add_attribute(mesh, "wm_confidence", "FLOAT", "POINT", confidence[rows, cols])
     add_attribute(mesh, "wm_normal", "FLOAT_VECTOR", "POINT", normals_world[rows, cols])
-    uv = np.stack([(cols + 0.5) / w, 1.0 - (rows + 0.5) / h], 1).astype(np.float32)
+    if image_transform is None:
+        uv = np.stack([(cols + 0.5) / w, 1.0 - (rows + 0.5) / h], 1).astype(np.float32)
+    else:
+        sx, sy, tx, ty, width, height = image_transform
+        uv = np.stack([(cols + 0.5 - tx) / sx / width, 1.0 - (rows + 0.5 - ty) / sy / height], 1).astype(np.float32)
     mesh.uv_layers.new(name="UVMap")
     mesh.attributes["UVMap"].data.foreach_set("vector", uv[corner_vertices.ravel()].ravel())
     mesh.update()

@@ -114,7 +114,9 @@ def import_reconstruction(context, result_dir: Path, name: str, options: ImportO
             depth = bpy.data.collections.new(f"{name} Depth")
             collection.children.link(depth)
             for i, view in enumerate(recon.names):
+                w, h = (int(v) for v in recon.original_sizes[i])
                 mesh = create_depth_mesh(f"{name} Depth {view}", recon.points[i], recon.mask[i], recon.depth[i],
-                                         recon.normals_world[i], recon.points_conf[i], _source_image(sources[i]), depth)
+                                         recon.normals_world[i], recon.points_conf[i], _source_image(sources[i]), depth,
+                                         image_transform=(*recon.transforms[i], w, h))
                 _parent(mesh, root)
     return root
