@@ -3,20 +3,9 @@
 import numpy as np
 import pytest
 
+from camera_cases import CAMERA_CASES as CASES
 from worldmirror_blender.camera_math import (CV_TO_BLENDER, K_from_camera_settings, blender_from_cv,
                                              camera_settings_from_K, cv_from_blender)
-
-# (width, height, fx, fy, cx, cy): landscape, portrait, fx > fy and fy > fx both ways round,
-# an off-centre principal point in both orientations.
-CASES = {
-    "landscape": (518, 392, 431.7, 431.7, 259.0, 196.0),
-    "portrait": (392, 518, 400.0, 400.0, 196.0, 259.0),
-    "fx>fy": (640, 480, 600.0, 450.0, 320.0, 240.0),
-    "fy>fx": (640, 480, 450.0, 600.0, 320.0, 240.0),
-    "fx>fy: tall pixels fit vertically": (400, 300, 500.0, 300.0, 190.0, 160.0),
-    "off-centre landscape": (518, 392, 431.7, 431.7, 240.5, 210.25),
-    "off-centre portrait": (300, 500, 350.0, 320.0, 170.0, 230.0),
-}
 
 
 def pinhole(fx, fy, cx, cy):

@@ -243,7 +243,18 @@ class WORLDMIRROR_OT_import_result(bpy.types.Operator, ImportHelper):
         return {"FINISHED"}
 
 
-class WORLDMIRROR_OT_export(bpy.types.Operator):
+class _OnReconstruction:
+    """Poll of operators that act on the selected reconstruction."""
+
+    @classmethod
+    def poll(cls, context):
+        if reconstruction_root(context.active_object) is None:
+            cls.poll_message_set("select an object of a WorldMirror reconstruction")
+            return False
+        return True
+
+
+class WORLDMIRROR_OT_export(_OnReconstruction, bpy.types.Operator):
     """Export the selected reconstruction: Gaussians / points as PLY, cameras.json, or a COLMAP model"""
 
     bl_idname = "worldmirror.export"
@@ -252,12 +263,6 @@ class WORLDMIRROR_OT_export(bpy.types.Operator):
     format: bpy.props.EnumProperty(items=[("PLY", "PLY", "gaussians.ply"), ("CAMERAS", "cameras.json", ""),
                                           ("COLMAP", "COLMAP", "colmap/sparse/0 (text and binary)")])
 
-    @classmethod
-    def poll(cls, context):
-        if reconstruction_root(context.active_object) is None:
-            cls.poll_message_set("select an object of a WorldMirror reconstruction")
-            return False
-        return True
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
@@ -365,20 +370,13 @@ def dominant_plane(points: np.ndarray, iterations: int = 200, seed: int = 0):
     return best
 
 
-class WORLDMIRROR_OT_align_to_floor(bpy.types.Operator):
+class WORLDMIRROR_OT_align_to_floor(_OnReconstruction, bpy.types.Operator):
     """Level the selected reconstruction on its dominant plane (the plane becomes the floor, Z up)"""
 
     bl_idname = "worldmirror.align_to_floor"
     bl_label = "Align to Floor"
     bl_options = {"REGISTER", "UNDO"}
 
-    @classmethod
-    def poll(cls, context):
-        root = reconstruction_root(context.active_object)
-        if root is None:
-            cls.poll_message_set("select an object of a WorldMirror reconstruction")
-            return False
-        return True
 
     def execute(self, context):
         root = reconstruction_root(context.active_object)

@@ -14,7 +14,7 @@ try:
 except ImportError:  # a real Blender's own Python: borrow pytest from the repo's environment
     sys.path += [str(p) for p in (REPO / ".venv" / "lib").glob("python3.*/site-packages")]
     import pytest
-sys.path[:0] = [str(REPO), str(HERE)]  # worldmirror_blender / wm_core from the repo, helpers beside
+sys.path[:0] = [str(REPO), str(HERE), str(HERE.parent)]  # the repo's packages, the test helpers
 args = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
 if not any(Path(a.split("::")[0]).exists() for a in args if not a.startswith("-")):
     args.append(str(HERE))  # default: this folder only, never the torch suite around it

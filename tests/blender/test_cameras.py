@@ -9,6 +9,8 @@ import pytest
 from bpy_extras.object_utils import world_to_camera_view
 from mathutils import Vector
 
+from camera_cases import CAMERA_CASES
+
 from worldmirror_blender import compat
 from worldmirror_blender.build.cameras import (animated_camera_priors, apply_camera_to_scene,
                                                camera_priors, create_shot_camera,
@@ -16,16 +18,7 @@ from worldmirror_blender.build.cameras import (animated_camera_priors, apply_cam
 from worldmirror_blender.camera_math import K_from_camera_settings
 
 EXAMPLE_IMAGES = Path(__file__).resolve().parents[2] / "examples" / "images"
-# (width, height, fx, fy, cx, cy)
-VIEWS = {
-    "landscape": (518, 392, 431.7, 431.7, 259.0, 196.0),
-    "portrait": (392, 518, 400.0, 400.0, 196.0, 259.0),
-    "fx>fy": (640, 480, 600.0, 450.0, 320.0, 240.0),
-    "fy>fx": (640, 480, 450.0, 600.0, 320.0, 240.0),
-    "fx>fy tall pixels fit vertically": (400, 300, 500.0, 300.0, 190.0, 160.0),
-    "off-centre landscape": (518, 392, 431.7, 431.7, 240.5, 210.25),
-    "off-centre portrait": (300, 500, 350.0, 320.0, 170.0, 230.0),
-}
+VIEWS = CAMERA_CASES
 FITS = ("AUTO", "HORIZONTAL", "VERTICAL")
 
 

@@ -37,6 +37,17 @@ def check_view(where, width, height, K, c2w):
         fail(problem)
 
 
+def checked_cameras(where, names, sizes, K, c2w):
+    """(names list, K [S,3,3] float64, c2w [S,4,4] float64) for S names with S sizes, else an error."""
+    names = list(names)
+    s = len(names)
+    K = checked_array("K", K, (s, 3, 3), np.float64)
+    c2w = checked_array("c2w", c2w, (s, 4, 4), np.float64)
+    if len(sizes) != s:
+        raise CamerasFileError(f"{where}: {len(sizes)} sizes for {s} names")
+    return names, K, c2w
+
+
 def check_names(where, names):
     """Image names: non-empty strings without control characters, no duplicates."""
     seen = set()
@@ -52,12 +63,7 @@ def write_cameras_json(path, names, sizes, K, c2w, frame):
     """Write cameras.json: names [S] str, sizes [S] (width, height) of the original images,
     K [S,3,3], c2w [S,4,4], frame = the world frame's name. Checked as read_cameras_json does."""
     path = Path(path)
-    names = list(names)
-    s = len(names)
-    K = checked_array("K", K, (s, 3, 3), np.float64)
-    c2w = checked_array("c2w", c2w, (s, 4, 4), np.float64)
-    if len(sizes) != s:
-        raise CamerasFileError(f"{path}: {len(sizes)} sizes for {s} names")
+    names, K, c2w = checked_cameras(path, names, sizes, K, c2w)
     if not isinstance(frame, str) or not frame:
         raise CamerasFileError(f"{path}: frame must be a non-empty string, got {frame!r}")
     check_names(path, names)

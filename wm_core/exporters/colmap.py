@@ -16,7 +16,7 @@ import numpy as np
 
 from ..geometry import rotmat_to_quat
 from . import atomic_open, checked_array
-from .cameras_json import check_names, check_view
+from .cameras_json import check_names, check_view, checked_cameras
 
 PINHOLE = 1  # COLMAP camera model id (4 params: fx fy cx cy)
 
@@ -47,12 +47,8 @@ def write_colmap(model_dir, names, sizes, K, c2w, points_xyz, points_rgb, tracks
     the original image each point came from.
     """
     model_dir = Path(model_dir)
-    names = list(names)
+    names, K, c2w = checked_cameras(model_dir, names, sizes, K, c2w)
     s = len(names)
-    K = checked_array("K", K, (s, 3, 3), np.float64)
-    c2w = checked_array("c2w", c2w, (s, 4, 4), np.float64)
-    if len(sizes) != s:
-        raise ValueError(f"{len(sizes)} sizes for {s} names")
     check_names(model_dir, names)
     for name, (w, h), k, m in zip(names, sizes, K, c2w):
         where = f"{model_dir}: image {name!r}"
