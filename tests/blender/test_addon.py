@@ -226,3 +226,33 @@ def test_import_result_folder_and_gaussian_ply(addon, empty_scene, tmp_path):
     with pytest.raises(RuntimeError, match="no result.json"):
         bpy.ops.worldmirror.import_result(filepath=str(tmp_path))
     assert scene_state() == before
+
+
+def test_replace_selected_leaves_no_orphans(scene):
+    assert bpy.ops.worldmirror.reconstruct() == {"FINISHED"}
+    first = bpy.data.objects[scene.worldmirror.status.removeprefix("done: ")]
+    counts = {p: len(getattr(bpy.data, p)) for p in ("objects", "meshes", "cameras", "collections", "actions")}
+    bpy.context.view_layer.objects.active = first
+    scene.worldmirror.replace_selected = True
+    assert bpy.ops.worldmirror.reconstruct() == {"FINISHED"}
+    roots = [o for o in bpy.data.objects if "wm_reconstruction" in o]
+    assert len(roots) == 1  # the old one is gone
+    assert {p: len(getattr(bpy.data, p)) for p in counts} == counts  # same amount of data: no orphans
+
+
+def test_align_to_floor_levels_the_dominant_plane(scene):
+    assert bpy.ops.worldmirror.reconstruct() == {"FINISHED"}
+    root = bpy.data.objects[scene.worldmirror.status.removeprefix("done: ")]
+    points = next(o for o in root.children_recursive if o.name.endswith("Points"))
+    n = len(points.data.vertices)
+    rng = np.random.default_rng(1)
+    plane = np.stack([rng.uniform(-2, 2, n), rng.uniform(-2, 2, n), rng.normal(0, 0.002, n)], 1)
+    tilt = np.array([[1, 0, 0], [0, np.cos(0.4), -np.sin(0.4)], [0, np.sin(0.4), np.cos(0.4)]])
+    local = (plane @ tilt.T + [0.3, -0.2, 1.5]).astype(np.float32)
+    points.data.attributes["position"].data.foreach_set("vector", local.ravel())
+    points.data.update()
+    bpy.context.view_layer.objects.active = points
+    assert bpy.ops.worldmirror.align_to_floor() == {"FINISHED"}
+    world = np.array(points.matrix_world)
+    z = (local @ world[:3, :3].T + world[:3, 3])[:, 2]
+    assert np.median(np.abs(z)) < 0.01  # the floor now lies in z = 0
