@@ -27,13 +27,13 @@ def sincos_grid_embedding(height: int, width: int, channels: int, aspect: float,
     quarter = channels // 4
     omega = 1.0 / 100.0 ** (torch.arange(quarter, dtype=torch.float64, device=device) / quarter)
 
-    def embed(coords):  # [n] -> [n, 2*quarter]
+    def embed(coords):  # [n] -> [n, 2*quarter], cast per row before the (exact) broadcast to the grid
         angles = coords.double()[:, None] * omega[None]
-        return torch.cat([angles.sin(), angles.cos()], dim=-1)
+        return torch.cat([angles.sin(), angles.cos()], dim=-1).to(dtype)
 
-    ex = embed(xs)[None, :, :].expand(height, width, -1)
-    ey = embed(ys)[:, None, :].expand(height, width, -1)
-    return torch.cat([ex, ey], dim=-1).permute(2, 0, 1).to(dtype)
+    ex = embed(xs).T[:, None, :].expand(-1, height, -1)
+    ey = embed(ys).T[:, :, None].expand(-1, -1, width)
+    return torch.cat([ex, ey], dim=0)
 
 
 def add_pos_embed(x: torch.Tensor, aspect: float, ratio: float = 0.1) -> torch.Tensor:
