@@ -130,3 +130,23 @@ def test_result_files_round_trip_without_torch(model, tmp_path):
     np.testing.assert_array_equal(back.points, r.points)
     np.testing.assert_array_equal(back.mask, r.mask)
     assert back.info["alignment"]["method"] == r.info["alignment"]["method"]
+
+
+def test_colmap_export_of_names_with_spaces(model, tmp_path):
+    import cv2
+    import pycolmap
+
+    from wm_core.inputs import load_views
+    from wm_core.output import write_outputs
+
+    for i, image in enumerate(IMAGES[:2]):
+        cv2.imwrite(str(tmp_path / f"my photo {i}.png"), (image * 255).astype(np.uint8))
+    views = load_views(tmp_path)
+    r = reconstruct(views, model=model)
+    out = tmp_path / "out"
+    out.mkdir()
+    write_outputs(r, out, ["colmap"], original_images=views.images)
+    assert sorted(p.name for p in (out / "colmap" / "images").iterdir()) == ["my_photo_0.png", "my_photo_1.png"]
+    model_read = pycolmap.Reconstruction(str(out / "colmap" / "sparse" / "0"))
+    assert sorted(im.name for im in model_read.images.values()) == ["my_photo_0.png", "my_photo_1.png"]
+    assert model_read.num_points3D() == int(r.mask.sum())

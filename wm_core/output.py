@@ -15,6 +15,7 @@ Folder layout (``formats`` picks the optional parts; ``result.npz``/``result.jso
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import cv2
@@ -60,7 +61,7 @@ def write_outputs(recon: Reconstruction, directory: Path, formats=FORMATS, origi
             raise ValueError("the COLMAP export needs the original images")
         image_dir = directory / "colmap" / "images"
         image_dir.mkdir(parents=True, exist_ok=True)
-        colmap_names = [s + ".png" for s in stems]
+        colmap_names = [re.sub(r"\s", "_", s) + ".png" for s in stems]  # COLMAP's text format splits on spaces
         for name, image in zip(colmap_names, original_images):
             bgr = np.round(np.clip(image, 0, 1)[..., ::-1] * 255).astype(np.uint8)
             if not cv2.imwrite(str(image_dir / name), bgr):
