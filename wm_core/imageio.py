@@ -11,7 +11,6 @@ from __future__ import annotations
 import io
 import math
 import os
-import re
 import struct
 import warnings
 from pathlib import Path
@@ -23,9 +22,8 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from PIL import Image, TiffImagePlugin  # noqa: E402
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff", ".exr")
-VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".gif")
-DEPTH_SUFFIXES = (".npy", ".png", ".exr")
+from .formats import DEPTH_SUFFIXES, IMAGE_SUFFIXES, VIDEO_SUFFIXES, natural_key  # noqa: F401 (re-exported)
+
 MAX_IMAGE_PIXELS = 150_000_000
 MAX_IMAGE_SIDE = 32768
 
@@ -36,11 +34,6 @@ _PILLOW_FORMATS = ("PNG", "JPEG", "MPO", "WEBP", "BMP")
 
 class InputFileError(ValueError):
     """An input file is missing, unreadable, damaged, too large or not in an accepted format."""
-
-
-def natural_key(name: str) -> tuple:
-    """Sort key putting "frame2" before "frame10" (digit runs compare as numbers, text caselessly)."""
-    return tuple(int(part) if i % 2 else part.casefold() for i, part in enumerate(re.split(r"([0-9]+)", name)))
 
 
 def _check_suffix(path: Path, suffixes: tuple[str, ...], kind: str) -> None:

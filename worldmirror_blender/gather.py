@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import bpy
 
 from .build.cameras import animated_camera_priors, camera_priors
-from .core import exporters
+from .core import exporters, formats
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff", ".exr")
-VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".gif")
+IMAGE_SUFFIXES = formats.IMAGE_SUFFIXES
+natural_key = formats.natural_key
 
 
 class GatherError(ValueError):
@@ -29,10 +28,6 @@ class Job:
     video_frames: range | None = None
     clip_path: str | None = None
     camera_objects: list = field(default_factory=list)
-
-
-def natural_key(text: str):
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", text)]
 
 
 def _frame_filter(settings, frames):

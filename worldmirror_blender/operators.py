@@ -38,15 +38,12 @@ def remove_reconstruction(root) -> None:
         for obj in list(child.objects):
             data, action = obj.data, obj.animation_data.action if obj.animation_data else None
             bpy.data.objects.remove(obj)
-            for block, pool in ((data, None), (action, bpy.data.actions)):
-                if block is not None and block.users == 0:
-                    (pool or _pool_of(block)).remove(block)
+            pools = {bpy.types.Mesh: bpy.data.meshes, bpy.types.Camera: bpy.data.cameras, bpy.types.Action: bpy.data.actions}
+            for block in (data, action):
+                if block is not None and block.users == 0 and type(block) in pools:
+                    pools[type(block)].remove(block)
     for child in list(collection.children_recursive) + [collection]:
         bpy.data.collections.remove(child)
-
-
-def _pool_of(block):
-    return {bpy.types.Mesh: bpy.data.meshes, bpy.types.Camera: bpy.data.cameras}.get(type(block), bpy.data.meshes)
 
 
 class _Run:

@@ -22,7 +22,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
-from ..core import reconstruction
+from ..core import formats, reconstruction
 from .cameras import create_shot_camera, create_view_camera
 from .depth_meshes import create_depth_mesh
 from .gaussians import create_gaussians
@@ -71,8 +71,7 @@ def _parent(obj, root):
 
 
 def _source_image(path: str | None) -> str | None:
-    return path if path and Path(path).is_file() and Path(path).suffix.lower() in (
-        ".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff", ".bmp", ".webp") else None
+    return path if path and Path(path).is_file() and Path(path).suffix.lower() in formats.IMAGE_SUFFIXES else None
 
 
 def import_reconstruction(context, result_dir: Path, name: str, options: ImportOptions = ImportOptions()):
