@@ -212,10 +212,10 @@ def validate_config(cfg: WorldMirrorConfig) -> None:
     head_dim = cfg.embed_dim // agg.num_heads
     if agg.rope_freq > 0 and head_dim % 4:
         raise ConfigError(f"2-D RoPE needs a head dim divisible by 4, got {head_dim}")
-    if len(agg.intermediate_idxs) != 4 or not all(0 <= i < agg.depth for i in agg.intermediate_idxs):
-        raise ConfigError(
-            f"aggregator.intermediate_idxs must be 4 block indices in [0, {agg.depth}), got {list(agg.intermediate_idxs)}"
-        )
+    idxs = list(agg.intermediate_idxs)
+    if len(idxs) != 4 or idxs != sorted(set(idxs)) or not all(0 <= i < agg.depth for i in idxs):
+        raise ConfigError(f"aggregator.intermediate_idxs must be 4 increasing block indices in [0, {agg.depth}), "
+                          f"got {idxs}")
     if (2 * cfg.embed_dim) % cfg.camera_head.num_heads:
         raise ConfigError(f"camera head width {2 * cfg.embed_dim} is not divisible by camera_head.num_heads")
     for name, section in (("dpt", cfg.dpt), ("gs_dpt", cfg.gs_dpt)):

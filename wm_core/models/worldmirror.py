@@ -131,6 +131,7 @@ class WorldMirror(nn.Module):
           ``merge_gaussians=False`` one Gaussian per pixel in (view, row, column) order, plus the
           merge ``weights [N]``
 
+        In training mode ``camera_steps`` (the camera vector after each refinement step) is added.
         ``progress(stage, fraction)``, if given, is called as stages start: "encoding", "heads"
         (fraction = heads done / heads), "merging".
         """
@@ -146,7 +147,10 @@ class WorldMirror(nn.Module):
         out = {}
         if self.config.enable_cam:
             report("heads", 0.0)
-            out["camera_params"] = self.cam_head(token_list[-1])[-1]
+            steps = self.cam_head(token_list[-1])
+            out["camera_params"] = steps[-1]
+            if self.training:  # every refinement step, for the camera loss
+                out["camera_steps"] = steps
             out["camera_poses"], out["camera_intrs"] = camera_params_to_matrices(out["camera_params"], H, W)
         for done, (name, key) in enumerate(dense):
             report("heads", done / len(dense))

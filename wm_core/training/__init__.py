@@ -1,0 +1,1 @@
+"""Training-time utilities (a differentiable Gaussian rasteriser in plain PyTorch: ``rasterizer``)."""
