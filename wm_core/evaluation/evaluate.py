@@ -1,0 +1,169 @@
+"""``python -m wm_core eval``: the paper's metrics on a dataset in the layout of
+wm_core/training/data.py (e.g. the held-out split of tools/synth.py), through ``wm_core.reconstruct``,
+without priors and with each prior, next to trivial baselines.
+
+Per scene, ``--views`` frames evenly spread over the scene are reconstructed. Scoring: cameras on
+the model's PREDICTED cameras (pose_output "aligned", intrinsics "predicted" — never the returned
+priors): RRA/RTA/AUC@30 over all pairs, ATE and RPE after a Sim(3) alignment; depth per frame
+after the official L1-IRLS scale alignment (AbsRel, δ<1.25); normals in the camera frame (mean,
+median, % under 11.25/22.5/30°); point maps after Umeyama + ICP (accuracy, completeness).
+Baselines: a flat plane at the median depth (constant depth, aligned the same way), identity
+poses, constant fronto-parallel normals (0, 0, -1). Writes ``metrics.json``, ``metrics.md`` and one
+bar chart per metric (``plots/<metric>.png``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..imageio import read_image
+from ..preprocess import resample_depth, view_transform
+from ..training.data import frame_count, scene_dirs
+from . import metrics
+
+PRIOR_SETS = {"none": {}, "pose": {"poses": True}, "depth": {"depth": True}, "intrinsics": {"intrinsics": True},
+              "all": {"poses": True, "depth": True, "intrinsics": True}}
+REPORTED = ("auc30", "rra15", "rta15", "ate", "rpe_trans", "abs_rel", "delta_1_25", "normal_mean", "normal_median",
+            "normal_11_25", "normal_22_5", "normal_30", "acc", "comp")
+LOWER_IS_BETTER = {"ate", "rpe_trans", "abs_rel", "normal_mean", "normal_median", "acc", "comp"}
+
+
+def load_scene(scene: Path, views: int) -> dict:
+    frames = np.unique(np.linspace(0, frame_count(scene) - 1, views).round().astype(int))
+    cams = [np.load(scene / f"{f:06d}_cam.npz") for f in frames]
+    normal = lambda f: np.load(scene / f"{f:06d}_normal.npy") if (scene / f"{f:06d}_normal.npy").is_file() else None
+    return {"images": [read_image(scene / f"{f:06d}_rgb.png") for f in frames],
+            "depth": [np.load(scene / f"{f:06d}_depth.npy") for f in frames],
+            "normals": [normal(f) for f in frames],
+            "K": np.stack([c["intrinsics"] for c in cams]), "c2w": np.stack([c["pose"] for c in cams])}
+
+
+def _gt_on_grid(recon, gt_maps, channels: int):
+    out = []
+    for i, m in enumerate(gt_maps):
+        w, h = (int(v) for v in recon.original_sizes[i])
+        tf = view_transform(w, h, recon.processed_size, recon.info["options"]["mode"], recon.info["options"]["target_size"])
+        m = m[..., None] if channels == 1 else m
+        out.append(np.stack([resample_depth(m[..., c], tf, w, h) for c in range(channels)], axis=-1))
+    return np.stack(out)
+
+
+def score(recon, gt: dict, pred_depth=None, pred_c2w=None, pred_normals=None) -> dict:
+    """Every reported metric of one scene for a reconstruction (or baseline overrides)."""
+    depth_gt = _gt_on_grid(recon, gt["depth"], 1)[..., 0]
+    pred_depth = recon.depth if pred_depth is None else pred_depth
+    pred_c2w = recon.c2w if pred_c2w is None else pred_c2w
+    pred_normals = recon.normals_cam if pred_normals is None else pred_normals
+    rot, trans = metrics.relative_pose_errors(pred_c2w, gt["c2w"])
+    accuracy = metrics.rra_rta(rot, trans, thresholds=(15,))
+    out = {"auc30": metrics.pose_auc(rot, trans, 30), "rra15": accuracy["rra@15"], "rta15": accuracy["rta@15"],
+           "ate": metrics.ate(pred_c2w, gt["c2w"]), "rpe_trans": metrics.rpe(pred_c2w, gt["c2w"])[0]}
+    d = [metrics.depth_metrics(p, g, align="irls") for p, g in zip(pred_depth, depth_gt)]
+    out["abs_rel"] = float(np.nanmean([x["abs_rel"] for x in d]))
+    out["delta_1_25"] = float(np.nanmean([x["delta_1_25"] for x in d]))
+    if all(n is not None for n in gt["normals"]):
+        normals_gt = _gt_on_grid(recon, gt["normals"], 3)
+        n = [metrics.normal_metrics(p, g) for p, g in zip(pred_normals, normals_gt)]
+        for key, name in (("mean", "normal_mean"), ("median", "normal_median"), ("pct_11_25", "normal_11_25"),
+                          ("pct_22_5", "normal_22_5"), ("pct_30", "normal_30")):
+            out[name] = float(np.nanmean([x[key] for x in n]))
+    return out
+
+
+def _points_metrics(recon, gt) -> dict:
+    depth_gt = _gt_on_grid(recon, gt["depth"], 1)[..., 0]
+    valid = (depth_gt > 0) & recon.mask
+    W, H = recon.processed_size
+    v, u = np.mgrid[0:H, 0:W] + 0.5
+    gt_pts = []
+    for i in range(len(depth_gt)):
+        sx, sy, tx, ty = recon.transforms[i]
+        K = np.array([[sx, 0, tx], [0, sy, ty], [0, 0, 1.0]]) @ gt["K"][i]  # GT K on the processed grid
+        rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+        cam = (rays * depth_gt[i].ravel()).T
+        gt_pts.append(cam @ gt["c2w"][i][:3, :3].T + gt["c2w"][i][:3, 3])
+    gt_pts = np.concatenate(gt_pts)[valid.ravel()]
+    pred = recon.points[valid].astype(np.float64)
+    if len(pred) < 10:
+        return {"acc": np.nan, "comp": np.nan}
+    pick = np.random.default_rng(0).choice(len(pred), min(len(pred), 20000), replace=False)
+    aligned = metrics.align_points(pred[pick], gt_pts[pick])
+    ac = metrics.pointmap_accuracy_completeness(aligned, gt_pts[pick])
+    return {"acc": ac["acc_mean"], "comp": ac["comp_mean"]}
+
+
+def evaluate(data_root: Path, split: str, model, views: int = 4, max_scenes: int | None = None,
+             prior_sets=tuple(PRIOR_SETS), target_size: int = 252, device: str = "cpu") -> dict:
+    """Mean metrics per configuration ("none", "pose", ..., plus "baseline") over the scenes of a split."""
+    from ..reconstruct import get_model, reconstruct, resolve_device
+
+    net = get_model(model, resolve_device(device), "fp32")
+    scenes = scene_dirs(data_root, split)[:max_scenes]
+    rows: dict = {name: [] for name in (*prior_sets, "baseline")}
+    for scene in scenes:
+        gt = load_scene(scene, views)
+        for name in prior_sets:
+            use = PRIOR_SETS[name]
+            recon = reconstruct(gt["images"], model=net, target_size=target_size, pose_output="aligned",
+                                intrinsics_output="predicted", poses=gt["c2w"] if use.get("poses") else None,
+                                intrinsics=gt["K"] if use.get("intrinsics") else None,
+                                depth=gt["depth"] if use.get("depth") else None)
+            rows[name].append({**score(recon, gt), **_points_metrics(recon, gt)})
+            if name == prior_sets[0]:
+                flat = np.ones_like(recon.depth)  # a plane at the median depth, once aligned per frame
+                identity = np.tile(np.eye(4), (len(recon.names), 1, 1))
+                identity[:, :3, 3] = np.arange(len(recon.names))[:, None] * 1e-3  # distinct centres for ATE
+                fronto = np.broadcast_to([0.0, 0.0, -1.0], recon.normals_cam.shape)
+                rows["baseline"].append(score(recon, gt, pred_depth=flat, pred_c2w=identity, pred_normals=fronto))
+    return {name: {k: float(np.nanmean([r[k] for r in rs if k in r])) for k in REPORTED if any(k in r for r in rs)}
+            for name, rs in rows.items() if rs}
+
+
+def write_report(results: dict, out: Path) -> None:
+    """metrics.json, metrics.md (a table, best value per metric in bold) and plots/<metric>.png."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(results, indent=1))
+    names = list(results)
+    keys = [k for k in REPORTED if any(k in results[n] for n in names)]
+    lines = ["| metric | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
+    for k in keys:
+        values = [results[n].get(k, np.nan) for n in names]
+        best = np.nanargmin(values) if k in LOWER_IS_BETTER else np.nanargmax(values)
+        cells = [(f"**{v:.4g}**" if i == best else f"{v:.4g}") for i, v in enumerate(values)]
+        lines.append(f"| {k}{' ↓' if k in LOWER_IS_BETTER else ' ↑'} | " + " | ".join(cells) + " |")
+    (out / "metrics.md").write_text("\n".join(lines) + "\n")
+    (out / "plots").mkdir(exist_ok=True)
+    for k in keys:
+        fig, ax = plt.subplots(figsize=(5, 3))
+        ax.bar(names, [results[n].get(k, np.nan) for n in names], color="#4a7ab5")
+        ax.set_title(f"{k} ({'lower' if k in LOWER_IS_BETTER else 'higher'} is better)")
+        fig.tight_layout()
+        fig.savefig(out / "plots" / f"{k}.png", dpi=90)
+        plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m wm_core eval", description=__doc__.splitlines()[0])
+    p.add_argument("--data", type=Path, required=True, help="dataset root (layout of wm_core/training/data.py)")
+    p.add_argument("--split", default="test", help="split folder (default: the held-out 'test')")
+    p.add_argument("--model", required=True, help="checkpoint folder or hub id")
+    p.add_argument("--out", type=Path, required=True, help="report folder")
+    p.add_argument("--views", type=int, default=4, help="views per scene (default 4)")
+    p.add_argument("--max-scenes", type=int, help="evaluate at most this many scenes")
+    p.add_argument("--size", type=int, default=252, help="model input width (multiple of 14; default 252)")
+    p.add_argument("--priors", nargs="+", choices=list(PRIOR_SETS), default=list(PRIOR_SETS),
+                   help="prior configurations to run (default all)")
+    args = p.parse_args(argv)
+    results = evaluate(args.data, args.split, args.model, args.views, args.max_scenes, tuple(args.priors), args.size)
+    write_report(results, args.out)
+    print((args.out / "metrics.md").read_text())
+    return 0
