@@ -8,7 +8,8 @@ Conventions shared by every function:
 * Angles are returned in **degrees**; distances in the units of the GT (after any alignment the
   prediction is expressed in GT units).
 * Similarities map ``x -> scale * R @ x + t``.
-* Nearest neighbours are exact (chunked brute force, no KD-tree); fine up to ~1e5 points a side.
+* Nearest neighbours are exact: chunked brute force for small clouds, else a uniform-grid search
+  with a brute-force fallback (no KD-tree, no scipy); ~1 s for 5e4 x 5e4 surface points.
 """
 
 from __future__ import annotations
@@ -75,25 +76,131 @@ def umeyama_sim3(src, dst, with_scale: bool = True):
     return scale, R, t
 
 
-def nearest_neighbors(query, ref, chunk_elems: int = 1 << 23):
-    """Exact Euclidean nearest neighbour in ``ref`` [M, 3] of every ``query`` [N, 3] point.
-
-    Chunked brute force: candidates from ``‖q‖² + ‖r‖² - 2 q·r`` (float64, both sets centred on
-    the ref mean), then the distance to the chosen point recomputed directly. ``chunk_elems``
-    bounds the size of one N_chunk x M distance block. Returns (dist [N], index [N]).
-    """
-    query, ref = _points(query, "query"), _points(ref, "ref")
+def _nn_brute(query, ref, chunk_elems):
+    """Chunked brute force: candidates from ``‖r‖² - 2 q·r`` (both sets centred on the ref
+    mean), then the distance to the chosen point recomputed directly."""
     centre = ref.mean(0)
     q, r = query - centre, ref - centre
     r2 = (r ** 2).sum(1)
     step = max(1, int(chunk_elems) // len(r))
     idx = np.empty(len(q), dtype=np.int64)
     for a in range(0, len(q), step):
-        qc = q[a:a + step]
-        d2 = r2[None, :] - 2.0 * (qc @ r.T)      # + ‖q‖², constant per row: irrelevant to argmin
+        d2 = r2[None, :] - 2.0 * (q[a:a + step] @ r.T)   # + ‖q‖², constant per row
         idx[a:a + step] = np.argmin(d2, axis=1)
-    dist = np.linalg.norm(q - r[idx], axis=1)
-    return dist, idx
+    return np.linalg.norm(q - r[idx], axis=1), idx
+
+
+_OFFSETS = np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij")).reshape(3, -1).T
+_BRUTE_FORCE_PAIRS = 1 << 22      # below N·M = this, brute force outright (tests lower it)
+_GRID_MIN_REF = 64                # and for tiny or point-like ref clouds
+
+
+def _use_grid(n, ref):
+    return n * len(ref) >= _BRUTE_FORCE_PAIRS and len(ref) >= _GRID_MIN_REF \
+        and float(np.ptp(ref, axis=0).max()) > 0
+
+
+class _NNIndex:
+    """Exact nearest neighbours in a fixed ref cloud [M, 3] (reused across ICP iterations).
+
+    Uniform grids of cell size h (2x the median point spacing of ref, then x4 per level): a query
+    whose best candidate among the 27 cells around its own is within h is exact, since any point
+    closer than h lies in those cells. Unresolved queries go to the next level, or to brute
+    force once a grid would test more pairs than brute force would.
+    """
+
+    def __init__(self, ref, chunk_elems=1 << 22):
+        self.ref, self.chunk = ref, int(chunk_elems)
+        self.origin = ref.min(0)
+        extent = float((ref.max(0) - self.origin).max())
+        sample = ref[:: max(1, len(ref) // 256)][:256]          # len(ref) >= _GRID_MIN_REF
+        spacing = float(np.sqrt(np.median([np.partition(((x - ref) ** 2).sum(1), 1)[1]
+                                           for x in sample])))
+        if not spacing > 0:
+            spacing = extent / max(len(ref), 1) ** (1 / 3)
+        self.h0 = max(2.0 * spacing, extent / 2.0 ** 20, 1e-300)
+        self.levels = {}
+
+    def _level(self, h):
+        if h not in self.levels:
+            cells = np.floor((self.ref - self.origin) / h).astype(np.int64)
+            dims = cells.max(0) + 1
+            key = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+            order = np.argsort(key, kind="stable")
+            uk, start, cnt = np.unique(key[order], return_index=True, return_counts=True)
+            self.levels[h] = (dims, order, uk, start, cnt)
+        return self.levels[h]
+
+    def _candidates(self, q, h):
+        dims, order, uk, start, cnt = self._level(h)
+        c = np.floor(np.clip((q - self.origin) / h, -2, dims + 1)).astype(np.int64)
+        nb = c[:, None, :] + _OFFSETS[None]                         # [n, 27, 3]
+        inside = ((nb >= 0) & (nb < dims)).all(-1)
+        key = np.where(inside, (nb[..., 0] * dims[1] + nb[..., 1]) * dims[2] + nb[..., 2], -1)
+        pos = np.minimum(np.searchsorted(uk, key), len(uk) - 1)
+        hit = inside & (uk[pos] == key)
+        return np.where(hit, cnt[pos], 0), start[pos], order
+
+    def _query_grid(self, q, n_c, s_c, order):
+        d = np.full(len(q), np.inf)
+        idx = np.full(len(q), -1, dtype=np.int64)
+        per_q = n_c.sum(1)
+        cum = np.cumsum(per_q)
+        a = 0
+        while a < len(q):
+            limit = (cum[a - 1] if a else 0) + self.chunk
+            b = max(a + 1, int(np.searchsorted(cum, limit, "right")))
+            nc, sc, pq = n_c[a:b].ravel(), s_c[a:b].ravel(), per_q[a:b]
+            total = int(nc.sum())
+            if total:
+                within = np.arange(total) - np.repeat(np.cumsum(nc) - nc, nc)
+                refpos = order[np.repeat(sc, nc) + within]
+                qid = np.repeat(np.arange(b - a), pq)
+                d2 = ((q[a:b][qid] - self.ref[refpos]) ** 2).sum(1)
+                has = pq > 0
+                mins = np.minimum.reduceat(d2, (np.cumsum(pq) - pq)[has])
+                hits = np.flatnonzero(d2 == np.repeat(mins, pq[has]))
+                qs, first = np.unique(qid[hits], return_index=True)
+                d[a + qs] = np.sqrt(mins)
+                idx[a + qs] = refpos[hits[first]]
+            a = b
+        return d, idx
+
+    def query(self, q, max_dist=np.inf):
+        """(dist [n], index [n]); with a finite max_dist, points farther than it may come back as
+        (inf, -1) instead of their exact neighbour."""
+        d = np.full(len(q), np.inf)
+        idx = np.full(len(q), -1, dtype=np.int64)
+        todo = np.arange(len(q))
+        h = self.h0
+        while todo.size:
+            n_c, s_c, order = self._candidates(q[todo], h)
+            if n_c.sum() > todo.size * len(self.ref) // 2:           # no better than brute force
+                break
+            dd, ii = self._query_grid(q[todo], n_c, s_c, order)
+            ok = dd <= h
+            d[todo[ok]], idx[todo[ok]] = dd[ok], ii[ok]
+            todo = todo[~ok]
+            if h >= max_dist:                                        # the rest are beyond it
+                return d, idx
+            h *= 4.0
+        if todo.size:
+            d[todo], idx[todo] = _nn_brute(q[todo], self.ref, self.chunk)
+        return d, idx
+
+
+def nearest_neighbors(query, ref, chunk_elems: int = 1 << 22):
+    """Exact Euclidean nearest neighbour in ``ref`` [M, 3] of every ``query`` [N, 3] point.
+
+    Small problems (N·M < 4M pairs, M < 64) use chunked brute force; larger ones a grid search
+    that is exact (see ``_NNIndex``) and falls back to brute force for far-away queries.
+    ``chunk_elems`` bounds the candidate pairs held at once. Returns (dist [N], index [N]);
+    among equidistant neighbours any one may be returned.
+    """
+    query, ref = _points(query, "query"), _points(ref, "ref")
+    if not _use_grid(len(query), ref):
+        return _nn_brute(query, ref, chunk_elems)
+    return _NNIndex(ref, chunk_elems).query(query)
 
 
 def icp_point_to_point(src, dst, threshold: float, max_iter: int = 30,
@@ -102,16 +209,17 @@ def icp_point_to_point(src, dst, threshold: float, max_iter: int = 30,
 
     Each iteration pairs every transformed src point with its nearest dst point, keeps pairs
     closer than ``threshold`` (GT units), and refits a rigid transform (Umeyama, no scale) on
-    them; it stops after ``max_iter`` iterations, when fewer than 3 pairs are kept, or when fitness (kept
-    fraction) and inlier RMSE both change by less than the relative_* tolerances (as Open3D's
+    them; it stops after ``max_iter`` updates, when fewer than 3 pairs are kept, or when fitness
+    (kept fraction) and inlier RMSE both change by less than the relative_* tolerances (Open3D's
     defaults: 30, 1e-6, 1e-6). Returns the 4x4 transform T (``dst ≈ T[:3, :3] @ src + T[:3, 3]``).
     """
     src, dst = _points(src, "src"), _points(dst, "dst")
     T = np.eye(4)
     cur = src.copy()
     prev = None
+    index = _NNIndex(dst) if _use_grid(len(src), dst) else None
     for _ in range(int(max_iter)):
-        dist, idx = nearest_neighbors(cur, dst)
+        dist, idx = index.query(cur, threshold) if index else _nn_brute(cur, dst, 1 << 22)
         keep = dist < threshold
         if keep.sum() < 3:
             break
@@ -206,10 +314,11 @@ def relative_pose_errors(pred_c2w, gt_c2w):
     """Pairwise relative-pose errors as the official RealEstate10K protocol (SPEC §13).
 
     For every pair i < j (order of ``itertools.combinations``: (0,1), (0,2), ..., P = S(S-1)/2)
-    the relative pose of world-to-camera matrices ``T_j · T_i⁻¹`` (camera i -> camera j) is formed
-    for pred and GT. Rotation error = ``arccos(1 - 2 (1 - <q_pred, q_gt>²))`` (= the angle of
-    R_gtᵀ R_pred; argument clipped to [-1, 1]). Translation error = angle between the unit
-    relative translations, folded ``min(e, 180 - e)`` (scale- and sign-free); a zero-length
+    the relative pose of world-to-camera matrices ``T_j · T_i⁻¹`` (camera i -> camera j; w2c by
+    the closed-form rigid inverse) is formed for pred and GT. Rotation error =
+    ``arccos(1 - 2 (1 - <q_pred, q_gt>²))`` (= the angle of R_gtᵀ R_pred; argument clipped to
+    [-1, 1]; arccos near 1 leaves ~1e-6° of round-off). Translation error = angle between the
+    unit relative translations, folded ``min(e, 180 - e)`` (scale- and sign-free); a zero-length
     translation counts as 90°, a non-finite one as 1e6 (as the official eps / default error).
     Returns (rot_err_deg [P], trans_err_deg [P]).
     """
