@@ -1,6 +1,6 @@
 """Multi-view training samples from a dataset in this project's layout (what tools/synth.py writes):
 
-    ROOT/<split>/index.json                 {"scenes": [<scene id>, ...]}
+    ROOT/<split>/index.json                 {"scenes": [<scene id> or {"id": <scene id>, ...}, ...]}
     ROOT/<split>/<scene>/{i:06d}_rgb.png     8-bit sRGB
     ROOT/<split>/<scene>/{i:06d}_depth.npy   float32 [H, W] z-depth, 0 = invalid
     ROOT/<split>/<scene>/{i:06d}_normal.npy  float32 [H, W, 3] camera-frame unit normals (optional)
@@ -39,7 +39,7 @@ def scene_dirs(root: Path, split: str) -> list[Path]:
     index = folder / "index.json"
     if not index.is_file():
         raise FileNotFoundError(f"{index}: no dataset index; expected the layout of wm_core/training/data.py")
-    return [folder / s for s in json.loads(index.read_text())["scenes"]]
+    return [folder / (s["id"] if isinstance(s, dict) else s) for s in json.loads(index.read_text())["scenes"]]
 
 
 def frame_count(scene: Path) -> int:

@@ -1,0 +1,455 @@
+"""Procedural multi-view dataset generator: random textured scenes rendered with Cycles (CPU),
+with exact z-depth, camera-frame normals and cameras per view.
+
+Run:  tools/blender -b --python-exit-code 1 --python tools/synth.py -- --out DATA_DIR
+          --scenes N --views V --seed S [--split train|test] [--width 256 --height 192 --samples 4]
+
+Seed spaces: scene k (0 <= k < 1000) of a run with --seed S (0 <= S < 10**6) is built from the
+integer seed S*1000 + k for --split train and TEST_SEED_OFFSET + S*1000 + k (TEST_SEED_OFFSET =
+10**9) for --split test, so the held-out split never shares a scene with training data. One
+numpy Generator per scene seed decides everything (scene, lights, lens, trajectory), and the
+scene seed is also Cycles' sampling seed: the same seed gives the same files.
+
+Layout, under DATA_DIR/<split>/:
+  index.json                     {"split", "seed", "width", "height", "views", "scenes": [...]}
+  <scene_id>/scene.json          seed, kind (room|open), trajectory, size, view count, lens
+  <scene_id>/{i:06d}_rgb.png     8-bit sRGB ("Standard" view transform, no tone curve)
+  <scene_id>/{i:06d}_depth.npy   float32 [H,W] z-depth along the optical axis (metres), 0 = sky
+  <scene_id>/{i:06d}_normal.npy  float32 [H,W,3] unit normals, camera frame, OpenCV axes (x
+                                 right, y down, z forward); zeros where invalid (sky, and pixels
+                                 whose antialiased normal mixes surfaces, |mean| < 0.99)
+  <scene_id>/{i:06d}_cam.npz     intrinsics (3x3 K, pixels, pixel (i,j) covers [i,i+1]x[j,j+1])
+                                 and pose (4x4 camera-to-world, OpenCV axes)
+
+Depth is Cycles' Depth pass, which is the distance to the camera plane (checked against a plane
+at a known distance) taken from the first sample, which lies at the pixel centre (not averaged).
+The Normal pass is world space and averaged over the pixel filter like colour.
+"""
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import bpy
+import numpy as np
+from mathutils import Euler, Matrix, Vector
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo root, for the add-on
+from worldmirror_blender.camera_math import K_from_camera_settings, cv_from_blender  # noqa: E402
+
+TEST_SEED_OFFSET = 10**9
+SCENES_PER_SEED = 1000
+TEXTURES = ("Noise", "Voronoi", "Checker", "Wave", "Brick", "Magic")
+SHAPES = ("cube", "sphere", "cylinder", "cone", "torus", "monkey")
+TRAJECTORIES = ("orbit", "walk", "handheld", "forward")
+SKY_DEPTH = 1e9  # Cycles writes 1e10 where a ray hits nothing
+CAMERA_MARGIN = 0.3  # metres between a camera and any object's bounding box or a room wall
+
+
+def scene_seed(split, seed, index):
+    """The integer seed of scene `index` of a run (see the module docstring)."""
+    return (0 if split == "train" else TEST_SEED_OFFSET) + seed * SCENES_PER_SEED + index
+
+
+def random_color(rng, low=0.05, high=0.85):
+    """A random linear RGBA colour."""
+    return (*rng.uniform(low, high, 3), 1.0)
+
+
+def textured_material(rng, name, scale=1.0):
+    """A Principled material coloured by a random procedural texture in object coordinates
+    (`scale` is the pattern frequency per metre) mapped through a two-colour ramp."""
+    material = bpy.data.materials.new(name)
+    nodes, links = material.node_tree.nodes, material.node_tree.links
+    bsdf = nodes["Principled BSDF"]
+    bsdf.inputs["Roughness"].default_value = rng.uniform(0.3, 0.9)
+    kind = TEXTURES[rng.integers(len(TEXTURES))]
+    texture = nodes.new(f"ShaderNodeTex{kind}")
+    texture.inputs["Scale"].default_value = scale * rng.uniform(0.5, 3.0)
+    if kind in ("Noise", "Wave"):
+        texture.inputs["Distortion"].default_value = rng.uniform(0.0, 4.0)
+    links.new(nodes.new("ShaderNodeTexCoord").outputs["Object"], texture.inputs["Vector"])
+    ramp = nodes.new("ShaderNodeValToRGB")
+    for element in ramp.color_ramp.elements:
+        element.color = random_color(rng)
+    links.new(texture.outputs["Fac" if kind != "Voronoi" else "Distance"], ramp.inputs["Fac"])
+    links.new(ramp.outputs["Color"], bsdf.inputs["Base Color"])
+    return material
+
+
+def add_plane(rng, name, size, location, rotation=(0.0, 0.0, 0.0)):
+    """A textured plane of size (x, y) metres."""
+    bpy.ops.mesh.primitive_plane_add(size=1.0, location=location, rotation=rotation)
+    plane = bpy.context.active_object
+    plane.name = name
+    plane.data.transform(Matrix.Diagonal((size[0], size[1], 1.0, 1.0)))  # metric object coords
+    plane.data.materials.append(textured_material(rng, name))
+    return plane
+
+
+def add_shape(rng, shape, size):
+    """A mesh primitive of about `size` metres, randomly stretched, smooth where curved."""
+    mesh = bpy.ops.mesh
+    {"cube": lambda: mesh.primitive_cube_add(size=1.0),
+     "sphere": lambda: mesh.primitive_uv_sphere_add(radius=0.5, segments=32, ring_count=16),
+     "cylinder": lambda: mesh.primitive_cylinder_add(radius=0.5, depth=1.0, vertices=32),
+     "cone": lambda: mesh.primitive_cone_add(radius1=0.5, depth=1.0, vertices=32),
+     "torus": lambda: mesh.primitive_torus_add(major_radius=0.35, minor_radius=0.15),
+     "monkey": lambda: mesh.primitive_monkey_add(size=1.0)}[shape]()
+    obj = bpy.context.active_object
+    obj.name = shape
+    obj.scale = size * rng.uniform(0.6, 1.4, 3)
+    bpy.ops.object.shade_smooth_by_angle(angle=math.radians(40))
+    obj.data.materials.append(textured_material(rng, shape, 2.0))
+    return obj
+
+
+def world_box(obj):
+    """(min, max) corners of an object's world-space bounding box, numpy [3] each."""
+    bpy.context.view_layer.update()
+    corners = np.array([obj.matrix_world @ Vector(c) for c in obj.bound_box])
+    return corners.min(0), corners.max(0)
+
+
+def add_objects(rng, half_extent, largest):
+    """4-12 objects of up to `largest` metres resting on the floor (z = 0) within |x|, |y| <
+    half_extent, footprints disjoint; some stacked on upright cubes or cylinders."""
+    objects, footprints, bases = [], [], []
+    for _ in range(rng.integers(4, 13)):
+        shape = SHAPES[rng.integers(len(SHAPES))]
+        obj = add_shape(rng, shape, rng.uniform(0.35, largest))
+        upright = rng.random() < 0.7
+        tilt = (0.0, 0.0) if upright else rng.uniform(-0.5, 0.5, 2)
+        obj.rotation_euler = Euler((*tilt, rng.uniform(0.0, 2 * math.pi)))
+        low, high = world_box(obj)
+        radius = 0.5 * np.linalg.norm(high[:2] - low[:2])
+        if bases and rng.random() < 0.3:  # stack, centred, on an upright cube or cylinder
+            base = bases.pop(rng.integers(len(bases)))
+            base_low, base_high = world_box(base)
+            xy, floor = 0.5 * (base_low[:2] + base_high[:2]), base_high[2]
+        else:
+            for _ in range(50):
+                xy = rng.uniform(-half_extent, half_extent, 2)
+                if all(np.linalg.norm(xy - c) > radius + r + 0.1 for c, r in footprints):
+                    break
+            else:
+                bpy.data.objects.remove(obj)
+                continue
+            footprints.append((xy, radius))
+            floor = 0.0
+            if upright and shape in ("cube", "cylinder"):
+                bases.append(obj)
+        centre = 0.5 * (low + high)
+        obj.location += Vector((*(xy - centre[:2]), floor - low[2]))
+        objects.append(obj)
+    return objects
+
+
+def add_light(rng, kind, location, energy, target=(0.0, 0.0, 0.0)):
+    """A light of a kind at a location, aimed at target, with a slightly tinted colour."""
+    bpy.ops.object.light_add(type=kind, location=location)
+    light = bpy.context.active_object
+    light.data.energy = energy
+    light.data.color = rng.uniform(0.8, 1.0, 3)
+    light.rotation_euler = (Vector(target) - light.location).to_track_quat("-Z", "Y").to_euler()
+    if kind == "AREA":
+        light.data.size = rng.uniform(0.5, 2.5)
+    return light
+
+
+def set_world(rng, strength):
+    """A uniform world (sky) colour."""
+    world = bpy.data.worlds.new("Sky")
+    background = world.node_tree.nodes["Background"]
+    background.inputs["Color"].default_value = random_color(rng, 0.2, 0.9)
+    background.inputs["Strength"].default_value = strength
+    bpy.context.scene.world = world
+
+
+def cluster(boxes):
+    """Centre (mean box centre, at half the mean top height) and xy radius of (min, max) boxes."""
+    centre = np.mean([0.5 * (low + high) for low, high in boxes], axis=0)
+    centre[2] = 0.5 * np.mean([high[2] for _, high in boxes])
+    radius = max(np.linalg.norm(0.5 * (low + high)[:2] - centre[:2])
+                 + 0.5 * np.linalg.norm((high - low)[:2]) for low, high in boxes)
+    return centre, radius
+
+
+def build_scene(rng):
+    """Build a room (a closed box seen from inside) or an open ground plane with objects and
+    lights. Returns a description: kind, size (x, y, z extent), objects, their world boxes and
+    centre, camera bounds and the cameras' typical distance from the centre (reach)."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    if rng.random() < 0.5:
+        hx, hy, height = rng.uniform(2.5, 5.0), rng.uniform(2.5, 5.0), rng.uniform(2.6, 3.6)
+        add_plane(rng, "floor", (2 * hx, 2 * hy), (0, 0, 0))
+        add_plane(rng, "ceiling", (2 * hx, 2 * hy), (0, 0, height), (math.pi, 0, 0))
+        for sign in (-1, 1):
+            add_plane(rng, "wall", (2 * hx, height), (0, sign * hy, height / 2),
+                      (math.pi / 2, 0, 0))
+            add_plane(rng, "wall", (height, 2 * hy), (sign * hx, 0, height / 2),
+                      (0, math.pi / 2, 0))
+        objects = add_objects(rng, min(hx, hy) - 1.2, 1.1)
+        for _ in range(rng.integers(1, 4)):
+            kind = "AREA" if rng.random() < 0.6 else "POINT"
+            location = (rng.uniform(-hx, hx) * 0.7, rng.uniform(-hy, hy) * 0.7, height - 0.2)
+            add_light(rng, kind, location, rng.uniform(40, 120) * hx * hy / 10)
+        set_world(rng, rng.uniform(0.05, 0.3))
+        bounds = np.array([[-hx, -hy, 0.0], [hx, hy, height]]) + [[CAMERA_MARGIN], [-CAMERA_MARGIN]]
+        boxes = [world_box(obj) for obj in objects]
+        return {"kind": "room", "size": [2 * hx, 2 * hy, height], "objects": objects,
+                "boxes": boxes, "centre": cluster(boxes)[0], "bounds": bounds,
+                "reach": min(hx, hy) - CAMERA_MARGIN}
+    spread = rng.uniform(1.5, 3.5)
+    add_plane(rng, "ground", (80.0, 80.0), (0, 0, 0))
+    objects = add_objects(rng, spread, 1.5)
+    sun = add_light(rng, "SUN", (0, 0, 10), rng.uniform(1.0, 2.5))
+    sun.rotation_euler = Euler((rng.uniform(0.2, 1.2), 0.0, rng.uniform(0, 2 * math.pi)))
+    for _ in range(rng.integers(0, 3)):
+        kind = "AREA" if rng.random() < 0.5 else "POINT"
+        location = (*rng.uniform(-spread - 2, spread + 2, 2), rng.uniform(2.0, 5.0))
+        add_light(rng, kind, location, rng.uniform(200, 1000))
+    set_world(rng, rng.uniform(0.2, 0.8))
+    bounds = np.array([[-30.0, -30.0, 0.3], [30.0, 30.0, 10.0]])
+    boxes = [world_box(obj) for obj in objects]
+    centre, radius = cluster(boxes)
+    return {"kind": "open", "size": [80.0, 80.0, 0.0], "objects": objects, "boxes": boxes,
+            "centre": centre, "bounds": bounds, "reach": radius + rng.uniform(1.0, 3.0)}
+
+
+def look_at(position, target):
+    """Blender camera matrix_world at position looking at target, image up towards +z."""
+    rotation = (Vector(target) - Vector(position)).to_track_quat("-Z", "Y").to_matrix()
+    return Matrix.Translation(Vector(position)) @ rotation.to_4x4()
+
+
+def smooth_noise(rng, t, amplitude):
+    """A smooth random signal over t in [0, 1] (two sinusoids), one column per amplitude."""
+    amplitude = np.atleast_1d(amplitude)
+    out = np.zeros((len(t), len(amplitude)))
+    for _ in range(2):
+        frequency = rng.uniform(0.5, 2.0, len(amplitude))
+        phase = rng.uniform(0, 2 * math.pi, len(amplitude))
+        out += 0.5 * amplitude * np.sin(2 * math.pi * frequency * t[:, None] + phase)
+    return out
+
+
+def sample_trajectory(rng, kind, scene, views):
+    """Blender camera matrices (world) of one trajectory of a kind around the scene centre."""
+    t = np.linspace(0.0, 1.0, views)
+    target = scene["centre"]
+    reach, room = scene["reach"], scene["kind"] == "room"
+    azimuth = rng.uniform(0, 2 * math.pi)
+    height = rng.uniform(1.2, 2.2) if room else rng.uniform(1.0, 3.0)
+    if kind == "orbit":
+        radius = rng.uniform(0.6, 1.0) * reach
+        span = min(rng.uniform(math.pi / 2, 2 * math.pi), math.radians(45) * max(views - 1, 1))
+        angles = azimuth + span * (t - 0.5) * rng.choice([-1, 1])
+        heights = height + smooth_noise(rng, t, 0.3)[:, 0]
+        return [look_at(target + [radius * math.cos(a), radius * math.sin(a), h - target[2]],
+                        target) for a, h in zip(angles, heights)]
+    direction = np.array([math.cos(azimuth), math.sin(azimuth), 0.0])
+    side = np.array([-direction[1], direction[0], 0.0])
+    if kind == "walk":  # from the edge towards the centre, looking ahead, with small yaw
+        start = target - reach * direction + rng.uniform(-0.15, 0.15) * reach * side
+        length = rng.uniform(0.2, 0.5) * reach
+        yaw = azimuth + smooth_noise(rng, t, math.radians(8))[:, 0]
+        pitch = rng.uniform(0, 15) if room else rng.uniform(12, 20)
+        eye = rng.uniform(1.4, 1.8)
+        poses = []
+        for s, y, (sway, bob) in zip(t, yaw, smooth_noise(rng, t, [0.3, 0.05])):
+            position = start + s * length * direction + sway * side
+            position[2] = eye + bob
+            rotation = Euler((math.radians(90 - pitch), 0.0, y - math.pi / 2)).to_matrix()
+            poses.append(Matrix.Translation(Vector(position)) @ rotation.to_4x4())
+        return poses
+    if kind == "handheld":  # a smooth drifting path looking at the target, with rotation jitter
+        anchor = target + rng.uniform(0.6, 1.0) * reach * direction
+        anchor[2] = height
+        drift = rng.uniform(-1, 1, 3) * [0.8, 0.8, 0.2]
+        path = anchor + np.outer(t - 0.5, drift) + smooth_noise(rng, t, [0.2, 0.2, 0.1])
+        jitter = smooth_noise(rng, t, [math.radians(4)] * 3)
+        return [look_at(p, target) @ Euler(j).to_matrix().to_4x4() for p, j in zip(path, jitter)]
+    start = target + rng.uniform(0.8, 1.0) * reach * direction  # forward: dolly in
+    start[2] = height
+    length = np.linalg.norm(target - start) * rng.uniform(0.25, 0.5)
+    start_pose = look_at(start, target + rng.uniform(-0.3, 0.3, 3))
+    forward = start_pose.to_3x3() @ Vector((0.0, 0.0, -1.0))
+    return [Matrix.Translation(forward * (s * length)) @ start_pose for s in t]
+
+
+def pixel_rays(K, width, height, c2w_cv, grid):
+    """World-space unit rays through a grid x grid*(H/W) lattice of pixel centres."""
+    u = np.linspace(0.5, width - 0.5, grid)
+    v = np.linspace(0.5, height - 0.5, max(2, grid * height // width))
+    u, v = np.meshgrid(u, v)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    rays = rays.reshape(-1, 3) @ c2w_cv[:3, :3].T
+    return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+def views_ok(scene_info, poses, K, width, height):
+    """Whether every camera is inside the camera bounds, clear of objects, and sees at least
+    60 % surfaces (not sky) and 4 % objects on a coarse grid of ray casts."""
+    scene = bpy.context.scene
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    low, high = scene_info["bounds"]
+    objects = set(obj.name for obj in scene_info["objects"])
+    for pose in poses:
+        position = np.array(pose.translation)
+        if np.any(position < low) or np.any(position > high):
+            return False
+        if any(np.all(position > a - CAMERA_MARGIN) and np.all(position < b + CAMERA_MARGIN)
+               for a, b in scene_info["boxes"]):
+            return False
+        rays = pixel_rays(K, width, height, cv_from_blender(pose), 24)
+        hits = [scene.ray_cast(depsgraph, Vector(position), Vector(ray)) for ray in rays]
+        if (np.mean([h[0] for h in hits]) < 0.6
+                or np.mean([h[0] and h[4].name in objects for h in hits]) < 0.04):
+            return False
+    return True
+
+
+def valid_trajectory(rng, scene_info, K, width, height, views, tries=100):
+    """(kind, poses) of the first trajectory passing views_ok: of a random kind, or if that kind
+    fails `tries` times, of the other kinds in random order."""
+    for kind in rng.permutation(TRAJECTORIES):
+        for _ in range(tries):
+            poses = sample_trajectory(rng, kind, scene_info, views)
+            if views_ok(scene_info, poses, K, width, height):
+                return str(kind), poses
+    raise RuntimeError(f"no valid trajectory in {tries} tries of each kind")
+
+
+def configure_render(scene, width, height, samples, seed, exr_dir):
+    """Cycles CPU without denoising and with few bounces (nothing is transparent or glass),
+    sRGB PNG output, and a compositor that writes the Depth and Normal passes to
+    exr_dir/depth.exr and exr_dir/normal.exr (float32; the PNG is written regardless)."""
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.samples = samples
+    scene.cycles.use_denoising = False
+    scene.cycles.seed = seed % 2**31
+    scene.cycles.use_animated_seed = False
+    scene.cycles.use_light_tree = False  # a handful of lights: cheaper without
+    scene.cycles.max_bounces, scene.cycles.diffuse_bounces, scene.cycles.glossy_bounces = 3, 2, 1
+    scene.cycles.transmission_bounces = scene.cycles.transparent_max_bounces = 0
+    scene.cycles.caustics_reflective = scene.cycles.caustics_refractive = False
+    scene.cycles.sample_clamp_indirect = 3.0
+    scene.render.resolution_x, scene.render.resolution_y = width, height
+    scene.render.resolution_percentage = 100
+    scene.render.pixel_aspect_x = scene.render.pixel_aspect_y = 1.0
+    scene.view_settings.view_transform = "Standard"
+    settings = scene.render.image_settings
+    settings.file_format, settings.color_mode, settings.color_depth = "PNG", "RGB", "8"
+    layer = scene.view_layers[0]
+    layer.use_pass_z = layer.use_pass_normal = True
+
+    tree = bpy.data.node_groups.new("passes", "CompositorNodeTree")
+    scene.compositing_node_group = tree
+    passes = tree.nodes.new("CompositorNodeRLayers")
+    output = tree.nodes.new("CompositorNodeOutputFile")
+    output.directory, output.file_name = str(exr_dir), ""
+    output.format.media_type, output.format.file_format = "IMAGE", "OPEN_EXR"
+    output.format.color_depth = "32"
+    for name, kind, socket in (("depth", "FLOAT", "Depth"), ("normal", "VECTOR", "Normal")):
+        output.file_output_items.new(kind, name)
+        tree.links.new(passes.outputs[socket], output.inputs[name])
+
+
+def read_exr(path, channels):
+    """The first `channels` channels of a float EXR as float32 [H, W, channels], top row first."""
+    image = bpy.data.images.load(str(path))
+    image.colorspace_settings.is_data = True
+    width, height = image.size
+    pixels = np.empty(width * height * image.channels, dtype=np.float32)
+    image.pixels.foreach_get(pixels)
+    bpy.data.images.remove(image)
+    return pixels.reshape(height, width, -1)[::-1, :, :channels]
+
+
+def render_view(scene, pose, stem, exr_dir):
+    """Render one view: write stem_rgb.png and return (z-depth [H,W], camera-frame normals)."""
+    scene.camera.matrix_world = pose
+    scene.render.filepath = f"{stem}_rgb.png"
+    bpy.ops.render.render(write_still=True)
+    depth = read_exr(exr_dir / "depth.exr", 1)[..., 0]
+    depth[depth >= SKY_DEPTH] = 0.0
+    normal = read_exr(exr_dir / "normal.exr", 3) @ cv_from_blender(pose)[:3, :3]  # R^T n
+    length = np.linalg.norm(normal, axis=-1, keepdims=True)
+    valid = (length > 0.99) & (depth[..., None] > 0)
+    return depth, np.where(valid, normal / np.maximum(length, 1e-12), 0.0).astype(np.float32)
+
+
+def generate_scene(seed, views, width, height, samples, out_dir):
+    """Build, check and render one scene into out_dir; return its scene.json record."""
+    rng = np.random.default_rng(seed)
+    info = build_scene(rng)
+    bpy.ops.object.camera_add()
+    camera = bpy.context.active_object
+    camera.data.lens = rng.uniform(18.0, 35.0)
+    camera.data.clip_start = 0.05
+    scene = bpy.context.scene
+    scene.camera = camera
+    c = camera.data
+    K = K_from_camera_settings(c.lens, c.sensor_width, c.sensor_height, c.sensor_fit,
+                               c.shift_x, c.shift_y, width, height)
+    trajectory, poses = valid_trajectory(rng, info, K, width, height, views)
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as exr_dir:
+        configure_render(scene, width, height, samples, seed, Path(exr_dir))
+        for index, pose in enumerate(poses):
+            stem = out_dir / f"{index:06d}"
+            depth, normal = render_view(scene, pose, str(stem), Path(exr_dir))
+            if np.mean(depth > 0) < 0.5:
+                raise RuntimeError(f"view {index} is mostly sky")
+            np.save(f"{stem}_depth.npy", depth)
+            np.save(f"{stem}_normal.npy", normal)
+            np.savez(f"{stem}_cam.npz", intrinsics=K, pose=cv_from_blender(pose))
+    record = {"seed": int(seed), "kind": info["kind"], "trajectory": trajectory,
+              "size": [round(float(s), 4) for s in info["size"]], "views": views,
+              "width": width, "height": height, "lens": c.lens, "objects": len(info["objects"])}
+    (out_dir / "scene.json").write_text(json.dumps(record, indent=1) + "\n")
+    print(f"{out_dir.name}: seed {seed}, {info['kind']}/{trajectory}, {views} views, "
+          f"{(time.perf_counter() - start) / views:.3f} s per view (render and write)")
+    return record
+
+
+def main(argv):
+    """Generate --scenes scenes of --views views into --out/--split."""
+    parser = argparse.ArgumentParser(prog="synth.py", description=__doc__.split("\n")[0])
+    parser.add_argument("--out", type=Path, required=True, help="dataset root folder")
+    parser.add_argument("--scenes", type=int, required=True, help=f"1..{SCENES_PER_SEED}")
+    parser.add_argument("--views", type=int, required=True, help="views per scene")
+    parser.add_argument("--seed", type=int, required=True, help="run seed, 0 <= S < 10**6")
+    parser.add_argument("--split", default="train", choices=("train", "test"))
+    parser.add_argument("--width", type=int, default=256)
+    parser.add_argument("--height", type=int, default=192)
+    parser.add_argument("--samples", type=int, default=4, help="Cycles samples per pixel")
+    args = parser.parse_args(argv)
+    if not (1 <= args.scenes <= SCENES_PER_SEED and 0 <= args.seed < 10**6 and args.views >= 1):
+        parser.error(f"need 1 <= --scenes <= {SCENES_PER_SEED}, 0 <= --seed < 10**6, --views >= 1")
+
+    split_dir = args.out / args.split
+    records = []
+    for index in range(args.scenes):
+        seed = scene_seed(args.split, args.seed, index)
+        try:
+            record = generate_scene(seed, args.views, args.width, args.height, args.samples,
+                                    split_dir / f"scene_{index:04d}")
+        except RuntimeError as error:
+            raise RuntimeError(f"scene_{index:04d} (seed {seed}): {error}") from error
+        records.append({"id": f"scene_{index:04d}", **record})
+    index = {"split": args.split, "seed": args.seed, "width": args.width, "height": args.height,
+             "views": args.views, "scenes": records}
+    (split_dir / "index.json").write_text(json.dumps(index, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else [])
