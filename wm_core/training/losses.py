@@ -118,12 +118,13 @@ def masked_l1(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> torch
 
 
 def depth_gradient_consistency(rendered: torch.Tensor, reference: torch.Tensor, conf: torch.Tensor,
-                               top: float = 0.3) -> torch.Tensor:
-    """|grad rendered - grad reference| on the pixels whose confidence is in the top ``top`` fraction;
-    depths [N,H,W], the reference detached (the depth head teaches the GS depth, not the reverse)."""
+                               top: float = 0.3, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """|grad rendered - grad reference| on the pixels whose confidence is in the top ``top`` fraction
+    (and ``valid``, e.g. where the rendering is opaque enough for its expected depth to mean
+    something); depths [N,H,W], the reference detached (the depth head teaches the GS depth)."""
     reference = reference.detach()
     threshold = torch.quantile(conf.flatten(1).float(), 1 - top, dim=1)[:, None, None]
-    mask = conf >= threshold
+    mask = (conf >= threshold) if valid is None else (conf >= threshold) & valid
     terms = []
     for (dr, m), (dd, _) in zip(_spatial_gradients(rendered[..., None], mask), _spatial_gradients(reference[..., None], mask)):
         if m.any():

@@ -36,18 +36,25 @@ Model, per camera:
 Tiling: screen-space extents are exact, not a flat 3 sigma. A Gaussian can pass the 1/255 test only
 where ``d^T Sigma2d^-1 d <= 2 ln(255 opacity)`` (at most 3.33 sigma), whose bounding box is
 ``|dx| <= k sqrt(Sigma2d_xx)``, ``|dy| <= k sqrt(Sigma2d_yy)`` with ``k = sqrt(2 ln(255 opacity))``
-(the opacity-aware box of recent gsplat). Gaussians are binned to every ``tile_size`` tile that
-box touches, and the result is therefore exactly the dense per-pixel formula above, independent of
-the tile size: tiling only saves work. A flat 3-sigma box would cut Gaussians off between 3 and
-3.33 sigma at tile borders and make the image depend on the tiling.
+(recent gsplat can use the same opacity-aware box). Gaussians are binned to every ``tile_size`` tile that
+box touches, so the result is exactly the dense per-pixel formula above whatever the tile size:
+tiling only saves work. (With a flat 3-sigma box, as in 3DGS, a Gaussian still contributes beyond
+3 sigma inside the tiles its box touches but not in the others, so images depend on the tiling.)
+gsplat's extra ``sigma < 0`` skip is not needed: Sigma2d^-1 is positive definite by construction.
 
-Tiles are composited in vectorised chunks (``[tiles, tile_pixels, K]`` weight tensors, transmittance
-by ``cumprod``) of at most ``CHUNK_ELEMENTS`` pixel-Gaussian pairs; when gradients are needed and
-the frame is large, each chunk is recomputed in the backward pass (activation checkpointing), so
-memory stays at about one chunk's intermediates plus the per-Gaussian tensors.
+Tiles are composited in vectorised chunks of at most ``CHUNK_ELEMENTS`` pixel-Gaussian pairs
+(tiles sorted by their Gaussian count K and padded to the chunk's largest): the exponent
+``log(opacity) - 0.5 d^T Sigma2d^-1 d`` for all [tiles, tile_pixels, K] pairs is one float64 matrix
+product (the quadratic form expanded about each tile's centre, so float32 renders lose nothing to
+the expansion), then alpha, transmittance (``cumprod`` along K) and the weighted sums follow in
+the input dtype. With gradients and more than ``CHECKPOINT_ABOVE`` pairs in a frame, every chunk is
+recomputed in the backward pass (activation checkpointing), so memory stays at about one chunk's
+intermediates plus the per-Gaussian tensors.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch.utils.checkpoint import checkpoint
@@ -55,10 +62,11 @@ from torch.utils.checkpoint import checkpoint
 SH_C0 = 0.28209479177387814
 ALPHA_MAX = 0.99  # 3DGS; gsplat's CUDA kernels use 0.999
 ALPHA_MIN = 1.0 / 255.0
+LOG_ALPHA_MIN = math.log(ALPHA_MIN)
 T_MIN = 1e-4  # stop when T * (1 - alpha) < T_MIN (3DGS; gsplat stops at <= 1e-4)
 DEPTH_EPS = 1e-10  # gsplat's clamp of alpha in the expected-depth normalisation
 CHUNK_ELEMENTS = 1 << 21  # pixel-Gaussian pairs composited per vectorised chunk
-CHECKPOINT_ABOVE = 1 << 22  # with gradients, recompute chunks in backward above this many pairs
+CHECKPOINT_ABOVE = 1 << 23  # with gradients, recompute chunks in backward above this many pairs
 
 
 def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
@@ -114,27 +122,53 @@ def project_gaussians(means, quats, scales, viewmats, Ks, width, height, near=0.
     return means2d, conics, cov2d, z, valid
 
 
-def _composite(pix, means2d, conics, opac, feats):
-    """Front-to-back compositing of one chunk of tiles.
+def _pixel_features(tile_size, device):
+    """[P,6] float64 ``(u^2, v^2, u v, u, v, 1)`` of a tile's pixel centres relative to its centre."""
+    ly, lx = torch.meshgrid(torch.arange(tile_size, device=device, dtype=torch.float64),
+                            torch.arange(tile_size, device=device, dtype=torch.float64), indexing="ij")
+    u = lx.reshape(-1) + 0.5 - 0.5 * tile_size
+    v = ly.reshape(-1) + 0.5 - 0.5 * tile_size
+    return torch.stack([u * u, v * v, u * v, u, v, torch.ones_like(u)], dim=-1)
 
-    pix [B,P,2] pixel centres; per tile its K depth-sorted Gaussians: means2d [B,K,2], conics [B,K,3],
-    opac [B,K] (0 for padding), feats [B,K,F]. Returns (sum w_i feats_i [B,P,F], T_final [B,P]).
+
+def _log_alpha_coefficients(offset, conics, log_opac):
+    """[...,6] float64 coefficients q with ``log(opacity) - sigma = features(u, v) . q``.
+
+    ``sigma = 0.5 d^T Sigma2d^-1 d`` with ``d = (u, v) - offset``: offset is the mean relative to
+    the tile centre, conics (a, b, c) the upper triangle of ``Sigma2d^-1``. Expanding the quadratic
+    form turns the per-pixel, per-Gaussian exponent into one small matrix product (done in float64,
+    so the expansion costs no precision in float32 renders).
     """
-    dx = pix[:, :, None, 0] - means2d[:, None, :, 0]  # [B,P,K]
-    dy = pix[:, :, None, 1] - means2d[:, None, :, 1]
-    ca, cb, cc = (v[:, None, :] for v in conics.unbind(-1))
-    sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-    alpha = torch.clamp(opac[:, None, :] * torch.exp(-sigma), max=ALPHA_MAX)
-    alpha = torch.where((alpha >= ALPHA_MIN) & (sigma >= 0), alpha, torch.zeros_like(alpha))
+    m, n = offset.unbind(-1)
+    a, b, c = conics.unbind(-1)
+    const = log_opac - (0.5 * a * m * m + b * m * n + 0.5 * c * n * n)
+    return torch.stack([-0.5 * a, -0.5 * c, -b, a * m + b * n, b * m + c * n, const], dim=-1)
+
+
+def _composite(pixfeat, coef, feats):
+    """Front-to-back compositing of one chunk of B tiles (module docstring, step 2).
+
+    pixfeat [P,6] (``_pixel_features``); per tile its K Gaussians in depth order: coef [B,K,6]
+    (``_log_alpha_coefficients``; padding has a constant of -1e4) and feats [B,K,F] (what is
+    composited: rgb and z). Returns ``(sum_i w_i feats_i [B,P,F], T_final [B,P])``.
+    """
+    log_alpha = torch.matmul(pixfeat, coef.transpose(1, 2)).to(feats.dtype)  # [B,P,K]
+    # (clamped below before exp: far-off pairs would otherwise make float denormals, which are slow)
+    alpha = torch.exp(log_alpha.clamp(min=LOG_ALPHA_MIN)).clamp(max=ALPHA_MAX)
+    alpha = torch.where(log_alpha >= LOG_ALPHA_MIN, alpha, 0.0)
     trans = torch.cumprod(1.0 - alpha, dim=-1)  # T after each Gaussian, were none stopped
-    keep = trans >= T_MIN  # a prefix (trans never increases): what 3DGS's early stop composites
     before = torch.cat([torch.ones_like(trans[..., :1]), trans[..., :-1]], dim=-1)
-    weights = torch.where(keep, alpha * before, torch.zeros_like(alpha))
-    out = weights @ feats  # [B,P,F]
-    n_kept = keep.sum(-1, keepdim=True)
-    last = trans.gather(-1, (n_kept - 1).clamp_min(0))[..., 0]
-    t_final = torch.where(n_kept[..., 0] > 0, last, torch.ones_like(last))
-    return out, t_final
+    weights = alpha * before
+    if bool((trans[..., -1] < T_MIN).any()):
+        # early stop: trans never increases, so what 3DGS composites is the prefix trans >= T_MIN
+        keep = trans >= T_MIN
+        weights = torch.where(keep, weights, 0.0)
+        n_kept = keep.sum(-1, keepdim=True)
+        last = trans.gather(-1, (n_kept - 1).clamp_min(0))[..., 0]
+        t_final = torch.where(n_kept[..., 0] > 0, last, 1.0)
+    else:
+        t_final = trans[..., -1]
+    return weights @ feats, t_final
 
 
 def _gsplat_rasterization(*tensors):
@@ -242,37 +276,37 @@ def render(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
         by_size = torch.argsort(tile_counts, descending=True, stable=True)
 
     P = tile_size * tile_size
-    ly, lx = torch.meshgrid(torch.arange(tile_size, device=means.device),
-                            torch.arange(tile_size, device=means.device), indexing="ij")
-    lx, ly = lx.reshape(-1), ly.reshape(-1)
-    total_pairs = int((tile_counts.sum() if len(tile_counts) else 0)) * P
+    pixfeat = _pixel_features(tile_size, means.device)
+    ly = torch.arange(P, device=means.device) // tile_size
+    lx = torch.arange(P, device=means.device) % tile_size
+    m2d64, con64, logop64 = m2d.double(), con.double(), torch.log(opa).double()
+    total_pairs = int(tile_counts.sum()) * P if len(tile_counts) else 0
     use_ckpt = torch.is_grad_enabled() and total_pairs > CHECKPOINT_ABOVE and any(
         t.requires_grad for t in (means, quats, scales, opacities, colors, viewmats, Ks))
 
     pixel_ids, values = [], []
     counts_sorted = tile_counts[by_size].tolist()
     i = 0
-    while i < len(counts_sorted):
+    while i < len(counts_sorted):  # chunks of tiles with similar K (sorted by K, padded to the first)
         kmax = counts_sorted[i]
-        nb = max(1, CHUNK_ELEMENTS // (P * kmax))
-        sel = by_size[i:i + nb]
-        i += nb
+        sel = by_size[i:i + max(1, CHUNK_ELEMENTS // (P * kmax))]
+        i += len(sel)
         with torch.no_grad():
-            t_key = tiles[sel]
-            t_cam, t_rest = t_key // (ntx * nty), t_key % (ntx * nty)
+            t_cam, t_rest = tiles[sel] // (ntx * nty), tiles[sel] % (ntx * nty)
             t_y, t_x = t_rest // ntx, t_rest % ntx
             slot = torch.arange(kmax, device=means.device)
             inside = slot[None, :] < tile_counts[sel][:, None]  # [B,K]
             idx = src[(tile_start[sel][:, None] + slot[None, :]).clamp_max(len(src) - 1)]
+            centre = torch.stack([t_x, t_y], dim=-1).double() * tile_size + 0.5 * tile_size  # [B,2]
             px = t_x[:, None] * tile_size + lx[None, :]  # [B,P]
             py = t_y[:, None] * tile_size + ly[None, :]
             in_img = (px < width) & (py < height)
-            pix = torch.stack([px, py], dim=-1).to(means.dtype) + 0.5
-        args = (pix, m2d[idx], con[idx], torch.where(inside, opa[idx], torch.zeros_like(opa[idx])), feats[idx])
+        coef = _log_alpha_coefficients(m2d64[idx] - centre[:, None, :], con64[idx],
+                                       torch.where(inside, logop64[idx], -1e4))
         if use_ckpt:
-            out, t_final = checkpoint(_composite, *args, use_reentrant=False)
+            out, t_final = checkpoint(_composite, pixfeat, coef, feats[idx], use_reentrant=False)
         else:
-            out, t_final = _composite(*args)
+            out, t_final = _composite(pixfeat, coef, feats[idx])
         pixel_ids.append(((t_cam[:, None] * height + py) * width + px)[in_img])
         values.append(torch.cat([out, t_final[..., None]], dim=-1)[in_img])
 

@@ -137,7 +137,7 @@ def gaussian_losses(model, batch, views, flags, weights, rng) -> dict:
         "gs_depth": weights["gs_depth"] * losses.regression_loss(gs_depth, batch["depth"][:n_context][None, ..., None],
                                                                  gs_conf, ctx_valid),
         "consistency": weights["consistency"] * losses.depth_gradient_consistency(
-            rendered_depth[:n_context, ..., 0], depth[0, ..., 0], depth_conf[0]),
+            rendered_depth[:n_context, ..., 0], depth[0, ..., 0], depth_conf[0], valid=alpha[:n_context, ..., 0] > 0.1),
     }
 
 
