@@ -10,6 +10,7 @@ _LAZY = {
     "load_pretrained": "wm_core.weights",
     "CheckpointError": "wm_core.weights",
     "verify_checkpoint": "wm_core.weights",
+    "save_pretrained": "wm_core.weights",
     "WorldMirror": "wm_core.models.worldmirror",
     "InputError": "wm_core.models.worldmirror",
 }

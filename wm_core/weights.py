@@ -14,12 +14,17 @@ from pathlib import Path
 
 import torch
 from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
 
 from .config import ConfigError, parse_config
 from .models.worldmirror import WorldMirror
 
 OFFICIAL_HUB_ID = "tencent/HunyuanWorld-Mirror"
 CHECKPOINT_FILES = ("config.json", "model.safetensors")
+DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "assets" / "default_model"
+DEFAULT_MODEL_NOTE = ("the bundled default model is a small demo model trained on synthetic scenes (see "
+                      "wm_core/assets/default_model/MODEL_CARD.md); for real footage use the official checkpoint: "
+                      f"a folder with config.json + model.safetensors of {OFFICIAL_HUB_ID}")
 
 
 class CheckpointError(RuntimeError):
@@ -136,6 +141,17 @@ def verify_checkpoint(directory) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
+def save_pretrained(model: WorldMirror, directory, dtype=None) -> Path:
+    """Write ``config.json`` (fixture form) + ``model.safetensors`` that :func:`load_pretrained` reads;
+    ``dtype`` (e.g. torch.bfloat16) stores the weights smaller (they load back into fp32 or any dtype)."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / "config.json").write_text(json.dumps(model.config.to_dict(), indent=1))
+    state = {k: (v.to(dtype) if dtype is not None else v).detach().contiguous() for k, v in model.state_dict().items()}
+    save_file(state, str(directory / "model.safetensors"))
+    return directory
+
+
 def _read_config(directory: Path) -> dict:
     file = directory / "config.json"
     if not file.is_file():
@@ -162,13 +178,19 @@ def _download(repo_id: str) -> Path:
         raise CheckpointError(f"could not download {repo_id!r} ({type(e).__name__}: {e}); {instructions}") from None
 
 
-def load_pretrained(name_or_path, device="cpu", dtype=torch.float32) -> WorldMirror:
-    """Build and load a model from a HuggingFace-layout directory (``config.json`` + weights) or a hub id.
+def load_pretrained(name_or_path=None, device="cpu", dtype=torch.float32) -> WorldMirror:
+    """Build and load a model from a HuggingFace-layout directory (``config.json`` + weights) or a hub id;
+    ``None`` loads the bundled default model (a small demo model: see ``DEFAULT_MODEL_NOTE``).
 
     ``config.json`` may hold the official flat constructor kwargs or the fixture form
     (``worldmirror``/``overrides``). A hub id is fetched with ``huggingface_hub`` only when it is
     installed and online; otherwise the error says which files to put where.
     """
+    if name_or_path is None:
+        if not (DEFAULT_MODEL_DIR / "model.safetensors").is_file():
+            raise CheckpointError(f"{DEFAULT_MODEL_DIR}: the bundled default model is missing; recreate it with "
+                                  "tools/train_default.sh or pass a checkpoint folder")
+        name_or_path = DEFAULT_MODEL_DIR
     path = Path(name_or_path).expanduser()
     if not path.exists():
         if str(name_or_path).count("/") != 1 or str(name_or_path).startswith((".", "/", "~")):

@@ -117,7 +117,8 @@ class WorldMirror(nn.Module):
                 priors[key] = value.to(self._param.device)
         return img.to(device=self._param.device, dtype=self._param.dtype), priors
 
-    def forward(self, views: dict, cond_flags=(0, 0, 0), merge_gaussians: bool = True, progress=None) -> dict:
+    def forward(self, views: dict, cond_flags=(0, 0, 0), merge_gaussians: bool = True, progress=None,
+                gaussians: bool = True) -> dict:
         """Run the model. All outputs are per view, in the frame of the predicted cameras:
 
         * ``camera_params`` [B,S,9]: world-to-camera ``[t, q (x,y,z,w), fov_v, fov_u]`` (radians)
@@ -131,6 +132,7 @@ class WorldMirror(nn.Module):
           ``merge_gaussians=False`` one Gaussian per pixel in (view, row, column) order, plus the
           merge ``weights [N]``
 
+        ``gaussians=False`` skips the GS branch (no ``gs_depth``/``splats``), e.g. while it is frozen.
         In training mode ``camera_steps`` (the camera vector after each refinement step) is added.
         ``progress(stage, fraction)``, if given, is called as stages start: "encoding", "heads"
         (fraction = heads done / heads), "merging".
@@ -143,7 +145,8 @@ class WorldMirror(nn.Module):
         token_list = agg(img, priors)
         start = agg.patch_start_idx
         dense = [(name, key) for name, key in (("pts_head", "pts3d"), ("depth_head", "depth"),
-                                               ("norm_head", "normals"), ("gs_head", "gs_depth")) if hasattr(self, name)]
+                                               ("norm_head", "normals"), ("gs_head", "gs_depth"))
+                 if hasattr(self, name) and (gaussians or name != "gs_head")]
         out = {}
         if self.config.enable_cam:
             report("heads", 0.0)
@@ -155,7 +158,7 @@ class WorldMirror(nn.Module):
         for done, (name, key) in enumerate(dense):
             report("heads", done / len(dense))
             out[key], out[key + "_conf"], *gs_feat = getattr(self, name)(token_list, img, start)
-        if self.config.enable_gs:
+        if self.config.enable_gs and gaussians:
             report("merging", 0.0)
             out["splats"] = self.gs_renderer(gs_feat[0], img, out["gs_depth"], out["camera_poses"],
                                              out["camera_intrs"], merge=merge_gaussians)

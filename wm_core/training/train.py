@@ -4,7 +4,7 @@ data.py — stage "geometry" (cameras, points, depth, normals; the GS branch fro
 
 Config (JSON; every key optional except ``data.root`` and one of ``model`` / ``init_from``):
 
-    {"model": {fixture-form model config} | "init_from": "checkpoint folder (config.json + model.safetensors)",
+    {"model": {fixture-form model config} or "its .json path" | "init_from": "checkpoint folder (config.json + model.safetensors)",
      "stage": "geometry" | "gaussians", "steps": 1000, "seed": 0, "out": "runs/x",
      "data": {"root": "...", "split": "train", "views": [2, 4], "pixels": [20000, 40000], "aspect": [0.5, 2.0]},
      "lr": {"encoder": 2e-5, "base": 1e-4, "new": 2e-4}, "weight_decay": 0.1, "clip": 1.0,
@@ -90,7 +90,7 @@ def _views_and_flags(batch: dict, rng: np.random.Generator, dropout: float):
 
 
 def geometry_losses(model, batch, views, flags, weights) -> dict:
-    out = model(views, cond_flags=flags, merge_gaussians=False)
+    out = model(views, cond_flags=flags, gaussians=False)  # the GS branch is frozen in this stage
     H, W = batch["img"].shape[-2:]
     valid = batch["valid"][None]
     terms = {}
@@ -202,6 +202,8 @@ def train(config: dict) -> Path:
         model_config = json.loads((Path(source) / "config.json").read_text())
     else:
         model_config = config["model"]
+        if isinstance(model_config, str):  # a path to a model config file
+            model_config = json.loads(Path(model_config).read_text())
         model = build_model(model_config)
     model.train()
     stage = config.get("stage", "geometry")
