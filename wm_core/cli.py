@@ -46,8 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output folder (refused if it exists, see --overwrite)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder (only on success)")
     p.add_argument("--model", default=None,
-                   help="checkpoint folder (config.json + model.safetensors) or HuggingFace id "
-                        "(default: the official tencent/HunyuanWorld-Mirror)")
+                   help="checkpoint folder (config.json + model.safetensors) or HuggingFace id, e.g. the official "
+                        "tencent/HunyuanWorld-Mirror (default: the bundled small demo model)")
     p.add_argument("--cameras", type=Path, help="cameras.json with pose and K priors per image name")
     p.add_argument("--depth-dir", type=Path, help="folder of depth priors matched to images by file stem")
     p.add_argument("--depth-scale", type=float, default=0.001,
@@ -162,15 +162,17 @@ def main(argv=None) -> int:
         from .inputs import load_views
         from .output import write_outputs
         from .reconstruct import reconstruct
-        from .weights import OFFICIAL_HUB_ID
+        from .weights import DEFAULT_MODEL_NOTE
 
         filters = FilterOptions(args.conf_percentile, not args.no_edge_filter, args.depth_edge, args.normal_edge,
                                 args.min_depth)
         tmp = _prepare_out(args.out, args.overwrite, [*args.input, args.cameras, args.depth_dir])
+        if args.model is None:
+            print(f"note: {DEFAULT_MODEL_NOTE}", file=sys.stderr)
         source = args.input[0] if len(args.input) == 1 else args.input
         views = load_views(source, fps=args.fps, max_frames=args.max_frames, frames=args.frames)
         recon = reconstruct(
-            views, model=args.model or OFFICIAL_HUB_ID, cameras=args.cameras, depth=args.depth_dir,
+            views, model=args.model, cameras=args.cameras, depth=args.depth_dir,
             depth_scale=args.depth_scale, use_poses=not args.no_poses, use_intrinsics=not args.no_intrinsics,
             mode=args.mode, target_size=args.size, fps=args.fps, max_frames=args.max_frames,
             max_views=args.max_views, device=args.device, dtype=args.dtype, filters=filters,

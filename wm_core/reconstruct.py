@@ -22,7 +22,7 @@ from .heads.gaussian_head import voxel_merge
 from .inputs import Priors, PriorError, load_priors, load_views
 from .preprocess import processed_size, resample_depth, resample_image, view_transform
 from .reconstruction import Reconstruction
-from .weights import OFFICIAL_HUB_ID, load_pretrained
+from .weights import load_pretrained
 
 DTYPES = {"fp32": torch.float32}
 DEFAULT_MAX_VIEWS = 64
@@ -80,7 +80,7 @@ def _median_depth_ratio(prior_depth: np.ndarray, pred_depth: np.ndarray) -> floa
     return float(np.median(prior_depth[valid] / pred_depth[valid]))
 
 
-def reconstruct(inputs, *, model=OFFICIAL_HUB_ID, cameras=None, poses=None, intrinsics=None, depth=None,
+def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None, depth=None,
                 depth_scale: float = 0.001, use_poses: bool = True, use_intrinsics: bool = True,
                 use_depth: bool = True, mode: str = "crop", target_size: int = 518, fps: float | None = None,
                 max_frames: int | None = None, max_views: int = DEFAULT_MAX_VIEWS, device: str = "cpu",
@@ -88,7 +88,8 @@ def reconstruct(inputs, *, model=OFFICIAL_HUB_ID, cameras=None, poses=None, intr
                 pose_output: str = "aligned", intrinsics_output: str = "prior", progress=None) -> Reconstruction:
     """Reconstruct a scene (see the module docstring).
 
-    ``inputs``: folder, image paths, a video, or arrays. Priors: ``cameras`` (cameras.json),
+    ``inputs``: folder, image paths, a video, or arrays. ``model``: a loaded WorldMirror, a checkpoint
+    folder or hub id, or None for the bundled small demo model (``weights.DEFAULT_MODEL_NOTE``). Priors: ``cameras`` (cameras.json),
     ``poses`` [S,4,4] camera-to-world OpenCV, ``intrinsics`` [S,3,3] original pixels, ``depth``
     (folder matched by stem, or arrays); ``use_*`` switch given priors off. ``pose_output``:
     "aligned" (predicted cameras mapped into the prior frame) or "prior" (the prior poses
@@ -172,7 +173,8 @@ def reconstruct(inputs, *, model=OFFICIAL_HUB_ID, cameras=None, poses=None, intr
                       "rotation_residual_deg": sim.rotation_residual_deg, "centre_residual": sim.centre_residual},
         "options": {"mode": mode, "target_size": target_size, "pose_output": pose_output,
                     "intrinsics_output": intrinsics_output, "voxel_size": voxel_size, "filters": asdict(filters),
-                    "device": str(torch_device), "dtype": dtype, "model": str(model)},
+                    "device": str(torch_device), "dtype": dtype,
+                    "model": "default (small demo model)" if model is None else str(model)},
         "sources": [str(s) if s is not None else None for s in views.sources],
     }
     return Reconstruction(

@@ -56,7 +56,7 @@ class _Run:
         self.workdir = Path(tempfile.mkdtemp(prefix="worldmirror-"))
         cameras_json = self.workdir / "cameras.json"
         self.in_scene_frame = gather.write_camera_priors(context, job, cameras_json) and settings.use_poses
-        args = [*job.inputs, "--out", str(self.workdir / "result"), "--formats", "--model", prefs.model_argument(),
+        args = [*job.inputs, "--out", str(self.workdir / "result"), "--formats", *prefs.model_arguments(),
                 "--device", prefs.device, "--dtype", prefs.precision, "--max-views", str(settings.max_views),
                 *gather.prior_arguments(settings, cameras_json if cameras_json.exists() else None)]
         if job.video_frames is not None:

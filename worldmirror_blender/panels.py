@@ -70,7 +70,10 @@ class WORLDMIRROR_PT_model(_Panel, bpy.types.Panel):
 
         prefs = preferences(context)
         self.layout.prop(prefs, "model_source")
-        self.layout.prop(prefs, "checkpoint_path" if prefs.model_source == "CHECKPOINT" else "hub_id")
+        if prefs.model_source == "BUNDLED":
+            self.layout.label(text="Small demo model: use the official checkpoint for real footage", icon="INFO")
+        else:
+            self.layout.prop(prefs, "checkpoint_path" if prefs.model_source == "CHECKPOINT" else "hub_id")
         self.layout.prop(prefs, "device")
         self.layout.label(text=f"Runtime: {prefs.runtime_status}")
 

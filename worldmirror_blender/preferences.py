@@ -38,9 +38,11 @@ class WorldMirrorPreferences(bpy.types.AddonPreferences):
     bl_idname = ADDON_ID
 
     model_source: bpy.props.EnumProperty(
-        name="Model", items=[("CHECKPOINT", "Checkpoint folder", "A folder with config.json + model.safetensors"),
+        name="Model", items=[("BUNDLED", "Bundled demo model", "A small demo model trained on synthetic scenes: it "
+                              "shows the pipeline, not WorldMirror's quality; use the official checkpoint for real work"),
+                             ("CHECKPOINT", "Checkpoint folder", "A folder with config.json + model.safetensors"),
                              ("HUB", "Hugging Face id", "Downloaded by the worker (needs online access)")],
-        default="HUB")
+        default="BUNDLED")
     checkpoint_path: bpy.props.StringProperty(name="Checkpoint folder", subtype="DIR_PATH")
     hub_id: bpy.props.StringProperty(name="Hub id", default=OFFICIAL_HUB_ID)
     worker_python: bpy.props.StringProperty(
@@ -51,18 +53,24 @@ class WorldMirrorPreferences(bpy.types.AddonPreferences):
     precision: bpy.props.EnumProperty(name="Precision", items=[("fp32", "FP32", "Reference precision")])
     runtime_status: bpy.props.StringProperty(name="Runtime", default="not tested")
 
-    def model_argument(self) -> str:
+    def model_arguments(self) -> list:
+        """The worker's --model option (none: the bundled demo model)."""
+        if self.model_source == "BUNDLED":
+            return []
         if self.model_source == "CHECKPOINT":
             if not self.checkpoint_path:
                 raise worker.WorkerError("no checkpoint folder is set in the WorldMirror preferences")
-            return bpy.path.abspath(self.checkpoint_path)
-        return self.hub_id
+            return ["--model", bpy.path.abspath(self.checkpoint_path)]
+        return ["--model", self.hub_id]
 
     def draw(self, context):
         layout = self.layout
         col = layout.column()
         col.prop(self, "model_source")
-        col.prop(self, "checkpoint_path" if self.model_source == "CHECKPOINT" else "hub_id")
+        if self.model_source == "BUNDLED":
+            col.label(text="A small demo model: use the official checkpoint for real footage", icon="INFO")
+        else:
+            col.prop(self, "checkpoint_path" if self.model_source == "CHECKPOINT" else "hub_id")
         row = col.row()
         row.operator("worldmirror.get_model_weights", icon="IMPORT")
         col.separator()

@@ -256,3 +256,16 @@ def test_align_to_floor_levels_the_dominant_plane(scene):
     world = np.array(points.matrix_world)
     z = (local @ world[:3, :3].T + world[:3, 3])[:, 2]
     assert np.median(np.abs(z)) < 0.01  # the floor now lies in z = 0
+
+
+def test_bundled_demo_model_is_the_default(scene):
+    prefs = bpy.context.preferences.addons[MODULE].preferences
+    saved = prefs.model_source
+    prefs.property_unset("model_source")
+    try:
+        assert prefs.model_source == "BUNDLED"
+        assert bpy.ops.worldmirror.reconstruct() == {"FINISHED"}
+    finally:
+        prefs.model_source = saved
+    root = bpy.data.objects[scene.worldmirror.status.removeprefix("done: ")]
+    assert json.loads(root["wm_reconstruction"])["model"] == "default (small demo model)"

@@ -1,0 +1,36 @@
+"""The bundled default model: loaded when no model is named, small, documented, and used by the CLI."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+import wm_core
+from wm_core.weights import DEFAULT_MODEL_DIR
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_default_model_loads_and_is_small_and_documented():
+    model = wm_core.load_pretrained()
+    assert model.config.embed_dim == 128 and model.config.patch_embed == "conv"
+    assert (DEFAULT_MODEL_DIR / "model.safetensors").stat().st_size <= 20 * 2**20
+    card = (DEFAULT_MODEL_DIR / "MODEL_CARD.md").read_text()
+    for needed in ("tools/train_default.sh", "seed", "steps", "baseline", "tencent/HunyuanWorld-Mirror"):
+        assert needed in card, needed
+    assert (DEFAULT_MODEL_DIR / "loss_curves.png").stat().st_size > 1000
+
+
+def test_cli_uses_the_default_model_and_says_so(tmp_path):
+    rng = np.random.default_rng(0)
+    for i in range(2):
+        cv2.imwrite(str(tmp_path / f"v{i}.png"), rng.integers(0, 255, (112, 140, 3), dtype=np.uint8))
+    out = subprocess.run([sys.executable, "-m", "wm_core", "reconstruct", str(tmp_path), "--out", str(tmp_path / "o"),
+                          "--size", "140", "--formats", "cameras"], cwd=REPO, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "small demo model" in out.stderr and "tencent/HunyuanWorld-Mirror" in out.stderr
+    info = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert info["options"]["model"] == "default (small demo model)"
