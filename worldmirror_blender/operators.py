@@ -36,14 +36,23 @@ def remove_reconstruction(root) -> None:
     collection = next(c for c in bpy.data.collections if root.name in c.objects)
     for child in list(collection.children_recursive) + [collection]:
         for obj in list(child.objects):
-            data, action = obj.data, obj.animation_data.action if obj.animation_data else None
+            data = obj.data
+            # Object and data (e.g. an animated lens) each hold an action before slotted actions (4.4+).
+            actions = {a for a in (_action(obj), _action(data)) if a is not None}
             bpy.data.objects.remove(obj)
-            pools = {bpy.types.Mesh: bpy.data.meshes, bpy.types.Camera: bpy.data.cameras, bpy.types.Action: bpy.data.actions}
-            for block in (data, action):
-                if block is not None and block.users == 0 and type(block) in pools:
-                    pools[type(block)].remove(block)
+            pools = {bpy.types.Mesh: bpy.data.meshes, bpy.types.Camera: bpy.data.cameras}
+            if data is not None and data.users == 0 and type(data) in pools:
+                pools[type(data)].remove(data)
+            for action in actions:
+                if action.users == 0:
+                    bpy.data.actions.remove(action)
     for child in list(collection.children_recursive) + [collection]:
         bpy.data.collections.remove(child)
+
+
+def _action(block):
+    animation = getattr(block, "animation_data", None)
+    return animation.action if animation is not None else None
 
 
 class _Run:
