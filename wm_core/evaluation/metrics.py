@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import rotation_angle_deg, rotmat_to_quat
+
 __all__ = [
     "umeyama_sim3", "nearest_neighbors", "icp_point_to_point", "align_points",
     "pointmap_accuracy_completeness", "relative_pose_errors", "pose_auc", "rra_rta", "ate", "rpe",
@@ -35,12 +37,6 @@ def _poses(x, name):
     if x.ndim != 3 or x.shape[1:] != (4, 4):
         raise ValueError(f"{name} must be [S, 4, 4] camera-to-world matrices, got {x.shape}")
     return x
-
-
-def _rotation_angle_deg(R):
-    """Geodesic angle of rotation matrices [..., 3, 3] (trace formula), degrees."""
-    cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -286,30 +282,6 @@ def _inverse_se3(T):
     return out
 
 
-def _quat_from_matrix(R):
-    """Unit quaternions (w, x, y, z) of rotation matrices [..., 3, 3] (largest-component method)."""
-    R = np.asarray(R, dtype=np.float64)
-    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
-    cands = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22,
-                      1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)   # 4 q_k² for k = w, x, y, z
-    k = np.argmax(cands, -1)
-    big = np.sqrt(np.maximum(np.take_along_axis(cands, k[..., None], -1)[..., 0], 0.0)) * 0.5
-    f = 0.25 / big
-    a = (R[..., 2, 1] - R[..., 1, 2]) * f     # 4wx / 4big etc.
-    b = (R[..., 0, 2] - R[..., 2, 0]) * f
-    c = (R[..., 1, 0] - R[..., 0, 1]) * f
-    d = (R[..., 1, 0] + R[..., 0, 1]) * f
-    e = (R[..., 0, 2] + R[..., 2, 0]) * f
-    g = (R[..., 2, 1] + R[..., 1, 2]) * f
-    q = np.select([k[..., None] == i for i in range(4)], [
-        np.stack([big, a, b, c], -1),          # w largest
-        np.stack([a, big, d, e], -1),          # x largest
-        np.stack([b, d, big, g], -1),          # y largest
-        np.stack([c, e, g, big], -1),          # z largest
-    ])
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
 def relative_pose_errors(pred_c2w, gt_c2w):
     """Pairwise relative-pose errors as the official RealEstate10K protocol (SPEC §13).
 
@@ -328,7 +300,7 @@ def relative_pose_errors(pred_c2w, gt_c2w):
     i, j = np.triu_indices(len(pred), k=1)       # row-major: same order as combinations
     rel_p = _inverse_se3(pred)[j] @ pred[i]      # T_j · T_i⁻¹ with T = w2c, T_i⁻¹ = c2w_i
     rel_g = _inverse_se3(gt)[j] @ gt[i]
-    q_pred, q_gt = _quat_from_matrix(rel_p[:, :3, :3]), _quat_from_matrix(rel_g[:, :3, :3])
+    q_pred, q_gt = rotmat_to_quat(rel_p[:, :3, :3]), rotmat_to_quat(rel_g[:, :3, :3])
     loss = 1.0 - (q_pred * q_gt).sum(-1) ** 2
     rot = np.degrees(np.arccos(np.clip(1.0 - 2.0 * loss, -1.0, 1.0)))
     tp, tg = rel_p[:, :3, 3], rel_g[:, :3, 3]
@@ -414,7 +386,7 @@ def rpe(pred_c2w, gt_c2w):
     dQ = _inverse_se3(gt[:-1]) @ gt[1:]
     E = _inverse_se3(dQ) @ dP
     trans = np.linalg.norm(E[:, :3, 3], axis=1)
-    rot = _rotation_angle_deg(E[:, :3, :3])
+    rot = rotation_angle_deg(E[:, :3, :3])
     return float(np.sqrt((trans ** 2).mean())), float(rot.mean())
 
 

@@ -98,51 +98,10 @@ def transform_gaussians(matrix, means, scales, quats):
     means = np.asarray(means, np.float64) @ a.T + t
     det = np.linalg.det(a)
     if det <= 0 or not np.allclose(a @ a.T, np.cbrt(det) ** 2 * np.eye(3), rtol=0, atol=1e-6 * np.cbrt(det) ** 2):
-        b = a @ quat_to_matrix(quats) * np.asarray(scales, np.float64)[:, None, :]  # A R diag(s)
+        b = a @ core.geometry.quat_to_rotmat(quats) * np.asarray(scales, np.float64)[:, None, :]  # A R diag(s)
         u, sigma, _ = np.linalg.svd(b)
         u[np.linalg.det(u) < 0, :, 2] *= -1  # a proper rotation; the covariance is unchanged
-        return means, sigma, matrix_to_quat(u)
+        return means, sigma, core.geometry.rotmat_to_quat(u)
     s = np.cbrt(det)
-    return means, np.asarray(scales, np.float64) * s, quat_multiply(matrix_to_quat(a[None] / s), quats)
-
-
-def quat_to_matrix(q):
-    """Unit quaternions w-x-y-z [N, 4] -> rotation matrices [N, 3, 3]."""
-    w, x, y, z = np.asarray(q, np.float64).T
-    return np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], axis=1).reshape(-1, 3, 3)
-
-
-def matrix_to_quat(r):
-    """Rotation matrices [N, 3, 3] -> unit quaternions w-x-y-z [N, 4] (w >= 0), computed from the
-    largest of |w|, |x|, |y|, |z| for accuracy."""
-    r = np.asarray(r, np.float64)
-    m00, m01, m02 = r[:, 0, 0], r[:, 0, 1], r[:, 0, 2]
-    m10, m11, m12 = r[:, 1, 0], r[:, 1, 1], r[:, 1, 2]
-    m20, m21, m22 = r[:, 2, 0], r[:, 2, 1], r[:, 2, 2]
-    four = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], 1)
-    pick = np.argmax(four, axis=1)
-    candidates = np.stack([  # each row a quaternion times 4 * its largest component
-        np.stack([four[:, 0], m21 - m12, m02 - m20, m10 - m01], 1),
-        np.stack([m21 - m12, four[:, 1], m01 + m10, m02 + m20], 1),
-        np.stack([m02 - m20, m01 + m10, four[:, 2], m12 + m21], 1),
-        np.stack([m10 - m01, m02 + m20, m12 + m21, four[:, 3]], 1),
-    ], 1)
-    q = candidates[np.arange(len(r)), pick]
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return np.where(q[:, :1] < 0, -q, q)
-
-
-def quat_multiply(p, q):
-    """Hamilton products p * q of w-x-y-z quaternions (broadcast over the first axis)."""
-    pw, px, py, pz = np.moveaxis(np.asarray(p, np.float64), -1, 0)
-    qw, qx, qy, qz = np.moveaxis(np.asarray(q, np.float64), -1, 0)
-    return np.stack([
-        pw * qw - px * qx - py * qy - pz * qz,
-        pw * qx + px * qw + py * qz - pz * qy,
-        pw * qy - px * qz + py * qw + pz * qx,
-        pw * qz + px * qy - py * qx + pz * qw,
-    ], axis=-1)
+    rotation = core.geometry.rotmat_to_quat(a[None] / s)
+    return means, np.asarray(scales, np.float64) * s, core.geometry.quat_multiply(rotation, quats)
