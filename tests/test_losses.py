@@ -1,12 +1,13 @@
 """Training losses with hand-computed answers."""
 
 import math
+import sys
 
 import numpy as np
 import torch
 
-from wm_core.training.losses import (camera_encoding, camera_loss, depth_gradient_consistency, masked_l1,
-                                     normal_angle_loss, normals_from_depth, regression_loss)
+from wm_core.training.losses import (camera_encoding, camera_loss, depth_gradient_consistency, load_lpips, masked_l1,
+                                     masked_lpips, normal_angle_loss, normals_from_depth, regression_loss)
 
 
 def field(B=1, S=2, H=12, W=16, C=3, seed=0):
@@ -84,3 +85,31 @@ def test_masked_l1_and_consistency():
     assert depth_gradient_consistency(reference + 1.0, reference, conf).item() < 1e-6  # offsets have no gradient
     ramp = reference + torch.arange(8.0) * 0.1
     assert depth_gradient_consistency(ramp, reference, torch.ones(2, 8, 8)).item() > 0.04
+
+
+def test_camera_loss_masks_frames_one_by_one():
+    """ODDITY-T4 fixed: a frame without enough valid pixels drops out on its own, wherever it is."""
+    target = torch.zeros(1, 3, 9)
+    pred = target.clone()
+    pred[0, 0] += 0.2  # only the first frame is wrong
+    both = camera_loss([pred], target)
+    assert math.isclose(both.item(), 0.5 * 0.04 / 3, rel_tol=1e-5)  # Huber over all 3 frames
+    assert camera_loss([pred], target, torch.tensor([[False, True, True]])).item() == 0.0
+    assert math.isclose(camera_loss([pred], target, torch.tensor([[True, False, False]])).item(), 0.02, rel_tol=1e-5)
+    none = camera_loss([pred.requires_grad_()], target, torch.zeros(1, 3, dtype=torch.bool))
+    assert none.item() == 0.0 and none.requires_grad
+
+
+def test_lpips_is_off_without_local_weights_and_says_why(monkeypatch, tmp_path):
+    monkeypatch.setitem(sys.modules, "lpips", None)  # as on a machine without the package
+    module, status = load_lpips()
+    assert module is None and "lpips package is not installed" in status
+
+
+def test_masked_lpips_averages_the_map_over_the_mask():
+    spatial = lambda a, b: (a - b).abs().mean(dim=1, keepdim=True)  # any [N,1,H,W] distance map
+    pred, gt = torch.zeros(1, 4, 4, 3), torch.zeros(1, 4, 4, 3)
+    pred[0, :2] = 1.0  # top half differs by 2 in the [-1, 1] range the network sees
+    mask = torch.zeros(1, 4, 4, dtype=torch.bool)
+    mask[0, 1:3] = True  # one differing row, one equal row
+    assert math.isclose(masked_lpips(spatial, pred, gt, mask).item(), 1.0)

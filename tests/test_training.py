@@ -104,3 +104,38 @@ def test_gaussian_stage_trains_only_the_gs_branch(dataset, tmp_path):
     assert changed and all(n.startswith(("gs_head.", "gs_renderer.")) for n in changed), sorted(changed)[:5]
     history = json.loads((ckpt / "train_state.json").read_text())["history"]
     assert {"rgb", "gs_depth", "consistency"} <= set(history[0])
+
+
+def test_golden_model_fine_tunes_heads_only_in_bf16(dataset, tmp_path, tiny_model_dir):
+    """Fine-tuning from an official-layout checkpoint (the golden model): backbone frozen and stored
+    in bf16, heads trained under bf16 autocast; the backbone comes back bit-identical."""
+    before = wm_core.load_pretrained(tiny_model_dir).state_dict()
+    config = {"init_from": str(tiny_model_dir), "freeze": ["visual_geometry_transformer"], "bf16": True,
+              "data": {"root": str(dataset), "views": [2, 2], "pixels": [1500, 1600], "aspect": [1.3, 1.4]},
+              "steps": 3, "log_every": 1, "out": str(tmp_path / "ft")}
+    ckpt = train(config)
+    after = wm_core.load_pretrained(ckpt).state_dict()
+    backbone = [n for n in before if n.startswith("visual_geometry_transformer.")]
+    assert backbone and all(torch.equal(after[n], before[n]) for n in backbone)
+    heads = [n for n in before if n.startswith(("cam_head.", "depth_head.", "pts_head.", "norm_head."))]
+    assert heads and sum(not torch.equal(after[n], before[n]) for n in heads) > len(heads) // 2
+    history = json.loads((ckpt / "train_state.json").read_text())["history"]
+    assert all(np.isfinite(h["total"]) for h in history)
+    # The same first step in fp32 gives a close but different loss: autocast really ran in bf16.
+    fp32 = train({**config, "bf16": False, "steps": 1, "out": str(tmp_path / "fp32")})
+    first = json.loads((fp32 / "train_state.json").read_text())["history"][0]["total"]
+    assert first != history[0]["total"] and abs(first - history[0]["total"]) < 0.05 * abs(first)
+
+
+def test_reinit_starts_gaussian_scales_below_the_clamp(tmp_path):
+    model = wm_core.build_model(TINY)
+    last = model.gs_renderer.gs_head[-1]
+    with torch.no_grad():
+        last.bias.fill_(3.0)  # as if trained elsewhere: exp(3) is far above the 0.3 clamp
+    from wm_core.training.train import reinitialise
+
+    reinitialise(model, ["gs_renderer"])
+    np.testing.assert_allclose(last.bias[4:7].detach().numpy(), np.log(0.01), rtol=1e-6)
+    assert not torch.equal(last.bias[:4], torch.full((4,), 3.0))
+    with pytest.raises(ValueError, match="no module 'gs_rendrer'"):
+        reinitialise(model, ["gs_rendrer"])

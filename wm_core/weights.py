@@ -129,6 +129,16 @@ def load_weights(model: torch.nn.Module, path) -> torch.nn.Module:
     return model
 
 
+def read_tensors(path, names) -> dict:
+    """The named tensors of a checkpoint (file, folder or sharded folder) exactly as stored."""
+    handles = {f: _open(f) for f in _safetensors_files(Path(path))}
+    where = {name: f for f, h in handles.items() for name in h.keys()}
+    missing = set(names) - set(where)
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint lacks {_first(missing)}")
+    return {name: handles[where[name]].get_tensor(name) for name in names}
+
+
 def verify_checkpoint(directory) -> int:
     """Check a HuggingFace-layout folder without loading its weights: config parses, every tensor name
     and shape fits. Returns the number of parameters; raises CheckpointError otherwise."""

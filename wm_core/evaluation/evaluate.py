@@ -6,9 +6,13 @@ Per scene, ``--views`` frames evenly spread over the scene are reconstructed. Sc
 the model's PREDICTED cameras (pose_output "aligned", intrinsics "predicted" — never the returned
 priors): RRA/RTA/AUC@30 over all pairs, ATE and RPE after a Sim(3) alignment; depth per frame
 after the official L1-IRLS scale alignment (AbsRel, δ<1.25); normals in the camera frame (mean,
-median, % under 11.25/22.5/30°); point maps after Umeyama + ICP (accuracy, completeness).
+median, % under 11.25/22.5/30°); point maps after Umeyama + ICP (accuracy, completeness); novel
+views: the frames between the reconstructed ones (never seen by the model) rendered from the
+predicted Gaussians with their ground-truth cameras, after the similarity that maps the predicted
+cameras of the reconstructed frames onto their ground truth (PSNR, SSIM on the processed grid).
 Baselines: a flat plane at the median depth (constant depth, aligned the same way), identity
-poses, constant fronto-parallel normals (0, 0, -1). Writes ``metrics.json``, ``metrics.md`` and one
+poses, constant fronto-parallel normals (0, 0, -1), random Gaussians (as many as predicted,
+uniform in the predicted ones' bounding box, random colours and orientations). Writes ``metrics.json``, ``metrics.md`` and one
 bar chart per metric (``plots/<metric>.png``).
 """
 
@@ -20,26 +24,35 @@ from pathlib import Path
 
 import numpy as np
 
+from ..geometry import Similarity, fit_similarity
 from ..imageio import read_image
-from ..preprocess import resample_depth, view_transform
+from ..preprocess import resample_depth, resample_image, view_transform
 from ..training.data import frame_count, scene_dirs
 from . import metrics
 
 PRIOR_SETS = {"none": {}, "pose": {"poses": True}, "depth": {"depth": True}, "intrinsics": {"intrinsics": True},
               "all": {"poses": True, "depth": True, "intrinsics": True}}
 REPORTED = ("auc30", "rra15", "rta15", "ate", "rpe_trans", "abs_rel", "delta_1_25", "normal_mean", "normal_median",
-            "normal_11_25", "normal_22_5", "normal_30", "acc", "comp")
+            "normal_11_25", "normal_22_5", "normal_30", "acc", "comp", "psnr", "ssim")
 LOWER_IS_BETTER = {"ate", "rpe_trans", "abs_rel", "normal_mean", "normal_median", "acc", "comp"}
 
 
 def load_scene(scene: Path, views: int) -> dict:
-    frames = np.unique(np.linspace(0, frame_count(scene) - 1, views).round().astype(int))
-    cams = [np.load(scene / f"{f:06d}_cam.npz") for f in frames]
+    """Ground truth of ``views`` frames evenly spread over the scene, and under "novel" the frames
+    between them (images and cameras only: the model never sees them)."""
+    count = frame_count(scene)
+    frames = np.unique(np.linspace(0, count - 1, views).round().astype(int))
+    novel = [f for f in range(frames[0], frames[-1]) if f not in set(frames)]
+
+    def cams(fs):
+        c = [np.load(scene / f"{f:06d}_cam.npz") for f in fs]
+        return {"K": np.stack([x["intrinsics"] for x in c]), "c2w": np.stack([x["pose"] for x in c])} if c else {}
+
     normal = lambda f: np.load(scene / f"{f:06d}_normal.npy") if (scene / f"{f:06d}_normal.npy").is_file() else None
     return {"images": [read_image(scene / f"{f:06d}_rgb.png") for f in frames],
             "depth": [np.load(scene / f"{f:06d}_depth.npy") for f in frames],
-            "normals": [normal(f) for f in frames],
-            "K": np.stack([c["intrinsics"] for c in cams]), "c2w": np.stack([c["pose"] for c in cams])}
+            "normals": [normal(f) for f in frames], **cams(frames),
+            "novel": {"images": [read_image(scene / f"{f:06d}_rgb.png") for f in novel], **cams(novel)}}
 
 
 def _gt_on_grid(recon, gt_maps, channels: int):
@@ -96,6 +109,60 @@ def _points_metrics(recon, gt) -> dict:
     return {"acc": ac["acc_mean"], "comp": ac["comp_mean"]}
 
 
+def render_views(gaussians: dict, c2w: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """RGB [T, H, W, 3] in [0, 1] of Gaussians (reconstruction field names without the
+    ``gaussian_`` prefix; ``rgb`` instead of ``sh_dc`` for plain colours) seen by OpenCV cameras
+    ``c2w`` [T, 4, 4] with pixel-centre intrinsics ``K`` [T, 3, 3] on a ``size`` = (W, H) grid;
+    black background."""
+    import torch
+
+    from ..training.rasterizer import render
+
+    t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32))
+    colours, degree = (gaussians["rgb"], None) if "rgb" in gaussians else (gaussians["sh_dc"], 0)
+    with torch.no_grad():
+        rgb, _, _ = render(t(gaussians["means"]), t(gaussians["quats"]), t(gaussians["scales"]),
+                           t(gaussians["opacities"]), t(colours), torch.linalg.inv(t(c2w)), t(K), *size,
+                           sh_degree=degree)
+    return rgb.clamp(0, 1).numpy()
+
+
+def _novel_view_metrics(recon, gt, gaussians: dict | None = None) -> dict:
+    """PSNR / SSIM of the novel frames rendered from the reconstruction's Gaussians (or the given
+    ones, in the reconstruction's frame) after mapping the predicted cameras onto the ground truth."""
+    novel = gt["novel"]
+    if not novel["images"] or not len(recon.gaussian_means):
+        return {}
+    sim: Similarity = fit_similarity(recon.c2w, gt["c2w"])
+    if gaussians is None:
+        gaussians = {"means": recon.gaussian_means, "quats": recon.gaussian_quats, "scales": recon.gaussian_scales,
+                     "opacities": recon.gaussian_opacities, "sh_dc": recon.gaussian_sh_dc}
+    mapped = {**gaussians, "means": sim.points(gaussians["means"]), "quats": sim.quaternions(gaussians["quats"]),
+              "scales": np.asarray(gaussians["scales"]) * sim.scale}
+    targets, Ks, masks = [], [], []
+    for image, K in zip(novel["images"], novel["K"]):
+        h, w = image.shape[:2]
+        tf = view_transform(w, h, recon.processed_size, recon.info["options"]["mode"], recon.info["options"]["target_size"])
+        targets.append(resample_image(image, tf))
+        Ks.append(np.array([[tf.sx, 0, tf.tx], [0, tf.sy, tf.ty], [0, 0, 1.0]]) @ K)
+        masks.append(resample_depth(np.ones((h, w), np.float32), tf, w, h) > 0)  # inside the image
+    rendered = render_views(mapped, novel["c2w"], np.stack(Ks), recon.processed_size)
+    return {"psnr": float(np.mean([metrics.psnr(r, g, m) for r, g, m in zip(rendered, targets, masks)])),
+            "ssim": float(np.mean([metrics.ssim(r, g, m) for r, g, m in zip(rendered, targets, masks)]))}
+
+
+def random_gaussians(recon, rng: np.random.Generator) -> dict:
+    """The random-Gaussians baseline: as many as predicted, uniform in their bounding box, random
+    colours and orientations, the predicted median scale, opacity 0.5."""
+    means = np.asarray(recon.gaussian_means, dtype=np.float64)
+    n = len(means)
+    quats = rng.normal(size=(n, 4))
+    return {"means": rng.uniform(means.min(axis=0), means.max(axis=0), size=(n, 3)),
+            "quats": quats / np.linalg.norm(quats, axis=1, keepdims=True),
+            "scales": np.broadcast_to(np.median(recon.gaussian_scales, axis=0), (n, 3)),
+            "opacities": np.full(n, 0.5), "rgb": rng.uniform(0, 1, size=(n, 3))}
+
+
 def evaluate(data_root: Path, split: str, model, views: int = 4, max_scenes: int | None = None,
              prior_sets=tuple(PRIOR_SETS), target_size: int = 252, device: str = "cpu") -> dict:
     """Mean metrics per configuration ("none", "pose", ..., plus "baseline") over the scenes of a split."""
@@ -104,6 +171,7 @@ def evaluate(data_root: Path, split: str, model, views: int = 4, max_scenes: int
     net = get_model(model, resolve_device(device), "fp32")
     scenes = scene_dirs(data_root, split)[:max_scenes]
     rows: dict = {name: [] for name in (*prior_sets, "baseline")}
+    rng = np.random.default_rng(0)
     for scene in scenes:
         gt = load_scene(scene, views)
         for name in prior_sets:
@@ -112,13 +180,14 @@ def evaluate(data_root: Path, split: str, model, views: int = 4, max_scenes: int
                                 intrinsics_output="predicted", poses=gt["c2w"] if use.get("poses") else None,
                                 intrinsics=gt["K"] if use.get("intrinsics") else None,
                                 depth=gt["depth"] if use.get("depth") else None)
-            rows[name].append({**score(recon, gt), **_points_metrics(recon, gt)})
+            rows[name].append({**score(recon, gt), **_points_metrics(recon, gt), **_novel_view_metrics(recon, gt)})
             if name == prior_sets[0]:
                 flat = np.ones_like(recon.depth)  # a plane at the median depth, once aligned per frame
                 identity = np.tile(np.eye(4), (len(recon.names), 1, 1))
                 identity[:, :3, 3] = np.arange(len(recon.names))[:, None] * 1e-3  # distinct centres for ATE
                 fronto = np.broadcast_to([0.0, 0.0, -1.0], recon.normals_cam.shape)
-                rows["baseline"].append(score(recon, gt, pred_depth=flat, pred_c2w=identity, pred_normals=fronto))
+                rows["baseline"].append({**score(recon, gt, pred_depth=flat, pred_c2w=identity, pred_normals=fronto),
+                                         **_novel_view_metrics(recon, gt, random_gaussians(recon, rng))})
     return {name: {k: float(np.nanmean([r[k] for r in rs if k in r])) for k in REPORTED if any(k in r for r in rs)}
             for name, rs in rows.items() if rs}
 

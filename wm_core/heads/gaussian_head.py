@@ -4,6 +4,8 @@ Conventions: quaternions (w, x, y, z) as gsplat and 3DGS files use them; scales 
 opacities in [0, 1]; colours as SH coefficients, DC band ``(rgb - 0.5) / C0``.
 """
 
+import math
+
 import torch
 from torch import nn
 
@@ -65,6 +67,8 @@ class GaussianHead(nn.Module):
     Channels per pixel: ``[quat 4 | scale 3 | opacity 1 | residual SH 3(d+1)² | merge weight 1]``.
     """
 
+    INITIAL_SCALE = 0.01  # freshly initialised scales, in model units (scenes span about 1)
+
     def __init__(self, feature_dim: int, sh_degree: int, voxel_size: float, enable_prune: bool):
         super().__init__()
         self.sh_degree = sh_degree
@@ -76,6 +80,17 @@ class GaussianHead(nn.Module):
             nn.Conv2d(feature_dim // 2, feature_dim, 3, padding=1, bias=False), nn.ReLU(),
             nn.Conv2d(feature_dim, out, 1),
         )
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """PyTorch's default init, except that the scale channels start near ``INITIAL_SCALE``:
+        with a zero bias they would start at exp(0) = 1, above the 0.3 clamp, where a scale gets
+        no gradient and the Gaussians cover whole images."""
+        for layer in self.gs_head:
+            if hasattr(layer, "reset_parameters"):
+                layer.reset_parameters()
+        with torch.no_grad():
+            self.gs_head[-1].bias[4:7] = math.log(self.INITIAL_SCALE)
 
     def raw_params(self, gs_feat: torch.Tensor) -> torch.Tensor:
         """[B, S, C, H, W] -> [B*S, channels, H, W] un-activated parameters."""

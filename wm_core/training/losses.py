@@ -9,14 +9,19 @@ Choices per term (where paper and official code differ):
   (stabilises early training on outliers);
 * camera: Huber on the 9-d encoding [t, q (x,y,z,w, w >= 0), fov_v, fov_u] of the ground-truth
   world-to-camera, on every refinement step with weights 0.8^(steps-1-k) (VGGT; the official code
-  supervises the last step only, which leaves the earlier steps unconstrained);
+  supervises the last step only, which leaves the earlier steps unconstrained); frames with too
+  few valid pixels are masked out one by one (the official check looks at the first view only,
+  SPEC ODDITY-T4);
 * normals: the angle loss mean(acos(cos)) on valid pixels; pseudo-normals from depth (plane fit by
   neighbour cross products) where a dataset has no normals;
-* 3DGS: masked RGB L1 over context and novel views, GS-depth regression (0.1), and the depth-gradient
+* 3DGS: masked RGB L1 over context and novel views (+ LPIPS-VGG, weight 0.05, only when its weights
+  are on this machine: ``load_lpips``), GS-depth regression (0.1), and the depth-gradient
   consistency (0.1) against the detached depth head on its top-30 % confidence pixels.
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -73,10 +78,45 @@ def camera_encoding(c2w: torch.Tensor, K: torch.Tensor, height: int, width: int)
     return torch.cat([t, rotmat_to_quat(R), fov_v[..., None], fov_u[..., None]], dim=-1)
 
 
-def camera_loss(steps: list[torch.Tensor], target: torch.Tensor, gamma: float = 0.8, delta: float = 1.0):
-    """Huber loss of each refinement step's camera vector [B,S,9] against ``target``, later steps weighted more."""
+def camera_loss(steps: list[torch.Tensor], target: torch.Tensor, frame_valid: torch.Tensor | None = None,
+                gamma: float = 0.8, delta: float = 1.0):
+    """Huber loss of each refinement step's camera vector [B,S,9] against ``target``, later steps
+    weighted more, averaged over the frames where ``frame_valid`` [B,S] (all by default) holds;
+    0 (with a graph) when no frame does."""
+    if frame_valid is None:
+        frame_valid = torch.ones(target.shape[:-1], dtype=torch.bool, device=target.device)
     n = len(steps)
-    return sum(gamma ** (n - 1 - k) * F.huber_loss(p, target, delta=delta) for k, p in enumerate(steps))
+    if not frame_valid.any():
+        return sum(p.sum() * 0 for p in steps)
+    return sum(gamma ** (n - 1 - k) * F.huber_loss(p[frame_valid], target[frame_valid], delta=delta)
+               for k, p in enumerate(steps))
+
+
+LPIPS_BACKBONE_FILES = {"vgg": "vgg16-397923af.pth", "alex": "alexnet-owt-7be5be79.pth"}
+
+
+def load_lpips(net: str = "vgg"):
+    """LPIPS (spatial map) when it can run offline: the ``lpips`` package and its backbone's
+    ImageNet weights already in torch's hub cache (nothing is downloaded). Returns (module or None,
+    a sentence for the log saying which and why)."""
+    try:
+        import lpips  # noqa: F401
+    except ImportError:
+        return None, "LPIPS off: the lpips package is not installed"
+    weights = Path(torch.hub.get_dir()) / "checkpoints" / LPIPS_BACKBONE_FILES[net]
+    if not weights.is_file():
+        return None, f"LPIPS off: the {net} backbone weights are not at {weights} (nothing is downloaded)"
+    import lpips
+
+    module = lpips.LPIPS(net=net, spatial=True, verbose=False).eval().requires_grad_(False)
+    return module, f"LPIPS on: {net} backbone from {weights}"
+
+
+def masked_lpips(module, pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Masked mean of the spatial LPIPS map of pred/gt [N,H,W,3] in [0, 1] (mask [N,H,W])."""
+    to_net = lambda x: x.permute(0, 3, 1, 2) * 2 - 1
+    dist = module(to_net(pred), to_net(gt))[:, 0]
+    return (dist * mask).sum() / mask.sum().clamp_min(1)
 
 
 def normals_from_depth(depth: torch.Tensor, K: torch.Tensor, valid: torch.Tensor):

@@ -9,12 +9,19 @@ Config (JSON; every key optional except ``data.root`` and one of ``model`` / ``i
      "data": {"root": "...", "split": "train", "views": [2, 4], "pixels": [20000, 40000], "aspect": [0.5, 2.0]},
      "lr": {"encoder": 2e-5, "base": 1e-4, "new": 2e-4}, "weight_decay": 0.1, "clip": 1.0,
      "min_lr_ratio": 0.1, "prior_dropout": 0.5, "freeze": ["name prefix", ...], "bf16": false,
-     "weights": {"camera": 5, "points": 1, "depth": 1, "normal": 1, "rgb": 1, "gs_depth": 0.1, "consistency": 0.1},
+     "reinit": ["module name", ...],
+     "weights": {"camera": 5, "points": 1, "depth": 1, "normal": 1, "rgb": 1, "lpips": 0.05, "gs_depth": 0.1,
+                 "consistency": 0.1},
      "log_every": 10, "checkpoint_every": 200}
 
 Learning rates: the image encoder gets ``encoder``; modules that are new in WorldMirror (normal head,
 GS branch, prior embedders; the official code's name list misses three of them, SPEC ODDITY-T3)
-get ``new``; the rest ``base``; cosine decay to ``min_lr_ratio`` over the run. Checkpoints
+get ``new``; the rest ``base``. ``bf16``: forward and backward under bf16 autocast, trained weights
+and optimizer state in fp32; when starting from a checkpoint, frozen weights are held in bf16 (with
+``freeze``, how the official 1.26 B-parameter model fine-tunes in 24 GiB) and written back exactly
+as the source stores them; checkpoints are fp32. ``reinit`` re-initialises modules at the start of a run (not on
+resume), e.g. ``"gs_renderer"`` when the Gaussian stage starts from a geometry checkpoint whose
+GS branch was never trained; cosine decay to ``min_lr_ratio`` over the run. Checkpoints
 (``<out>/checkpoint/``): ``config.json`` + ``model.safetensors`` (load_pretrained reads them) and
 ``train_state.safetensors`` + ``train_state.json`` (optimizer moments, step, loss history) for resume.
 """
@@ -31,7 +38,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from ..weights import build_model, load_pretrained
+from ..weights import build_model, load_pretrained, read_tensors
 from . import losses
 from .data import SamplingOptions, SceneSampler
 
@@ -39,8 +46,8 @@ ENCODER = ("visual_geometry_transformer.patch_embed.",)
 NEW_MODULES = ("norm_head.", "gs_head.", "gs_renderer.", "visual_geometry_transformer.depth_embed.",
                "visual_geometry_transformer.ray_embed.", "visual_geometry_transformer.pose_embed.")
 GS_BRANCH = ("gs_head.", "gs_renderer.")
-DEFAULT_WEIGHTS = {"camera": 5.0, "points": 1.0, "depth": 1.0, "normal": 1.0, "rgb": 1.0, "gs_depth": 0.1,
-                   "consistency": 0.1}
+DEFAULT_WEIGHTS = {"camera": 5.0, "points": 1.0, "depth": 1.0, "normal": 1.0, "rgb": 1.0, "lpips": 0.05,
+                   "gs_depth": 0.1, "consistency": 0.1}
 
 
 def set_trainable(model, stage: str, freeze=()) -> list[str]:
@@ -55,6 +62,24 @@ def set_trainable(model, stage: str, freeze=()) -> list[str]:
     if not trained:
         raise ValueError(f"stage {stage!r} with freeze {list(freeze)} leaves nothing to train")
     return trained
+
+
+def _reset(module) -> None:
+    """A module's own ``reset_parameters`` (which covers its children), else its children's."""
+    if hasattr(module, "reset_parameters"):
+        module.reset_parameters()
+    else:
+        for child in module.children():
+            _reset(child)
+
+
+def reinitialise(model, names) -> None:
+    """Fresh initial weights for the named modules."""
+    modules = dict(model.named_modules())
+    for name in names:
+        if name not in modules:
+            raise ValueError(f"reinit: the model has no module {name!r}")
+        _reset(modules[name])
 
 
 def optimizer_for(model, lr: dict, weight_decay: float) -> torch.optim.AdamW:
@@ -96,7 +121,8 @@ def geometry_losses(model, batch, views, flags, weights) -> dict:
     terms = {}
     if "camera_steps" in out:
         target = losses.camera_encoding(batch["c2w"], batch["K"], H, W)[None]
-        terms["camera"] = losses.camera_loss(out["camera_steps"], target)
+        frame_valid = valid.flatten(2).sum(-1) > 100  # as the official threshold, but per frame (T4)
+        terms["camera"] = losses.camera_loss(out["camera_steps"], target, frame_valid)
     if "pts3d" in out:
         terms["points"] = losses.regression_loss(out["pts3d"], batch["points"][None], out["pts3d_conf"], valid)
     if "depth" in out:
@@ -109,7 +135,7 @@ def geometry_losses(model, batch, views, flags, weights) -> dict:
     return {k: weights[k] * v for k, v in terms.items()}
 
 
-def gaussian_losses(model, batch, views, flags, weights, rng) -> dict:
+def gaussian_losses(model, batch, views, flags, weights, rng, lpips=None) -> dict:
     """Gaussians from the context views (placed with the ground-truth cameras), rendered into every view."""
     from .rasterizer import render
 
@@ -132,7 +158,9 @@ def gaussian_losses(model, batch, views, flags, weights, rng) -> dict:
     mask = batch["valid"].clone()
     mask[n_context:] &= alpha[n_context:, ..., 0] > 0.1  # novel views: only what the context can explain
     ctx_valid = batch["valid"][:n_context][None]
+    extra = {"lpips": weights["lpips"] * losses.masked_lpips(lpips, rgb, gt_rgb, mask)} if lpips is not None else {}
     return {
+        **extra,
         "rgb": weights["rgb"] * losses.masked_l1(rgb, gt_rgb, mask),
         "gs_depth": weights["gs_depth"] * losses.regression_loss(gs_depth, batch["depth"][:n_context][None, ..., None],
                                                                  gs_conf, ctx_valid),
@@ -141,12 +169,18 @@ def gaussian_losses(model, batch, views, flags, weights, rng) -> dict:
     }
 
 
-def save_checkpoint(directory: Path, model, optimizer, step: int, history: list, model_config: dict) -> None:
+def save_checkpoint(directory: Path, model, optimizer, step: int, history: list, model_config: dict,
+                    originals: dict | None = None) -> None:
+    """Model folder + optimizer state, written beside and then moved in. ``originals``: tensors to
+    write instead of the model's (the frozen weights as the source checkpoint stores them, when
+    training holds them rounded to bf16)."""
     directory.mkdir(parents=True, exist_ok=True)
     tmp = directory.with_name(directory.name + ".tmp")
     tmp.mkdir(exist_ok=True)
     (tmp / "config.json").write_text(json.dumps(model_config, indent=1))
-    save_file({k: v.detach().float().contiguous() for k, v in model.state_dict().items()}, str(tmp / "model.safetensors"))
+    state = {k: v.detach().float().contiguous() for k, v in model.state_dict().items()}
+    state.update(originals or {})
+    save_file(state, str(tmp / "model.safetensors"))
     names = {id(p): n for n, p in model.named_parameters()}
     state = {}
     for group in optimizer.param_groups:
@@ -205,9 +239,19 @@ def train(config: dict) -> Path:
         if isinstance(model_config, str):  # a path to a model config file
             model_config = json.loads(Path(model_config).read_text())
         model = build_model(model_config)
+    if not resume:
+        reinitialise(model, config.get("reinit", ()))
     model.train()
     stage = config.get("stage", "geometry")
     set_trainable(model, stage, config.get("freeze", ()))
+    bf16 = bool(config.get("bf16", False))
+    originals = None
+    if bf16 and source:  # frozen weights are only read: hold them in bf16, save them from the source
+        frozen = [n for n, p in model.named_parameters() if not p.requires_grad]
+        originals = read_tensors(source, frozen)
+        for p in model.parameters():
+            if not p.requires_grad:
+                p.data = p.data.to(torch.bfloat16)
     lr = {"encoder": 2e-5, "base": 1e-4, "new": 2e-4, **config.get("lr", {})}
     optimizer = optimizer_for(model, lr, float(config.get("weight_decay", 0.1)))
     step, history = load_train_state(ckpt, model, optimizer) if resume else (0, [])
@@ -217,8 +261,11 @@ def train(config: dict) -> Path:
         aspect=tuple(data.get("aspect", (0.5, 2.0)))), seed=seed + step)
     weights = {**DEFAULT_WEIGHTS, **config.get("weights", {})}
     steps = int(config.get("steps", 1000))
-    bf16 = bool(config.get("bf16", False))
     log_every, ckpt_every = int(config.get("log_every", 10)), int(config.get("checkpoint_every", 200))
+    lpips = None
+    if stage == "gaussians":
+        lpips, lpips_status = losses.load_lpips("vgg")
+        print(lpips_status, flush=True)
     start = time.perf_counter()
     while step < steps:
         batch = next(sampler)
@@ -227,7 +274,7 @@ def train(config: dict) -> Path:
             group["lr"] = lr[group["name"]] * factor
         views, flags = _views_and_flags(batch, rng, float(config.get("prior_dropout", 0.5)))
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            terms = (gaussian_losses(model, batch, views, flags, weights, rng) if stage == "gaussians"
+            terms = (gaussian_losses(model, batch, views, flags, weights, rng, lpips) if stage == "gaussians"
                      else geometry_losses(model, batch, views, flags, weights))
         loss = sum(terms.values())
         optimizer.zero_grad(set_to_none=True)
@@ -242,7 +289,7 @@ def train(config: dict) -> Path:
             history.append(entry)
             print(json.dumps(entry), flush=True)
         if step % ckpt_every == 0 or step == steps:
-            save_checkpoint(ckpt, model, optimizer, step, history, model_config)
+            save_checkpoint(ckpt, model, optimizer, step, history, model_config, originals)
     if history:
         plot_history(history, out / "loss_curves.png")
     return ckpt
