@@ -1,7 +1,15 @@
-"""Forward-pass benchmark of the full-size model with random weights.
+"""``python -m wm_core bench``: the fp32 reference path against the bf16 fast path, in one run, on
+the same inputs.
 
-Each view count runs in a fresh child process so that its peak RSS is its own. Prints one line per
-view count and a summary table: wall time per forward (median of ``--repeats``) and peak RSS.
+Timing: for each precision and view count a fresh child process builds the model (default: the
+full-size architecture with random weights), runs one warm-up forward and ``--repeats`` timed ones
+on the same random images, and reports the median wall time per forward and the process's peak
+RSS (or peak CUDA memory). Accuracy: for each ``--accuracy-models`` entry ("full" = random
+full-size weights, "default" = the bundled demo model, or a checkpoint folder) both precisions run
+on the same inputs and the fast path is compared with fp32: depth relative error (mean and 99th
+percentile of |d - d32| / d32), point error relative to the scene extent (mean distance / RMS
+spread of the fp32 points), camera rotation error and translation-direction error in degrees
+(relative poses of each view to the first). Prints a markdown table; ``--json`` writes all rows.
 """
 
 from __future__ import annotations
@@ -13,15 +21,24 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
+
+PRECISIONS = ("fp32", "bf16")
 
 
-def random_full_model(dtype):
+def _dtype(precision: str):
+    import torch
+
+    return {"fp32": torch.float32, "bf16": torch.bfloat16}[precision]
+
+
+def random_full_model(dtype, device="cpu"):
     """The official architecture with random weights, built without the slow default initialisers."""
     import torch
 
     from .weights import build_model
 
-    model = build_model({}, device="meta").to_empty(device="cpu")
+    model = build_model({}, device="meta", dtype=dtype).to_empty(device=device)  # no fp32 copy in bf16
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad():
         for name, p in model.named_parameters():
@@ -32,56 +49,188 @@ def random_full_model(dtype):
             elif name.endswith("bias"):
                 p.zero_()
             else:
-                p.normal_(0.0, 0.02, generator=gen)
-    return model.to(dtype)
+                p.copy_(torch.empty(p.shape).normal_(0.0, 0.02, generator=gen))
+    return model
 
 
-def measure(views: int, height: int, width: int, repeats: int, threads: int | None) -> dict:
+def _load(model: str, precision: str, device: str):
+    from .weights import load_pretrained
+
+    if model == "full":
+        return random_full_model(_dtype(precision), device)
+    return load_pretrained(None if model == "default" else model, device=device, dtype=_dtype(precision))
+
+
+def _images(views: int, height: int, width: int, model: str):
+    """The same inputs in every process: random images for random weights; for trained models the
+    bundled example images (cycled), resized to the bench size."""
+    import numpy as np
     import torch
 
-    if threads:
-        torch.set_num_threads(threads)
-    model = random_full_model(torch.float32)
-    img = torch.rand(1, views, 3, height, width, generator=torch.Generator().manual_seed(1))
+    if model == "full":
+        return torch.rand(1, views, 3, height, width, generator=torch.Generator().manual_seed(1))
+    import cv2
+
+    from .imageio import read_image
+
+    folder = Path(__file__).resolve().parents[1] / "examples" / "images"
+    files = sorted(folder.glob("*.png")) + sorted(folder.glob("*.jpg"))
+    if not files:
+        return torch.rand(1, views, 3, height, width, generator=torch.Generator().manual_seed(1))
+    frames = [cv2.resize(read_image(files[i % len(files)]), (width, height), interpolation=cv2.INTER_AREA)
+              for i in range(views)]
+    return torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2)[None].float()
+
+
+def _peak_memory_gib(device: str) -> float:
+    import torch
+
+    if device == "cuda":
+        return torch.cuda.max_memory_allocated() / 2**30
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def measure(model: str, precision: str, views: int, height: int, width: int, repeats: int, device: str,
+            gaussians: bool) -> dict:
+    """One timing row (run in its own process so that the peak memory is its own)."""
+    import torch
+
+    net = _load(model, precision, device)
+    img = _images(views, height, width, model).to(device)
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
     times = []
     with torch.no_grad():
-        for _ in range(repeats):
+        for i in range(repeats + 1):  # the first forward warms up kernels and allocators
+            sync()
             start = time.perf_counter()
-            model({"img": img})
-            times.append(time.perf_counter() - start)
-    return {"views": views, "height": height, "width": width, "dtype": "fp32", "threads": torch.get_num_threads(),
-            "seconds": statistics.median(times), "all_seconds": times,
-            "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}
+            net({"img": img}, gaussians=gaussians)
+            sync()
+            if i:
+                times.append(time.perf_counter() - start)
+    return {"kind": "time", "model": model, "precision": precision, "views": views, "height": height,
+            "width": width, "device": device, "threads": torch.get_num_threads(), "gaussians": gaussians,
+            "seconds": statistics.median(times), "all_seconds": times, "peak_gib": _peak_memory_gib(device)}
+
+
+def _relative_rotation_translation(c2w):
+    """Poses of every view relative to the first: rotations [S,3,3] and unit translations [S,3]."""
+    import torch
+
+    rel = torch.linalg.inv(c2w[:1]) @ c2w
+    t = rel[:, :3, 3]
+    return rel[:, :3, :3], t / t.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def accuracy(model: str, views: int, height: int, width: int, device: str) -> dict:
+    """Fast path against fp32 on the same inputs (see the module docstring)."""
+    import numpy as np
+    import torch
+
+    img = _images(views, height, width, model).to(device)
+    outputs = {}
+    for precision in PRECISIONS:
+        net = _load(model, precision, device)
+        with torch.no_grad():
+            outputs[precision] = {k: v[0].double().cpu() for k, v in net({"img": img}, gaussians=False).items()
+                                  if k in ("depth", "pts3d", "camera_poses")}
+        del net
+    ref, fast = outputs["fp32"], outputs["bf16"]
+    d32, d16 = ref["depth"][..., 0], fast["depth"][..., 0]
+    depth_rel = ((d16 - d32).abs() / d32.abs().clamp_min(1e-12)).flatten().numpy()
+    p32, p16 = ref["pts3d"].reshape(-1, 3), fast["pts3d"].reshape(-1, 3)
+    extent = (p32 - p32.mean(0)).norm(dim=-1).pow(2).mean().sqrt()
+    R32, t32 = _relative_rotation_translation(ref["camera_poses"])
+    R16, t16 = _relative_rotation_translation(fast["camera_poses"])
+    cos = ((torch.einsum("sji,sjk->sik", R16, R32).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    rot = torch.rad2deg(torch.arccos(cos))[1:]
+    trans = torch.rad2deg(torch.arccos((t16 * t32).sum(-1).clamp(-1, 1)))[1:]
+    worst = lambda x: float(x.max()) if len(x) else 0.0
+    return {"kind": "accuracy", "model": model, "views": views, "height": height, "width": width, "device": device,
+            "depth_rel_mean": float(depth_rel.mean()), "depth_rel_p99": float(np.percentile(depth_rel, 99)),
+            "points_rel_extent": float((p16 - p32).norm(dim=-1).mean() / extent),
+            "rotation_deg_max": worst(rot), "translation_dir_deg_max": worst(trans)}
+
+
+def _child(args, *extra) -> dict:
+    cmd = [sys.executable, "-m", "wm_core", "bench", "--child", *extra, "--height", str(args.height), "--width",
+           str(args.width), "--repeats", str(args.repeats), "--device", args.device]
+    if args.threads:
+        cmd += ["--threads", str(args.threads)]
+    if args.geometry_only:
+        cmd.append("--geometry-only")
+    out = subprocess.run(cmd, capture_output=True, text=True)
+    if out.returncode != 0:
+        raise RuntimeError(f"bench child {' '.join(extra)} failed:\n{out.stderr[-4000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def print_tables(rows: list[dict]) -> None:
+    times = [r for r in rows if r["kind"] == "time"]
+    if times:
+        print("\n| model | views | size | precision | device | threads | s / forward (median) | peak GiB | speed-up |")
+        print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+        reference = {(r["model"], r["views"]): r["seconds"] for r in times if r["precision"] == "fp32"}
+        for r in times:
+            ref = reference.get((r["model"], r["views"]))
+            speedup = f"{ref / r['seconds']:.2f}x" if ref else "-"
+            print(f"| {r['model']} | {r['views']} | {r['width']}x{r['height']} | {r['precision']} | {r['device']} | "
+                  f"{r['threads']} | {r['seconds']:.2f} | {r['peak_gib']:.2f} | {speedup} |")
+    acc = [r for r in rows if r["kind"] == "accuracy"]
+    if acc:
+        print("\n| model (bf16 vs fp32) | views | size | depth rel. err mean / p99 | points err / extent | "
+              "rotation err max (deg) | translation dir. err max (deg) |")
+        print("| --- | --- | --- | --- | --- | --- | --- |")
+        for r in acc:
+            print(f"| {r['model']} | {r['views']} | {r['width']}x{r['height']} | {r['depth_rel_mean']:.2%} / "
+                  f"{r['depth_rel_p99']:.2%} | {r['points_rel_extent']:.2%} | {r['rotation_deg_max']:.3f} | "
+                  f"{r['translation_dir_deg_max']:.3f} |")
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m wm_core bench", description=__doc__.splitlines()[0])
-    parser.add_argument("--views", type=int, nargs="+", default=[1, 2, 4], help="view counts (default 1 2 4)")
+    parser.add_argument("--views", type=int, nargs="+", default=[1, 2, 4, 8], help="view counts (default 1 2 4 8)")
     parser.add_argument("--height", type=int, default=378, help="input height, multiple of 14 (default 378)")
     parser.add_argument("--width", type=int, default=518, help="input width, multiple of 14 (default 518)")
-    parser.add_argument("--repeats", type=int, default=1, help="forwards per view count; the median is shown")
+    parser.add_argument("--repeats", type=int, default=3, help="timed forwards per row, after a warm-up (default 3)")
+    parser.add_argument("--precisions", nargs="+", choices=PRECISIONS, default=list(PRECISIONS))
+    parser.add_argument("--model", default="full",
+                        help="timed model: 'full' (official size, random weights; default), 'default' or a folder")
+    parser.add_argument("--accuracy-models", nargs="*", default=["full", "default"],
+                        help="models for the bf16-vs-fp32 accuracy rows (default: full default; none to skip)")
+    parser.add_argument("--accuracy-views", type=int, default=2, help="views for the accuracy rows (default 2)")
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    parser.add_argument("--geometry-only", action="store_true", help="skip the Gaussian branch")
+    parser.add_argument("--json", type=Path, help="also write every row to this file")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--child-accuracy", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
-        print(json.dumps(measure(args.views[0], args.height, args.width, args.repeats, args.threads)))
+        import torch
+
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        if args.child_accuracy:
+            row = accuracy(args.model, args.views[0], args.height, args.width, args.device)
+        else:
+            row = measure(args.model, args.precisions[0], args.views[0], args.height, args.width, args.repeats,
+                          args.device, not args.geometry_only)
+        print(json.dumps(row))
         return 0
     rows = []
-    for views in args.views:
-        cmd = [sys.executable, "-m", "wm_core", "bench", "--child", "--views", str(views), "--height",
-               str(args.height), "--width", str(args.width), "--repeats", str(args.repeats)]
-        if args.threads:
-            cmd += ["--threads", str(args.threads)]
-        out = subprocess.run(cmd, capture_output=True, text=True)
-        if out.returncode != 0:
-            print(out.stderr, file=sys.stderr)
-            return out.returncode
-        row = json.loads(out.stdout.strip().splitlines()[-1])
-        rows.append(row)
-        print(f"{views} view(s) {args.width}x{args.height} fp32: {row['seconds']:.2f} s/forward, "
-              f"peak RSS {row['peak_rss_gib']:.2f} GiB", flush=True)
-    print("\n| views | size | dtype | threads | s / forward | peak RSS GiB |\n| --- | --- | --- | --- | --- | --- |")
-    for r in rows:
-        print(f"| {r['views']} | {r['width']}x{r['height']} | {r['dtype']} | {r['threads']} | {r['seconds']:.2f} | "
-              f"{r['peak_rss_gib']:.2f} |")
+    try:
+        for views in args.views:
+            for precision in args.precisions:
+                row = _child(args, "--model", args.model, "--precisions", precision, "--views", str(views))
+                rows.append(row)
+                print(f"{args.model} {views} view(s) {args.width}x{args.height} {precision}: {row['seconds']:.2f} "
+                      f"s/forward, peak {row['peak_gib']:.2f} GiB", flush=True)
+        for model in args.accuracy_models:
+            rows.append(_child(args, "--child-accuracy", "--model", model, "--views", str(args.accuracy_views)))
+    except RuntimeError as e:
+        print(e, file=sys.stderr)
+        return 1
+    print_tables(rows)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
     return 0

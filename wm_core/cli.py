@@ -67,7 +67,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="video input: exactly these 0-based frame indices (STOP excluded), instead of --fps")
     p.add_argument("--max-views", type=int, default=64, help="refuse more views than this (default 64)")
     p.add_argument("--device", default="cpu", choices=["auto", "cpu", "cuda", "mps"], help="default cpu")
-    p.add_argument("--dtype", default="fp32", choices=["fp32"], help="precision (fp32, the reference path)")
+    p.add_argument("--no-gaussians", action="store_true", help="skip the Gaussian branch (less memory and time)")
+    p.add_argument("--memory-limit", type=float, metavar="GIB",
+                   help="refuse runs estimated to need more than this (default: the free memory)")
+    p.add_argument("--dtype", default="auto", choices=["auto", "fp32", "bf16"],
+                   help="precision: bf16 (fast; sensitive layers in fp32), fp32 (the reference path), or auto "
+                        "(default: bf16 where the CPU has AMX/AVX512-BF16 or the GPU supports bf16)")
     d = FilterOptions()
     p.add_argument("--conf-percentile", type=float, default=d.confidence_percentile,
                    help=f"drop the lowest N %% point confidences per view (default {d.confidence_percentile})")
@@ -177,7 +182,7 @@ def main(argv=None) -> int:
             mode=args.mode, target_size=args.size, fps=args.fps, max_frames=args.max_frames,
             max_views=args.max_views, device=args.device, dtype=args.dtype, filters=filters,
             voxel_size=args.voxel_size, pose_output=args.pose_output, intrinsics_output=args.intrinsics_output,
-            progress=progress)
+            gaussians=not args.no_gaussians, memory_limit_gib=args.memory_limit, progress=progress)
         progress("writing", 0.0)
         write_outputs(recon, tmp, args.formats, original_images=views.images)
         progress("writing", 1.0)

@@ -48,7 +48,7 @@ def write_outputs(recon: Reconstruction, directory: Path, formats=FORMATS, origi
     if "points" in formats:
         write_points_ply(directory / "points.ply", xyz, rgb, conf, normals)
         files["points"] = "points.ply"
-    if "gaussians" in formats:
+    if "gaussians" in formats and len(recon.gaussian_means):  # none when the Gaussian branch was skipped
         write_gaussians_ply(directory / "gaussians.ply", recon.gaussian_means, recon.gaussian_scales,
                             recon.gaussian_quats, recon.gaussian_opacities, recon.gaussian_sh_dc)
         files["gaussians"] = "gaussians.ply"

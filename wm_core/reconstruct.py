@@ -20,11 +20,12 @@ from .filtering import FilterOptions, keep_mask
 from .geometry import K_from_model, K_to_model, Similarity, c2w_from_camera_params, fit_similarity
 from .heads.gaussian_head import voxel_merge
 from .inputs import Priors, PriorError, load_priors, load_views
+from .memory import GIB, check_fits, head_chunk
 from .preprocess import processed_size, resample_depth, resample_image, view_transform
 from .reconstruction import Reconstruction
 from .weights import load_pretrained
 
-DTYPES = {"fp32": torch.float32}
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 DEFAULT_MAX_VIEWS = 64
 _MODEL_CACHE: dict = {}
 
@@ -44,6 +45,22 @@ def resolve_device(device: str) -> torch.device:
     if device not in ("cpu", "cuda", "mps"):
         raise ReconstructionError(f"unknown device {device!r}; expected auto, cpu, cuda or mps")
     return torch.device(device)
+
+
+def resolve_dtype(dtype: str, device: torch.device) -> str:
+    """"auto" -> "bf16" where bf16 is native and fast (CUDA with bf16 support; a CPU with AMX or
+    AVX512-BF16), else "fp32" (the reference, equal to the official outputs)."""
+    if dtype != "auto":
+        if dtype not in DTYPES:
+            raise ReconstructionError(f"dtype {dtype!r} is not available; choose from {['auto', *DTYPES]}")
+        return dtype
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    if device.type == "cpu":
+        native = getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)() or \
+            getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)()
+        return "bf16" if native else "fp32"
+    return "fp32"
 
 
 def get_model(model, device: torch.device, dtype: str):
@@ -85,7 +102,8 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
                 use_depth: bool = True, mode: str = "crop", target_size: int = 518, fps: float | None = None,
                 max_frames: int | None = None, max_views: int = DEFAULT_MAX_VIEWS, device: str = "cpu",
                 dtype: str = "fp32", filters: FilterOptions = FilterOptions(), voxel_size: float = 0.002,
-                pose_output: str = "aligned", intrinsics_output: str = "prior", progress=None) -> Reconstruction:
+                pose_output: str = "aligned", intrinsics_output: str = "prior", gaussians: bool = True,
+                memory_limit_gib: float | None = None, progress=None) -> Reconstruction:
     """Reconstruct a scene (see the module docstring).
 
     ``inputs``: folder, image paths, a video, or arrays. ``model``: a loaded WorldMirror, a checkpoint
@@ -95,7 +113,10 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     "aligned" (predicted cameras mapped into the prior frame) or "prior" (the prior poses
     themselves); ``intrinsics_output``: "prior" (given K) or "predicted". ``voxel_size`` merges
     Gaussians in model units (the model's scene is normalised to a mean distance of about 1);
-    0 keeps one Gaussian per kept pixel, in (view, row, column) order.
+    0 keeps one Gaussian per kept pixel, in (view, row, column) order; ``gaussians=False`` skips the
+    Gaussian branch (empty Gaussian arrays; less memory and time). Before the forward pass the
+    memory it needs is compared with what is free (or ``memory_limit_gib``): a
+    ``memory.MemoryBudgetError`` names the largest view count that fits.
     ``progress(stage, fraction)`` reports "loading", "encoding", "heads", "merging".
     """
     if pose_output not in ("aligned", "prior") or intrinsics_output not in ("prior", "predicted"):
@@ -119,7 +140,8 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     images = np.stack([resample_image(im, tf) for im, tf in zip(views.images, tfs)])
     report("loading", 0.5)
     torch_device = resolve_device(device)
-    net = get_model(model, torch_device, dtype)
+    net = get_model(model, torch_device, resolve_dtype(dtype, torch_device))
+    dtype = next(k for k, v in DTYPES.items() if v == net.compute_dtype)  # what really runs
     report("loading", 1.0)
 
     model_views = {"img": torch.from_numpy(images.transpose(0, 3, 1, 2))[None]}
@@ -134,8 +156,12 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     if priors.depth is not None:
         prior_depth = np.stack([resample_depth(d, tf, w, h) for d, tf, (w, h) in zip(priors.depth, tfs, views.sizes)])
         model_views["depthmap"] = torch.from_numpy(prior_depth)[None]
+    H, W = images.shape[1:3]
+    limit = None if memory_limit_gib is None else int(memory_limit_gib * GIB)
+    check_fits(net, len(images), H, W, torch_device, gaussians, limit=limit)
     with torch.no_grad():
-        out = net(model_views, cond_flags=flags, merge_gaussians=False, progress=report)
+        out = net(model_views, cond_flags=flags, merge_gaussians=False, progress=report, gaussians=gaussians,
+                  frames_chunk=head_chunk(net, H, W, len(images)))
     pred = {k: v[0].float().cpu().numpy() for k, v in out.items() if k != "splats"}
     pred_c2w = c2w_from_camera_params(pred["camera_params"])
     depth_pred = pred["depth"][..., 0]
@@ -158,12 +184,15 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
                      inside=np.stack([_inside_image(tf, w, h) for tf, (w, h) in zip(tfs, views.sizes)]))
     normals_world = np.einsum("sij,shwj->shwi", sim.R @ pred_c2w[:, :3, :3], pred["normals"]).astype(np.float32)
 
-    report("merging", 0.5)
-    splats = {k: v for k, v in out["splats"][0].items()}
-    keep = torch.from_numpy(mask.reshape(-1))
-    kept = {k: v[keep].float().cpu() for k, v in splats.items()}
-    merged = voxel_merge(voxel_size=voxel_size, **kept) if voxel_size > 0 else kept
-    report("merging", 1.0)
+    if "splats" in out:
+        report("merging", 0.5)
+        keep = torch.from_numpy(mask.reshape(-1))
+        kept = {k: v[keep].float().cpu() for k, v in out["splats"][0].items()}
+        merged = voxel_merge(voxel_size=voxel_size, **kept) if voxel_size > 0 else kept
+        report("merging", 1.0)
+    else:  # no Gaussian branch: empty arrays of the usual shapes
+        merged = {"means": torch.zeros(0, 3), "scales": torch.zeros(0, 3), "quats": torch.zeros(0, 4),
+                  "opacities": torch.zeros(0), "sh": torch.zeros(0, 1, 3)}
 
     info = {
         "frame": frame,

@@ -41,7 +41,7 @@ def build_model(config: dict | None = None, device=None, dtype=None) -> WorldMir
     with torch.device(device or "cpu"):
         model = WorldMirror(cfg)
     if dtype is not None:
-        model.to(dtype)
+        model.set_precision(dtype)
     return model.eval().requires_grad_(False)
 
 

@@ -50,7 +50,11 @@ class WorldMirrorPreferences(bpy.types.AddonPreferences):
         description="A Python with torch (or its virtual environment folder); empty: $WORLDMIRROR_PYTHON")
     device: bpy.props.EnumProperty(name="Device", items=[(d, d.upper(), "") for d in ("auto", "cpu", "cuda", "mps")],
                                    default="auto")
-    precision: bpy.props.EnumProperty(name="Precision", items=[("fp32", "FP32", "Reference precision")])
+    precision: bpy.props.EnumProperty(
+        name="Precision", default="auto",
+        items=[("auto", "Auto", "BF16 where the CPU (AMX / AVX512-BF16) or the GPU runs it natively, else FP32"),
+               ("bf16", "BF16", "Fast: bfloat16 weights and maths, sensitive layers in FP32"),
+               ("fp32", "FP32", "Reference precision (equals the official outputs; slower)")])
     runtime_status: bpy.props.StringProperty(name="Runtime", default="not tested")
 
     def model_arguments(self) -> list:

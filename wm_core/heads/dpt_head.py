@@ -152,16 +152,19 @@ class DPTHead(nn.Module):
             return value, conf
         return value, conf, fused + self.input_merger(images)
 
-    def forward(self, token_list: list[torch.Tensor], images: torch.Tensor, patch_start_idx: int):
+    def forward(self, token_list: list[torch.Tensor], images: torch.Tensor, patch_start_idx: int,
+                frames_chunk: int | None = None):
         """token_list: 4 x [B, S, T, C]; images [B, S, 3, H, W] in [0, 1].
 
         Returns (value [B, S, H, W, c], conf [B, S, H, W]) and, for the GS head, the Gaussian feature
-        map [B, S, features/2, H, W]. Views are processed in chunks of ``frames_chunk_size``.
+        map [B, S, features/2, H, W]. Views are processed in chunks of ``frames_chunk`` (default the
+        config's ``frames_chunk_size``; 0 = all at once).
         """
         B, S = images.shape[:2]
         levels = [t[:, :, patch_start_idx:].flatten(0, 1) for t in token_list]
         flat_images = images.flatten(0, 1)
-        chunk = self.frames_chunk_size if self.frames_chunk_size > 0 else B * S
+        chunk = self.frames_chunk_size if frames_chunk is None else frames_chunk
+        chunk = chunk if chunk > 0 else B * S
         parts = [
             self._forward_chunk([lv[i:i + chunk] for lv in levels], flat_images[i:i + chunk])
             for i in range(0, B * S, chunk)

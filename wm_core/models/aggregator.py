@@ -77,7 +77,7 @@ class Aggregator(nn.Module):
         B, S, _, H, W = images.shape
         mean = images.new_tensor(IMAGENET_MEAN).view(1, 1, 3, 1, 1)
         std = images.new_tensor(IMAGENET_STD).view(1, 1, 3, 1, 1)
-        patches = self.patch_embed(((images - mean) / std).flatten(0, 1))
+        patches = self.patch_embed(((images - mean) / std).flatten(0, 1)).float()  # fp32 residual stream
         special = [_first_view_variant(self.cam_token, B, S), _first_view_variant(self.reg_token, B, S)]
         if self.enable_cond:
             pose, intr, depth = self.prior_tokens(priors, B, S, H, W, patches.dtype)
@@ -97,7 +97,8 @@ class Aggregator(nn.Module):
             frame_out = tokens
             tokens = global_block(tokens.reshape(B, S * T, D), global_pos)
             if i in self.intermediate_idxs:
-                outputs.append(torch.cat([frame_out.reshape(B, S, T, D), tokens.reshape(B, S, T, D)], dim=-1))
+                outputs.append(torch.cat([frame_out.reshape(B, S, T, D), tokens.reshape(B, S, T, D)], dim=-1)
+                               .to(self.cam_token.dtype))  # kept for the heads in the storage dtype
             if i >= max(self.intermediate_idxs):
                 break
         return outputs

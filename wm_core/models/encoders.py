@@ -78,7 +78,7 @@ class Dinov2Encoder(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         N, _, H, W = x.shape
-        tokens = self.patch_embed(x)
+        tokens = self.patch_embed(x).float()  # the residual stream is fp32 in every precision
         tokens = torch.cat([self.cls_token.expand(N, -1, -1).to(tokens.dtype), tokens], dim=1)
         tokens = tokens + self.interpolated_pos_embed(H // self.patch_size, W // self.patch_size, tokens.dtype)
         registers = self.register_tokens.expand(N, -1, -1).to(tokens.dtype)

@@ -7,6 +7,12 @@ the first view for in-distribution results; ``camera_intrs`` [B,S,3,3] in pixels
 intrinsics]; a prior is used only when its flag is 1 (a present prior with flag 0 is ignored).
 
 Output keys and conventions: see :meth:`WorldMirror.forward`.
+
+Precision (:meth:`WorldMirror.set_precision`): "fp32" is the reference path and equals the
+official outputs; "bf16" stores and runs the encoder, the aggregator and the dense heads in
+bfloat16 (as the official model runs them under CUDA autocast, heads aside) and keeps the
+numerically sensitive layers in fp32: the camera head, each dense head's last convolutions and
+activation, and the Gaussian parameter head. Outputs are fp32 either way.
 """
 
 import difflib
@@ -51,7 +57,31 @@ def _parse_flags(cond_flags) -> list[int]:
     return flags
 
 
+def _cast_inputs(args, dtype):
+    return tuple(a.to(dtype) if torch.is_tensor(a) and a.is_floating_point() else a for a in args)
+
+
+def _inputs_to_fp32(module, args):
+    return _cast_inputs(args, torch.float32)
+
+
+def _inputs_to_weight_dtype(module, args):
+    return _cast_inputs(args, module.weight.dtype)
+
+
+def _outputs_to_fp32(value):
+    if torch.is_tensor(value):
+        return value.float() if value.is_floating_point() else value
+    if isinstance(value, dict):
+        return {k: _outputs_to_fp32(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_outputs_to_fp32(v) for v in value]
+    return value
+
+
 class WorldMirror(nn.Module):
+    compute_dtype = torch.float32
+
     def __init__(self, cfg: WorldMirrorConfig):
         super().__init__()
         self.config = cfg
@@ -77,6 +107,36 @@ class WorldMirror(nn.Module):
     @property
     def _param(self) -> torch.Tensor:
         return next(self.parameters())
+
+    def fp32_modules(self) -> list[nn.Module]:
+        """The layers kept in fp32 in bf16 mode (see the module docstring): the camera head, the
+        Gaussian parameter head, each dense head's last convolutions, and the LayerNorms that read
+        the fp32 residual stream (every ``norm``/``norm1``/``norm2``; q/k norms act on bf16 heads)."""
+        keep = [getattr(self, name) for name in ("cam_head", "gs_renderer") if hasattr(self, name)]
+        keep += [head.scratch.output_conv2 for head in self.modules() if isinstance(head, DPTHead)]
+        return keep + [m for name, m in self.named_modules()
+                       if isinstance(m, nn.LayerNorm) and name.rsplit(".", 1)[-1] in ("norm", "norm1", "norm2")]
+
+    def set_precision(self, dtype: torch.dtype) -> "WorldMirror":
+        """``torch.float32`` (reference) or ``torch.bfloat16`` (fast path; see the module docstring).
+        Converts the weights in place (also on the meta device, so that loading writes them directly
+        in their final dtype) and returns the model. In bf16 every linear and convolution computes
+        in its weight's dtype (inputs cast on entry); residual streams stay fp32."""
+        if dtype not in (torch.float32, torch.bfloat16):
+            raise ValueError(f"precision must be torch.float32 or torch.bfloat16, got {dtype}")
+        for handle in getattr(self, "_precision_hooks", []):
+            handle.remove()
+        self.to(dtype)
+        self._precision_hooks = []
+        if dtype != torch.float32:
+            for module in self.fp32_modules():
+                module.float()
+                self._precision_hooks.append(module.register_forward_pre_hook(_inputs_to_fp32))
+            for module in self.modules():
+                if isinstance(module, (nn.Linear, nn.Conv2d, nn.ConvTranspose2d)):
+                    self._precision_hooks.append(module.register_forward_pre_hook(_inputs_to_weight_dtype))
+        self.compute_dtype = dtype
+        return self
 
     def check_inputs(self, views, cond_flags) -> tuple[torch.Tensor, dict]:
         """Validate ``views``/``cond_flags``; return the image and the priors in use, on the model's device."""
@@ -115,10 +175,10 @@ class WorldMirror(nn.Module):
                 raise InputError(f"views[{key!r}] must have shape {list(expected[key])}, got {list(value.shape)}")
             if flag:
                 priors[key] = value.to(self._param.device)
-        return img.to(device=self._param.device, dtype=self._param.dtype), priors
+        return img.to(device=self._param.device, dtype=torch.float32), priors
 
     def forward(self, views: dict, cond_flags=(0, 0, 0), merge_gaussians: bool = True, progress=None,
-                gaussians: bool = True) -> dict:
+                gaussians: bool = True, frames_chunk: int | None = None) -> dict:
         """Run the model. All outputs are per view, in the frame of the predicted cameras:
 
         * ``camera_params`` [B,S,9]: world-to-camera ``[t, q (x,y,z,w), fov_v, fov_u]`` (radians)
@@ -133,6 +193,8 @@ class WorldMirror(nn.Module):
           merge ``weights [N]``
 
         ``gaussians=False`` skips the GS branch (no ``gs_depth``/``splats``), e.g. while it is frozen.
+        ``frames_chunk``: views per dense-head pass (default: the config's ``frames_chunk_size``);
+        numerically irrelevant, it bounds the heads' memory (see wm_core.memory).
         In training mode ``camera_steps`` (the camera vector after each refinement step) is added.
         ``progress(stage, fraction)``, if given, is called as stages start: "encoding", "heads"
         (fraction = heads done / heads), "merging".
@@ -157,9 +219,9 @@ class WorldMirror(nn.Module):
             out["camera_poses"], out["camera_intrs"] = camera_params_to_matrices(out["camera_params"], H, W)
         for done, (name, key) in enumerate(dense):
             report("heads", done / len(dense))
-            out[key], out[key + "_conf"], *gs_feat = getattr(self, name)(token_list, img, start)
+            out[key], out[key + "_conf"], *gs_feat = getattr(self, name)(token_list, img, start, frames_chunk)
         if self.config.enable_gs and gaussians:
             report("merging", 0.0)
             out["splats"] = self.gs_renderer(gs_feat[0], img, out["gs_depth"], out["camera_poses"],
                                              out["camera_intrs"], merge=merge_gaussians)
-        return out
+        return out if self.compute_dtype == torch.float32 else _outputs_to_fp32(out)

@@ -1,0 +1,86 @@
+"""The bf16 fast path against the fp32 reference, the memory guard and geometry-only runs."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import golden
+import wm_core
+from wm_core.memory import MemoryBudgetError, activation_bytes, check_fits, head_chunk
+from wm_core.reconstruct import ReconstructionError, reconstruct, resolve_dtype
+
+IMAGES = [np.random.default_rng(i).uniform(0, 1, (84, 112, 3)).astype(np.float32) for i in range(3)]
+
+
+@pytest.mark.parametrize("set_name, case_file", [("public", "cases_n3_all.npz"), ("public_conv", "cases_n2_all.npz")])
+def test_bf16_stays_close_to_the_official_outputs(set_name, case_file, tmp_path):
+    """Weights stored in bf16 straight from the checkpoint, the sensitive layers in fp32, outputs fp32."""
+    fast = wm_core.load_pretrained(golden.hf_layout(tmp_path / set_name, set_name), dtype=torch.bfloat16)
+    assert fast.visual_geometry_transformer.frame_blocks[0].attn.qkv.weight.dtype == torch.bfloat16
+    assert all(p.dtype == torch.float32 for p in fast.cam_head.parameters())
+    assert fast.depth_head.scratch.output_conv2[0].weight.dtype == torch.float32
+    case = golden.load_case(set_name, case_file)
+    with torch.no_grad():
+        out = fast(golden.views_of(case), golden.flags_of(case))
+    for key in ("depth", "pts3d", "normals", "camera_params", "gs_depth"):
+        ref = torch.from_numpy(case[f"out_{key}"])
+        assert out[key].dtype == torch.float32
+        rel = ((out[key] - ref).norm() / ref.norm()).item()
+        assert 0 < rel < 0.02, (key, rel)  # close to fp32, and really computed in bf16
+    assert out["splats"][0]["means"].dtype == torch.float32
+
+
+def test_precision_switches_back_to_the_exact_reference(tmp_path):
+    model = wm_core.load_pretrained(golden.hf_layout(tmp_path / "m"), dtype=torch.bfloat16)
+    model.set_precision(torch.float32)
+    model.load_state_dict(golden.model("public").state_dict())
+    case = golden.load_case("public", "cases_n3_all.npz")
+    with torch.no_grad():
+        out = model(golden.views_of(case), golden.flags_of(case))
+    np.testing.assert_allclose(out["depth"].numpy(), case["out_depth"], rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="float32 or torch.bfloat16"):
+        model.set_precision(torch.float16)
+
+
+def test_reconstruct_in_bf16_records_it_and_matches_fp32(tiny_model_dir):
+    ref = reconstruct(IMAGES, model=str(tiny_model_dir), dtype="fp32")
+    fast = reconstruct(IMAGES, model=str(tiny_model_dir), dtype="bf16")
+    assert fast.info["options"]["dtype"] == "bf16" and ref.info["options"]["dtype"] == "fp32"
+    rel = np.abs(fast.depth - ref.depth) / ref.depth
+    assert np.median(rel) < 0.01
+    assert resolve_dtype("auto", torch.device("cpu")) in ("bf16", "fp32")
+    with pytest.raises(ReconstructionError, match="choose from"):
+        reconstruct(IMAGES, model=str(tiny_model_dir), dtype="fp16")
+
+
+def test_geometry_only_skips_the_gaussians(tiny_model_dir, tmp_path):
+    r = reconstruct(IMAGES, model=str(tiny_model_dir), gaussians=False)
+    assert r.gaussian_means.shape == (0, 3) and r.gaussian_sh_dc.shape == (0, 3) and r.mask.any()
+    from wm_core.output import write_outputs
+
+    write_outputs(r, tmp_path / "out", ["points", "gaussians", "cameras"])
+    assert (tmp_path / "out" / "points.ply").is_file() and not (tmp_path / "out" / "gaussians.ply").exists()
+
+
+def test_memory_estimate_is_linear_in_views_and_heads_chunk_to_a_budget():
+    model = wm_core.build_model({}, device="meta", dtype=torch.bfloat16)  # the full-size architecture
+    a, b, c = (activation_bytes(model, n, 378, 518, gaussians=False, chunk=4) for n in (8, 16, 24))
+    assert a < b < c and (c - b) == (b - a)  # the same cost per view, whatever the count
+    assert head_chunk(model, 378, 518, 64, budget=2**30) < head_chunk(model, 378, 518, 64, budget=2**33)
+    assert head_chunk(model, 378, 518, 64, budget=1) == 1 and head_chunk(model, 378, 518, 2, budget=2**40) == 2
+    fp32 = wm_core.build_model({}, device="meta")
+    assert activation_bytes(fp32, 16, 378, 518) > activation_bytes(model, 16, 378, 518)
+
+
+def test_memory_guard_names_the_largest_view_count_that_fits(tiny_model_dir):
+    model = wm_core.load_pretrained(tiny_model_dir)
+    per_three = activation_bytes(model, 3, 84, 112)
+    check_fits(model, 3, 84, 112, torch.device("cpu"), limit=2 * per_three)  # fits: no error
+    with pytest.raises(MemoryBudgetError) as e:
+        check_fits(model, 3, 84, 112, torch.device("cpu"), limit=int(activation_bytes(model, 2, 84, 112) / 0.9) + 1)
+    assert "3 views at 112x84 in fp32" in str(e.value) and "at most 2 views fit" in str(e.value)
+    assert "--dtype bf16" in str(e.value)
+    with pytest.raises(MemoryBudgetError, match="at most"):  # reconstruct checks before the forward pass
+        reconstruct(IMAGES, model=model, memory_limit_gib=per_three / 2**30 / 2, target_size=112)

@@ -1,0 +1,111 @@
+"""Memory planning for a forward pass: how many bytes a run of S views needs beyond the weights, how
+many views fit in what the machine has free, and how many views the dense heads take at once.
+
+The estimate is linear in the number of views: per view, the tokens of the kept aggregator levels
+and the block working set (global attention runs through scaled_dot_product_attention, whose CPU
+and CUDA kernels never hold the S·T x S·T score matrix), the image and the dense outputs; once per
+run, the dense heads' working set for one chunk of views. The per-element constants were measured
+with ``python -m wm_core bench`` on the full-size model (see the README's performance section).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import sys
+from pathlib import Path
+
+GIB = 2**30
+# Bytes per (token x channel) per view held during the aggregator (kept levels + working set), by
+# storage precision; bytes per pixel per view of image, dense outputs and per-pixel Gaussians; bytes
+# per pixel per view of one dense-head chunk's working set; and a fixed allowance for the runtime.
+TOKEN_BYTES = {"fp32": 40, "bf16": 24}
+PIXEL_BYTES = {"geometry": 64, "gaussians": 300}
+HEAD_PIXEL_BYTES = {"fp32": 2600, "bf16": 1500}
+HEAD_BUDGET = 2 * GIB  # the dense heads take as many views at once as fit in this
+SAFETY = 0.9  # plan for at most this share of the free memory
+
+
+class MemoryBudgetError(RuntimeError):
+    """The run would not fit in memory; the message says how much it needs and how many views fit."""
+
+
+def available_bytes(device) -> int | None:
+    """Free memory for a new allocation on ``device`` (torch.device): CUDA's free memory, or the
+    system's available physical memory; None where it cannot be read."""
+    if device.type == "cuda":
+        import torch
+
+        return int(torch.cuda.mem_get_info(device)[0])
+    if device.type != "cpu":
+        return None
+    meminfo = Path("/proc/meminfo")
+    if meminfo.is_file():
+        for line in meminfo.read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    if sys.platform == "win32":
+        class Status(ctypes.Structure):
+            _fields_ = [("length", ctypes.c_ulong), ("load", ctypes.c_ulong), ("total", ctypes.c_ulonglong),
+                        ("avail", ctypes.c_ulonglong), ("total_page", ctypes.c_ulonglong),
+                        ("avail_page", ctypes.c_ulonglong), ("total_virtual", ctypes.c_ulonglong),
+                        ("avail_virtual", ctypes.c_ulonglong), ("extended", ctypes.c_ulonglong)]
+        status = Status(length=ctypes.sizeof(Status))
+        if ctypes.windll.kernel32.GlobalMemoryStatusEx(ctypes.byref(status)):
+            return int(status.avail)
+        return None
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _precision(model) -> str:
+    import torch
+
+    return "bf16" if model.compute_dtype == torch.bfloat16 else "fp32"
+
+
+def head_chunk(model, height: int, width: int, views: int, budget: int = HEAD_BUDGET) -> int:
+    """Views the dense heads process at once: as many as fit in ``budget`` bytes (at least 1)."""
+    per_view = HEAD_PIXEL_BYTES[_precision(model)] * height * width
+    return max(1, min(views, budget // per_view))
+
+
+def activation_bytes(model, views: int, height: int, width: int, gaussians: bool = True,
+                     chunk: int | None = None) -> int:
+    """Estimated peak bytes of a forward pass beyond the weights (see the module docstring)."""
+    cfg = model.config
+    p = cfg.patch_size
+    tokens = (height // p) * (width // p) + model.visual_geometry_transformer.patch_start_idx
+    precision = _precision(model)
+    chunk = chunk or head_chunk(model, height, width, views)
+    per_view = (TOKEN_BYTES[precision] * tokens * cfg.embed_dim
+                + PIXEL_BYTES["gaussians" if gaussians and cfg.enable_gs else "geometry"] * height * width)
+    return views * per_view + min(chunk, views) * HEAD_PIXEL_BYTES[precision] * height * width
+
+
+def check_fits(model, views: int, height: int, width: int, device, gaussians: bool = True,
+               limit: int | None = None) -> None:
+    """Raise :class:`MemoryBudgetError` before a forward that would not fit in ``limit`` bytes (default:
+    the free memory of ``device``), naming the need, what is free and the largest view count that fits."""
+    free = limit if limit is not None else available_bytes(device)
+    if free is None:
+        return
+    need = activation_bytes(model, views, height, width, gaussians)
+    budget = SAFETY * free
+    if need <= budget:
+        return
+    fit = max((n for n in range(1, views) if activation_bytes(model, n, height, width, gaussians) <= budget),
+              default=0)
+    precision = _precision(model)
+    hints = ["fewer views", "a smaller --size"]
+    if precision == "fp32":
+        hints.insert(0, "--dtype bf16")
+    if gaussians:
+        hints.append("no Gaussians (--no-gaussians)")
+    raise MemoryBudgetError(
+        f"{views} views at {width}x{height} in {precision} need about {need / GIB:.1f} GiB beyond the weights, "
+        f"but {free / GIB:.1f} GiB {'is the limit' if limit is not None else f'are free on {device}'}; "
+        + (f"at most {fit} view{'s' if fit != 1 else ''} fit" if fit else "not even one view fits")
+        + f" (try {', '.join(hints)})")
