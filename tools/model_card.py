@@ -54,7 +54,9 @@ Model config: `configs/default_model.json` (fixture form; `config.json` here is 
 | gaussians (GS branch alone, RGB L1 + GS depth + consistency, rendered on context and novel views) | `configs/train_default_gaussians.json` (seed 1) | {gaussians['steps']} | {gaussians['seconds'] / 60:.1f} min | {", ".join(f"{k} {v:.3f}" for k, v in gaussians['final'].items() if k not in ('step', 'lr', 'seconds'))} |
 
 AdamW (0.9, 0.95), weight decay 0.1, learning rate 3e-4 for every group with cosine decay to 0.1x,
-gradient clipping 1.0, fp32. LPIPS is not used (its weights are not available locally).
+gradient clipping 1.0, fp32. LPIPS is not used (its weights are not available locally). The Gaussian stage
+re-initialises the Gaussian parameter head (`"reinit": ["gs_renderer"]`) so that scales start at 0.01, under the
+0.3 clamp. Wall times were measured on a shared 2-core machine (other jobs ran beside the Gaussian stage).
 
 ![loss curves](loss_curves.png)
 
@@ -63,7 +65,9 @@ gradient clipping 1.0, fp32. LPIPS is not used (its weights are not available lo
 `python -m wm_core eval --data data/synth --split test --model wm_core/assets/default_model --views 4 --size 154`:
 4 views per held-out scene through `wm_core.reconstruct`, scored on the model's predicted cameras (never on
 returned priors). Columns: no priors, each prior, all priors, and the trivial baselines (a flat plane at the
-median depth, identity poses, constant fronto-parallel normals). Depth after the official per-frame L1-IRLS
+median depth, identity poses, constant fronto-parallel normals, random Gaussians). Novel views (psnr, ssim): the
+held-out frames between the 4 reconstructed ones, rendered from the predicted Gaussians with their ground-truth
+cameras after mapping the predicted cameras onto the true ones by a similarity. Depth after the official per-frame L1-IRLS
 scale alignment; poses over all pairs (AUC@30, RRA/RTA@15) and ATE/RPE after a Sim(3) alignment; point maps
 after Umeyama + ICP.
 
@@ -72,7 +76,9 @@ Reading it: without priors the model beats every trivial baseline on depth (AbsR
 the pose AUC/RTA; ATE is worse than the identity baseline's (a near-static "trajectory" aligned by Sim(3)
 scores well on ATE while getting every relative direction wrong, which RTA and AUC show). Pose priors raise
 AUC@30 and RTA, depth priors improve depth, normals and point maps, and all priors together are best or
-within noise of best everywhere — the direction the paper reports. Intrinsics alone barely change anything
+within noise of best everywhere — the direction the paper reports. Novel views beat random Gaussians (PSNR
+11.9 vs 9.7 dB without priors, 13.6 dB with all priors) but stay blurry: the Gaussian stage is short and the
+model small. Intrinsics alone barely change anything
 here, as every view shares one lens that the model already predicts well.
 """
     (DEFAULT_MODEL_DIR / "MODEL_CARD.md").write_text(card)
