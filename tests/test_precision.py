@@ -20,7 +20,7 @@ def test_bf16_stays_close_to_the_official_outputs(set_name, case_file, tmp_path)
     fast = wm_core.load_pretrained(golden.hf_layout(tmp_path / set_name, set_name), dtype=torch.bfloat16)
     assert fast.visual_geometry_transformer.frame_blocks[0].attn.qkv.weight.dtype == torch.bfloat16
     assert all(p.dtype == torch.float32 for p in fast.cam_head.parameters())
-    assert fast.depth_head.scratch.output_conv2[0].weight.dtype == torch.float32
+    assert fast.depth_head.scratch.output_conv2[-1].weight.dtype == torch.float32  # the last 1x1 conv
     case = golden.load_case(set_name, case_file)
     with torch.no_grad():
         out = fast(golden.views_of(case), golden.flags_of(case))

@@ -5,6 +5,8 @@ attribute: points ``sign(x)·expm1(|x|)`` (world frame), depth ``exp`` (camera z
 (camera frame, OpenCV axes).
 """
 
+import functools
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -36,9 +38,19 @@ def sincos_grid_embedding(height: int, width: int, channels: int, aspect: float,
     return torch.cat([ex, ey], dim=0)
 
 
+@functools.lru_cache(maxsize=8)
+def _scaled_embedding(height: int, width: int, channels: int, aspect: float, ratio: float, dtype, device,
+                      channels_last: bool) -> torch.Tensor:
+    """``ratio * sincos_grid_embedding`` (grid coordinates in fp32 whatever ``dtype``: bf16 cannot
+    tell neighbouring pixels apart), laid out like the maps it is added to; read-only, cached."""
+    emb = ratio * sincos_grid_embedding(height, width, channels, aspect, torch.float32, device).to(dtype)
+    return emb.permute(1, 2, 0).contiguous().permute(2, 0, 1) if channels_last else emb
+
+
 def add_pos_embed(x: torch.Tensor, aspect: float, ratio: float = 0.1) -> torch.Tensor:
     H, W = x.shape[-2:]
-    return x + ratio * sincos_grid_embedding(H, W, x.shape[1], aspect, x.dtype, x.device)
+    channels_last = x.dim() == 4 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last)
+    return x + _scaled_embedding(H, W, x.shape[1], aspect, ratio, x.dtype, x.device, channels_last)
 
 
 def _resize(x: torch.Tensor, size) -> torch.Tensor:
@@ -60,7 +72,8 @@ class ResidualConvUnit(nn.Module):
 
     def forward(self, x):
         x = F.relu(x)
-        return self.conv2(F.relu(self.conv1(x))) + x
+        out = self.conv2(F.relu(self.conv1(x), inplace=True))  # in place on fresh tensors only
+        return out.add_(x)
 
 
 class FusionBlock(nn.Module):
@@ -119,7 +132,8 @@ class DPTHead(nn.Module):
         aspect = W / H
         maps = []
         for k, tokens in enumerate(levels):
-            x = self.norm(tokens).transpose(1, 2).reshape(tokens.shape[0], -1, h, w)
+            # [N, h*w, C] -> [N, C, h, w] as a channels-last view (no copy); the convolutions keep it
+            x = self.norm(tokens).reshape(tokens.shape[0], h, w, -1).permute(0, 3, 1, 2)
             x = self.projects[k](x)
             if self.use_pos_embed:
                 x = add_pos_embed(x, aspect)

@@ -7,6 +7,7 @@ opacities in [0, 1]; colours as SH coefficients, DC band ``(rgb - 0.5) / C0``.
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 SH_C0 = 0.28209479177387814
@@ -93,8 +94,10 @@ class GaussianHead(nn.Module):
             self.gs_head[-1].bias[4:7] = math.log(self.INITIAL_SCALE)
 
     def raw_params(self, gs_feat: torch.Tensor) -> torch.Tensor:
-        """[B, S, C, H, W] -> [B*S, channels, H, W] un-activated parameters."""
-        return self.gs_head(gs_feat.flatten(0, 1))
+        """[B, S, C, H, W] -> [B*S, channels, H, W] un-activated parameters, in fp32 whatever the
+        weights' precision (the activations below always run in fp32)."""
+        conv, _, project = self.gs_head
+        return project(F.relu(conv(gs_feat.flatten(0, 1)), inplace=True)).float()
 
     def forward(self, gs_feat, images, gs_depth, c2w, K, merge: bool = True) -> list[dict]:
         """gs_feat [B,S,C,H,W], images [B,S,3,H,W] in [0,1], gs_depth [B,S,H,W,1], c2w [B,S,4,4], K [B,S,3,3]

@@ -9,12 +9,11 @@ from .rope import RotaryEmbedding2D
 
 
 class LayerScale(nn.Module):
+    """Holds the per-channel ``gamma``; Block applies it fused with the residual add (addcmul)."""
+
     def __init__(self, dim: int, init_values: float):
         super().__init__()
         self.gamma = nn.Parameter(torch.full((dim,), float(init_values)))
-
-    def forward(self, x):
-        return x * self.gamma
 
 
 class Attention(nn.Module):
@@ -62,5 +61,6 @@ class Block(nn.Module):
         self.ls2 = LayerScale(dim, init_values)
 
     def forward(self, x: torch.Tensor, pos: torch.Tensor | None = None) -> torch.Tensor:
-        x = x + self.ls1(self.attn(self.norm1(x), pos))
-        return x + self.ls2(self.mlp(self.norm2(x)))
+        """x [B, T, dim] (the caller's tensor is left intact)."""
+        x = torch.addcmul(x, self.attn(self.norm1(x), pos), self.ls1.gamma)  # x + gamma1 * attn
+        return torch.addcmul(x, self.mlp(self.norm2(x)), self.ls2.gamma)

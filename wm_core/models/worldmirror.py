@@ -11,8 +11,9 @@ Output keys and conventions: see :meth:`WorldMirror.forward`.
 Precision (:meth:`WorldMirror.set_precision`): "fp32" is the reference path and equals the
 official outputs; "bf16" stores and runs the encoder, the aggregator and the dense heads in
 bfloat16 (as the official model runs them under CUDA autocast, heads aside) and keeps the
-numerically sensitive layers in fp32: the camera head, each dense head's last convolutions and
-activation, and the Gaussian parameter head. Outputs are fp32 either way.
+numerically sensitive layers in fp32: the residual streams of the encoder and the aggregator and
+the LayerNorms that read them, the camera head, each dense head's last 1x1 convolution and
+activation, and the Gaussian parameters' activations (GaussianHead.raw_params returns fp32). Outputs are fp32 either way.
 """
 
 import difflib
@@ -69,6 +70,12 @@ def _inputs_to_weight_dtype(module, args):
     return _cast_inputs(args, module.weight.dtype)
 
 
+def _inputs_to_weight_dtype_channels_last(module, args):
+    """Convolutions: oneDNN runs bf16 convolutions several times faster on NHWC (channels-last) maps."""
+    return tuple(a.to(module.weight.dtype, memory_format=torch.channels_last)
+                 if torch.is_tensor(a) and a.is_floating_point() and a.dim() == 4 else a for a in args)
+
+
 def _outputs_to_fp32(value):
     if torch.is_tensor(value):
         return value.float() if value.is_floating_point() else value
@@ -109,19 +116,21 @@ class WorldMirror(nn.Module):
         return next(self.parameters())
 
     def fp32_modules(self) -> list[nn.Module]:
-        """The layers kept in fp32 in bf16 mode (see the module docstring): the camera head, the
-        Gaussian parameter head, each dense head's last convolutions, and the LayerNorms that read
-        the fp32 residual stream (every ``norm``/``norm1``/``norm2``; q/k norms act on bf16 heads)."""
-        keep = [getattr(self, name) for name in ("cam_head", "gs_renderer") if hasattr(self, name)]
-        keep += [head.scratch.output_conv2 for head in self.modules() if isinstance(head, DPTHead)]
-        return keep + [m for name, m in self.named_modules()
-                       if isinstance(m, nn.LayerNorm) and name.rsplit(".", 1)[-1] in ("norm", "norm1", "norm2")]
+        """The layers kept in fp32 in bf16 mode (see the module docstring): the camera head (216 M
+        parameters of the 1.26 B, but it reads one token per view, and in bf16 its rotations move
+        5x more on the demo model), each dense head's last (1x1) convolution, and the LayerNorms that
+        read an fp32 residual stream (``norm``/``norm1``/``norm2``; q/k norms act on bf16 heads)."""
+        keep = [self.cam_head] if hasattr(self, "cam_head") else []
+        keep += [head.scratch.output_conv2[-1] for head in self.modules() if isinstance(head, DPTHead)]
+        return keep + [m for name, m in self.named_modules() if isinstance(m, nn.LayerNorm)
+                       and name.rsplit(".", 1)[-1] in ("norm", "norm1", "norm2")]
 
     def set_precision(self, dtype: torch.dtype) -> "WorldMirror":
         """``torch.float32`` (reference) or ``torch.bfloat16`` (fast path; see the module docstring).
         Converts the weights in place (also on the meta device, so that loading writes them directly
         in their final dtype) and returns the model. In bf16 every linear and convolution computes
-        in its weight's dtype (inputs cast on entry); residual streams stay fp32."""
+        in its weight's dtype (inputs cast on entry; convolutions on channels-last maps); residual
+        streams stay fp32."""
         if dtype not in (torch.float32, torch.bfloat16):
             raise ValueError(f"precision must be torch.float32 or torch.bfloat16, got {dtype}")
         for handle in getattr(self, "_precision_hooks", []):
@@ -133,8 +142,12 @@ class WorldMirror(nn.Module):
                 module.float()
                 self._precision_hooks.append(module.register_forward_pre_hook(_inputs_to_fp32))
             for module in self.modules():
-                if isinstance(module, (nn.Linear, nn.Conv2d, nn.ConvTranspose2d)):
+                if isinstance(module, nn.Linear):
                     self._precision_hooks.append(module.register_forward_pre_hook(_inputs_to_weight_dtype))
+                elif isinstance(module, (nn.Conv2d, nn.ConvTranspose2d)):
+                    module.weight.data = module.weight.data.contiguous(memory_format=torch.channels_last)
+                    self._precision_hooks.append(
+                        module.register_forward_pre_hook(_inputs_to_weight_dtype_channels_last))
         self.compute_dtype = dtype
         return self
 

@@ -17,7 +17,8 @@ Config (JSON; every key optional except ``data.root`` and one of ``model`` / ``i
 Learning rates: the image encoder gets ``encoder``; modules that are new in WorldMirror (normal head,
 GS branch, prior embedders; the official code's name list misses three of them, SPEC ODDITY-T3)
 get ``new``; the rest ``base``. ``bf16``: forward and backward under bf16 autocast, trained weights
-and optimizer state in fp32; when starting from a checkpoint, frozen weights are held in bf16 (with
+and optimizer state in fp32; when starting from a checkpoint, frozen linear and convolution
+weights are held in bf16 (with
 ``freeze``, how the official 1.26 B-parameter model fine-tunes in 24 GiB) and written back exactly
 as the source stores them; checkpoints are fp32. ``reinit`` re-initialises modules at the start of a run (not on
 resume), e.g. ``"gs_renderer"`` when the Gaussian stage starts from a geometry checkpoint whose
@@ -246,12 +247,13 @@ def train(config: dict) -> Path:
     set_trainable(model, stage, config.get("freeze", ()))
     bf16 = bool(config.get("bf16", False))
     originals = None
-    if bf16 and source:  # frozen weights are only read: hold them in bf16, save them from the source
-        frozen = [n for n, p in model.named_parameters() if not p.requires_grad]
-        originals = read_tensors(source, frozen)
-        for p in model.parameters():
-            if not p.requires_grad:
-                p.data = p.data.to(torch.bfloat16)
+    if bf16 and source:  # frozen matmul weights are only read: hold them in bf16, save them from the source
+        frozen = {f"{m}.{n}" if m else n: p for m, module in model.named_modules()
+                  if isinstance(module, (torch.nn.Linear, torch.nn.Conv2d, torch.nn.ConvTranspose2d))
+                  for n, p in module.named_parameters(recurse=False) if not p.requires_grad}
+        originals = read_tensors(source, list(frozen))
+        for p in frozen.values():
+            p.data = p.data.to(torch.bfloat16)
     lr = {"encoder": 2e-5, "base": 1e-4, "new": 2e-4, **config.get("lr", {})}
     optimizer = optimizer_for(model, lr, float(config.get("weight_decay", 0.1)))
     step, history = load_train_state(ckpt, model, optimizer) if resume else (0, [])
