@@ -64,8 +64,13 @@ def test_load_pretrained_accepts_flat_official_config(tmp_path):
 
 
 def test_load_pretrained_bfloat16(tmp_path):
+    """Loaded straight into bf16, except exactly the layers the precision policy keeps in fp32."""
     model = wm_core.load_pretrained(hf_dir(tmp_path, fixture_config()), dtype=torch.bfloat16)
-    assert {p.dtype for p in model.parameters()} == {torch.bfloat16}
+    kept = {id(p) for m in model.fp32_modules() for p in m.parameters()}
+    for p in model.parameters():
+        assert p.dtype == (torch.float32 if id(p) in kept else torch.bfloat16)
+    assert sum(p.numel() for p in model.parameters() if p.dtype == torch.bfloat16) > \
+        sum(p.numel() for p in model.parameters() if p.dtype == torch.float32)
 
 
 def test_sharded_checkpoint(tmp_path):

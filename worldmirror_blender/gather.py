@@ -153,11 +153,17 @@ def prior_arguments(settings, cameras_json: Path | None) -> list:
     return args
 
 
-def estimate(num_views: int) -> str:
-    """A rough time and memory estimate for the full fp32 model on a laptop-class CPU."""
-    seconds = 5 + 22 * num_views
-    memory = 5.5 + 0.45 * num_views
-    return f"~{seconds:.0f} s on CPU (full model, fp32), ~{memory:.1f} GB RAM"
+def estimate(num_views: int, precision: str = "auto") -> str:
+    """A rough time and memory estimate for the full model on a 2-core CPU, from
+    ``python -m wm_core bench`` (518x378: bf16 4.0 / 7.4 / 17.2 s and 3.5 / 3.8 / 4.4 GiB for
+    1 / 2 / 4 views; fp32 14.3 / 27.4 / 72.6 s and 5.9 / 6.0 / 6.7 GiB). "auto" quotes bf16, which
+    it picks on CPUs with AMX or AVX512-BF16."""
+    if precision == "fp32":
+        seconds, memory = 14 * num_views ** 1.15, 5.6 + 0.3 * num_views
+    else:
+        seconds, memory = 4 * num_views ** 1.1, 3.2 + 0.3 * num_views
+    label = "fp32" if precision == "fp32" else "bf16"
+    return f"~{seconds:.0f} s on a 2-core CPU (full model, {label}), ~{memory:.1f} GB RAM"
 
 
 def clip_distortion_warning(clip) -> str | None:

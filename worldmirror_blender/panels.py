@@ -39,7 +39,9 @@ class WORLDMIRROR_PT_main(_Panel, bpy.types.Panel):
         try:
             job = gather.gather_job(context)
             layout.label(text=f"{len(job.names)} views -> 518 px wide model input", icon="IMAGE_DATA")
-            layout.label(text=gather.estimate(len(job.names)), icon="TIME")
+            from .preferences import preferences
+
+            layout.label(text=gather.estimate(len(job.names), preferences(context).precision), icon="TIME")
         except gather.GatherError as e:
             layout.label(text=str(e), icon="INFO")
 
