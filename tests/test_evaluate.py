@@ -65,6 +65,11 @@ def test_novel_views_render_ground_truth_gaussians_sharply(tmp_path, tiny_model_
     assert sharp["psnr"] > 25 and sharp["ssim"] > 0.8, sharp
     noise = _novel_view_metrics(recon, gt, random_gaussians(recon, np.random.default_rng(0)))
     assert noise["psnr"] < sharp["psnr"] - 10 and noise["ssim"] < 0.5, noise
+    # With a perceptual network (any spatial distance map; LPIPS itself needs weights we lack) the
+    # score is its masked mean, lower for the true scene.
+    spatial = lambda a, b: (a - b).abs().mean(dim=1, keepdim=True)
+    assert _novel_view_metrics(recon, gt, truth, lpips=spatial)["lpips"] < \
+        _novel_view_metrics(recon, gt, random_gaussians(recon, np.random.default_rng(0)), lpips=spatial)["lpips"]
     # The same scene and cameras in another frame (rotated, scaled by 3, moved): the same images.
     frame = Similarity(3.0, quat_to_rotmat(np.array([0.9, 0.1, -0.3, 0.2]) / np.linalg.norm([0.9, 0.1, -0.3, 0.2])),
                        np.array([1.0, -2.0, 0.5]))

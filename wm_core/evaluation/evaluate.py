@@ -9,7 +9,8 @@ after the official L1-IRLS scale alignment (AbsRel, δ<1.25); normals in the cam
 median, % under 11.25/22.5/30°); point maps after Umeyama + ICP (accuracy, completeness); novel
 views: the frames between the reconstructed ones (never seen by the model) rendered from the
 predicted Gaussians with their ground-truth cameras, after the similarity that maps the predicted
-cameras of the reconstructed frames onto their ground truth (PSNR, SSIM on the processed grid).
+cameras of the reconstructed frames onto their ground truth (PSNR, SSIM on the processed grid;
+LPIPS-AlexNet when its weights are on the machine, and the run prints whether).
 Baselines: a flat plane at the median depth (constant depth, aligned the same way), identity
 poses, constant fronto-parallel normals (0, 0, -1), random Gaussians (as many as predicted,
 uniform in the predicted ones' bounding box, random colours and orientations). Writes ``metrics.json``, ``metrics.md`` and one
@@ -33,8 +34,8 @@ from . import metrics
 PRIOR_SETS = {"none": {}, "pose": {"poses": True}, "depth": {"depth": True}, "intrinsics": {"intrinsics": True},
               "all": {"poses": True, "depth": True, "intrinsics": True}}
 REPORTED = ("auc30", "rra15", "rta15", "ate", "rpe_trans", "abs_rel", "delta_1_25", "normal_mean", "normal_median",
-            "normal_11_25", "normal_22_5", "normal_30", "acc", "comp", "psnr", "ssim")
-LOWER_IS_BETTER = {"ate", "rpe_trans", "abs_rel", "normal_mean", "normal_median", "acc", "comp"}
+            "normal_11_25", "normal_22_5", "normal_30", "acc", "comp", "psnr", "ssim", "lpips")
+LOWER_IS_BETTER = {"ate", "rpe_trans", "abs_rel", "normal_mean", "normal_median", "acc", "comp", "lpips"}
 
 
 def load_scene(scene: Path, views: int) -> dict:
@@ -127,9 +128,10 @@ def render_views(gaussians: dict, c2w: np.ndarray, K: np.ndarray, size: tuple[in
     return rgb.clamp(0, 1).numpy()
 
 
-def _novel_view_metrics(recon, gt, gaussians: dict | None = None) -> dict:
-    """PSNR / SSIM of the novel frames rendered from the reconstruction's Gaussians (or the given
-    ones, in the reconstruction's frame) after mapping the predicted cameras onto the ground truth."""
+def _novel_view_metrics(recon, gt, gaussians: dict | None = None, lpips=None) -> dict:
+    """PSNR / SSIM (and LPIPS with an ``lpips`` module) of the novel frames rendered from the
+    reconstruction's Gaussians (or the given ones, in the reconstruction's frame) after mapping the
+    predicted cameras onto the ground truth."""
     novel = gt["novel"]
     if not novel["images"] or not len(recon.gaussian_means):
         return {}
@@ -147,8 +149,17 @@ def _novel_view_metrics(recon, gt, gaussians: dict | None = None) -> dict:
         Ks.append(np.array([[tf.sx, 0, tf.tx], [0, tf.sy, tf.ty], [0, 0, 1.0]]) @ K)
         masks.append(resample_depth(np.ones((h, w), np.float32), tf, w, h) > 0)  # inside the image
     rendered = render_views(mapped, novel["c2w"], np.stack(Ks), recon.processed_size)
-    return {"psnr": float(np.mean([metrics.psnr(r, g, m) for r, g, m in zip(rendered, targets, masks)])),
-            "ssim": float(np.mean([metrics.ssim(r, g, m) for r, g, m in zip(rendered, targets, masks)]))}
+    out = {"psnr": float(np.mean([metrics.psnr(r, g, m) for r, g, m in zip(rendered, targets, masks)])),
+           "ssim": float(np.mean([metrics.ssim(r, g, m) for r, g, m in zip(rendered, targets, masks)]))}
+    if lpips is not None:
+        import torch
+
+        from ..training.losses import masked_lpips
+
+        with torch.no_grad():
+            t = lambda x: torch.as_tensor(np.stack(x), dtype=torch.float32)
+            out["lpips"] = float(masked_lpips(lpips, t(rendered), t(targets), torch.as_tensor(np.stack(masks))))
+    return out
 
 
 def random_gaussians(recon, rng: np.random.Generator) -> dict:
@@ -168,7 +179,11 @@ def evaluate(data_root: Path, split: str, model, views: int = 4, max_scenes: int
     """Mean metrics per configuration ("none", "pose", ..., plus "baseline") over the scenes of a split."""
     from ..reconstruct import get_model, reconstruct, resolve_device
 
+    from ..training.losses import load_lpips
+
     net = get_model(model, resolve_device(device), "fp32")
+    lpips, lpips_status = load_lpips("alex")  # the official NVS protocol's LPIPS network
+    print(lpips_status, flush=True)
     scenes = scene_dirs(data_root, split)[:max_scenes]
     rows: dict = {name: [] for name in (*prior_sets, "baseline")}
     rng = np.random.default_rng(0)
@@ -180,14 +195,15 @@ def evaluate(data_root: Path, split: str, model, views: int = 4, max_scenes: int
                                 intrinsics_output="predicted", poses=gt["c2w"] if use.get("poses") else None,
                                 intrinsics=gt["K"] if use.get("intrinsics") else None,
                                 depth=gt["depth"] if use.get("depth") else None)
-            rows[name].append({**score(recon, gt), **_points_metrics(recon, gt), **_novel_view_metrics(recon, gt)})
+            rows[name].append({**score(recon, gt), **_points_metrics(recon, gt),
+                               **_novel_view_metrics(recon, gt, lpips=lpips)})
             if name == prior_sets[0]:
                 flat = np.ones_like(recon.depth)  # a plane at the median depth, once aligned per frame
                 identity = np.tile(np.eye(4), (len(recon.names), 1, 1))
                 identity[:, :3, 3] = np.arange(len(recon.names))[:, None] * 1e-3  # distinct centres for ATE
                 fronto = np.broadcast_to([0.0, 0.0, -1.0], recon.normals_cam.shape)
                 rows["baseline"].append({**score(recon, gt, pred_depth=flat, pred_c2w=identity, pred_normals=fronto),
-                                         **_novel_view_metrics(recon, gt, random_gaussians(recon, rng))})
+                                         **_novel_view_metrics(recon, gt, random_gaussians(recon, rng), lpips)})
     return {name: {k: float(np.nanmean([r[k] for r in rs if k in r])) for k in REPORTED if any(k in r for r in rs)}
             for name, rs in rows.items() if rs}
 
