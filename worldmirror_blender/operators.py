@@ -68,6 +68,8 @@ class _Run:
         args = [*job.inputs, "--out", str(self.workdir / "result"), "--formats", *prefs.model_arguments(),
                 "--device", prefs.device, "--dtype", prefs.precision, "--max-views", str(settings.max_views),
                 *gather.prior_arguments(settings, cameras_json if cameras_json.exists() else None)]
+        if not settings.import_gaussians:  # nothing will show them: skip the Gaussian branch (time, memory)
+            args.append("--no-gaussians")
         if job.video_frames is not None:
             args += ["--frames", f"{job.video_frames.start}:{job.video_frames.stop}:{job.video_frames.step}"]
         self.worker = worker.WorkerRun(worker.resolve_python(python or prefs.worker_python), args)

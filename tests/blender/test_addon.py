@@ -76,6 +76,7 @@ def test_reconstruct_without_priors_builds_every_output(scene):
     assert {"Confidence Threshold", "Point Radius", "Viewport Density"} <= inputs
     splats = children[f"{root.name} Gaussians"]
     assert splats.data.attributes["wm_rotation"].data_type == "QUATERNION"
+    assert json.loads(root["wm_reconstruction"])["num_gaussians"] == len(splats.data.vertices) > 0
     cams = sorted((o for o in root.children_recursive if o.type == "CAMERA" and "wm_view_index" in o),
                   key=lambda o: o["wm_view_index"])
     assert len(cams) == 6 and all(c.data.background_images for c in cams)
@@ -269,3 +270,14 @@ def test_bundled_demo_model_is_the_default(scene):
         prefs.model_source = saved
     root = bpy.data.objects[scene.worldmirror.status.removeprefix("done: ")]
     assert json.loads(root["wm_reconstruction"])["model"] == "default (small demo model)"
+
+
+def test_gaussians_off_skips_the_gaussian_branch(scene):
+    """With the Gaussians output off the worker runs geometry only (the result holds none at all)."""
+    scene.worldmirror.import_gaussians = False
+    assert bpy.ops.worldmirror.reconstruct() == {"FINISHED"}
+    root = bpy.data.objects[scene.worldmirror.status.removeprefix("done: ")]
+    info = json.loads(root["wm_reconstruction"])
+    assert info["num_gaussians"] == 0 and info["dtype"] in ("bf16", "fp32")
+    assert not any(o.name.endswith(" Gaussians") for o in root.children_recursive)
+    assert any(o.name.endswith(" Points") for o in root.children_recursive)
