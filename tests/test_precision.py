@@ -83,4 +83,21 @@ def test_memory_guard_names_the_largest_view_count_that_fits(tiny_model_dir):
     assert "3 views at 112x84 in fp32" in str(e.value) and "at most 2 views fit" in str(e.value)
     assert "--dtype bf16" in str(e.value)
     with pytest.raises(MemoryBudgetError, match="at most"):  # reconstruct checks before the forward pass
-        reconstruct(IMAGES, model=model, memory_limit_gib=per_three / 2**30 / 2, target_size=112)
+        reconstruct(IMAGES, model=model, target_size=112,
+                    memory_limit_gib=(activation_bytes(model, 2, 84, 112) / 0.9 + 1) / 2**30)
+
+
+def test_bench_compares_both_precisions_in_one_run(tmp_path, capsys):
+    from wm_core.bench import main
+
+    out = tmp_path / "bench.json"
+    assert main(["--model", "default", "--views", "1", "--height", "56", "--width", "70", "--repeats", "1",
+                 "--accuracy-models", "default", "--accuracy-views", "2", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    times = [r for r in rows if r["kind"] == "time"]
+    assert sorted(r["precision"] for r in times) == ["bf16", "fp32"]
+    assert all(r["seconds"] > 0 and r["peak_gib"] > 0 for r in times)
+    (acc,) = [r for r in rows if r["kind"] == "accuracy"]
+    assert 0 < acc["depth_rel_mean"] < 0.02 and acc["points_rel_extent"] < 0.05 and acc["rotation_deg_max"] < 2
+    printed = capsys.readouterr().out
+    assert "| default | 1 | 70x56 | bf16 |" in printed and "bf16 vs fp32" in printed

@@ -3,7 +3,7 @@ the same inputs.
 
 Timing: for each precision and view count a fresh child process builds the model (default: the
 full-size architecture with random weights), runs one warm-up forward and ``--repeats`` timed ones
-on the same random images, and reports the median wall time per forward and the process's peak
+on the same random images (dense heads chunked as ``wm_core.reconstruct`` chunks them), and reports the median wall time per forward and the process's peak
 RSS (or peak CUDA memory). Accuracy: for each ``--accuracy-models`` entry ("full" = random
 full-size weights, "default" = the bundled demo model, or a checkpoint folder) both precisions run
 on the same inputs and the fast path is compared with fp32: depth relative error (mean and 99th
@@ -95,6 +95,8 @@ def measure(model: str, precision: str, views: int, height: int, width: int, rep
     """One timing row (run in its own process so that the peak memory is its own)."""
     import torch
 
+    from .memory import head_chunk
+
     net = _load(model, precision, device)
     img = _images(views, height, width, model).to(device)
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
@@ -103,7 +105,7 @@ def measure(model: str, precision: str, views: int, height: int, width: int, rep
         for i in range(repeats + 1):  # the first forward warms up kernels and allocators
             sync()
             start = time.perf_counter()
-            net({"img": img}, gaussians=gaussians)
+            net({"img": img}, gaussians=gaussians, frames_chunk=head_chunk(net, height, width, views))
             sync()
             if i:
                 times.append(time.perf_counter() - start)

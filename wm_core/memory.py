@@ -5,7 +5,7 @@ The estimate is linear in the number of views: per view, the tokens of the kept 
 and the block working set (global attention runs through scaled_dot_product_attention, whose CPU
 and CUDA kernels never hold the S·T x S·T score matrix), the image and the dense outputs; once per
 run, the dense heads' working set for one chunk of views. The per-element constants were measured
-with ``python -m wm_core bench`` on the full-size model (see the README's performance section).
+with ``python -m wm_core bench`` on the full-size model (README, "Speed and memory").
 """
 
 from __future__ import annotations
@@ -18,7 +18,10 @@ from pathlib import Path
 GIB = 2**30
 # Bytes per (token x channel) per view held during the aggregator (kept levels + working set), by
 # storage precision; bytes per pixel per view of image, dense outputs and per-pixel Gaussians; bytes
-# per pixel per view of one dense-head chunk's working set; and a fixed allowance for the runtime.
+# per pixel per view of one dense-head chunk's working set; and a fixed allowance (kernel scratch,
+# cached position embeddings). Against the bench's peaks (full model, 518x378, 1-16 views) the
+# estimate is within -5 % .. +35 % of the measured activation memory.
+FIXED_BYTES = GIB // 4
 TOKEN_BYTES = {"fp32": 40, "bf16": 24}
 PIXEL_BYTES = {"geometry": 64, "gaussians": 300}
 HEAD_PIXEL_BYTES = {"fp32": 2600, "bf16": 1500}
@@ -82,7 +85,7 @@ def activation_bytes(model, views: int, height: int, width: int, gaussians: bool
     chunk = chunk or head_chunk(model, height, width, views)
     per_view = (TOKEN_BYTES[precision] * tokens * cfg.embed_dim
                 + PIXEL_BYTES["gaussians" if gaussians and cfg.enable_gs else "geometry"] * height * width)
-    return views * per_view + min(chunk, views) * HEAD_PIXEL_BYTES[precision] * height * width
+    return FIXED_BYTES + views * per_view + min(chunk, views) * HEAD_PIXEL_BYTES[precision] * height * width
 
 
 def check_fits(model, views: int, height: int, width: int, device, gaussians: bool = True,
