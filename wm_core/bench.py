@@ -128,6 +128,8 @@ def accuracy(model: str, views: int, height: int, width: int, device: str) -> di
     import numpy as np
     import torch
 
+    from .geometry import rotation_angle_deg
+
     img = _images(views, height, width, model).to(device)
     outputs = {}
     for precision in PRECISIONS:
@@ -143,9 +145,8 @@ def accuracy(model: str, views: int, height: int, width: int, device: str) -> di
     extent = (p32 - p32.mean(0)).norm(dim=-1).pow(2).mean().sqrt()
     R32, t32 = _relative_rotation_translation(ref["camera_poses"])
     R16, t16 = _relative_rotation_translation(fast["camera_poses"])
-    cos = ((torch.einsum("sji,sjk->sik", R16, R32).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
-    rot = torch.rad2deg(torch.arccos(cos))[1:]
-    trans = torch.rad2deg(torch.arccos((t16 * t32).sum(-1).clamp(-1, 1)))[1:]
+    rot = rotation_angle_deg(torch.einsum("sji,sjk->sik", R16, R32).numpy())[1:]
+    trans = np.degrees(np.arccos(np.clip((t16 * t32).sum(-1).numpy(), -1, 1)))[1:]
     worst = lambda x: float(x.max()) if len(x) else 0.0
     return {"kind": "accuracy", "model": model, "views": views, "height": height, "width": width, "device": device,
             "depth_rel_mean": float(depth_rel.mean()), "depth_rel_p99": float(np.percentile(depth_rel, 99)),

@@ -63,7 +63,8 @@ def available_bytes(device) -> int | None:
         return None
 
 
-def _precision(model) -> str:
+def precision_name(model) -> str:
+    """"bf16" or "fp32": what a WorldMirror computes in (``set_precision``)."""
     import torch
 
     return "bf16" if model.compute_dtype == torch.bfloat16 else "fp32"
@@ -71,7 +72,7 @@ def _precision(model) -> str:
 
 def head_chunk(model, height: int, width: int, views: int, budget: int = HEAD_BUDGET) -> int:
     """Views the dense heads process at once: as many as fit in ``budget`` bytes (at least 1)."""
-    per_view = HEAD_PIXEL_BYTES[_precision(model)] * height * width
+    per_view = HEAD_PIXEL_BYTES[precision_name(model)] * height * width
     return max(1, min(views, budget // per_view))
 
 
@@ -81,7 +82,7 @@ def activation_bytes(model, views: int, height: int, width: int, gaussians: bool
     cfg = model.config
     p = cfg.patch_size
     tokens = (height // p) * (width // p) + model.visual_geometry_transformer.patch_start_idx
-    precision = _precision(model)
+    precision = precision_name(model)
     chunk = chunk or head_chunk(model, height, width, views)
     per_view = (TOKEN_BYTES[precision] * tokens * cfg.embed_dim
                 + PIXEL_BYTES["gaussians" if gaussians and cfg.enable_gs else "geometry"] * height * width)
@@ -101,7 +102,7 @@ def check_fits(model, views: int, height: int, width: int, device, gaussians: bo
         return
     fit = max((n for n in range(1, views) if activation_bytes(model, n, height, width, gaussians) <= budget),
               default=0)
-    precision = _precision(model)
+    precision = precision_name(model)
     hints = ["fewer views", "a smaller --size"]
     if precision == "fp32":
         hints.insert(0, "--dtype bf16")

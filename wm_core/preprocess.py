@@ -109,3 +109,12 @@ def resample_depth(depth: np.ndarray, tf: ViewTransform, width: int, height: int
     rw, rh = _resized_size(tf, width, height)
     resized = cv2.resize(depth.astype(np.float32), (rw, rh), interpolation=cv2.INTER_NEAREST_EXACT)
     return _place(resized, tf, 0.0)
+
+
+def inside_image(tf: ViewTransform, width: int, height: int) -> np.ndarray:
+    """[H, W] bool: processed pixels whose centre maps inside the original ``width x height`` image
+    (False on padding)."""
+    W, H = tf.processed_size
+    n = max(W, H)
+    x, y = tf.to_original(np.stack([np.arange(n) + 0.5] * 2, axis=1)).T
+    return ((y[:H] >= 0) & (y[:H] <= height))[:, None] & ((x[:W] >= 0) & (x[:W] <= width))[None, :]

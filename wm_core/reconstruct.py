@@ -20,8 +20,8 @@ from .filtering import FilterOptions, keep_mask
 from .geometry import K_from_model, K_to_model, Similarity, c2w_from_camera_params, fit_similarity
 from .heads.gaussian_head import voxel_merge
 from .inputs import Priors, PriorError, load_priors, load_views
-from .memory import GIB, check_fits, head_chunk
-from .preprocess import processed_size, resample_depth, resample_image, view_transform
+from .memory import GIB, check_fits, head_chunk, precision_name
+from .preprocess import inside_image, processed_size, resample_depth, resample_image, view_transform
 from .reconstruction import Reconstruction
 from .weights import load_pretrained
 
@@ -64,11 +64,11 @@ def resolve_dtype(dtype: str, device: torch.device) -> str:
 
 
 def get_model(model, device: torch.device, dtype: str):
-    """A loaded WorldMirror: ``model`` itself, or one loaded once per (path, device, dtype) and kept."""
+    """A loaded WorldMirror: ``model`` itself, or one loaded once per (path, device, dtype) and kept;
+    ``dtype`` as :func:`resolve_dtype` takes it."""
     if isinstance(model, torch.nn.Module):
         return model.to(device)
-    if dtype not in DTYPES:
-        raise ReconstructionError(f"dtype {dtype!r} is not available; choose from {list(DTYPES)}")
+    dtype = resolve_dtype(dtype, device)
     key = (str(model), str(device), dtype)
     if key not in _MODEL_CACHE:
         _MODEL_CACHE.clear()  # keep one model resident
@@ -80,14 +80,6 @@ def _anchor_first_camera(pred_c2w: np.ndarray, scale: float) -> Similarity:
     """The similarity that puts the first predicted camera at the identity, scaled by ``scale``."""
     R0, t0 = pred_c2w[0, :3, :3], pred_c2w[0, :3, 3]
     return Similarity(scale, R0.T, -scale * R0.T @ t0, "first camera" + (" + depth-prior scale" if scale != 1 else ""))
-
-
-def _inside_image(tf, width: int, height: int) -> np.ndarray:
-    """[H, W] bool: processed pixels whose centre maps inside the original image (False on padding)."""
-    W, H = tf.processed_size
-    n = max(W, H)
-    x, y = tf.to_original(np.stack([np.arange(n) + 0.5] * 2, axis=1)).T
-    return ((y[:H] >= 0) & (y[:H] <= height))[:, None] & ((x[:W] >= 0) & (x[:W] <= width))[None, :]
 
 
 def _median_depth_ratio(prior_depth: np.ndarray, pred_depth: np.ndarray) -> float:
@@ -140,8 +132,8 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     images = np.stack([resample_image(im, tf) for im, tf in zip(views.images, tfs)])
     report("loading", 0.5)
     torch_device = resolve_device(device)
-    net = get_model(model, torch_device, resolve_dtype(dtype, torch_device))
-    dtype = next(k for k, v in DTYPES.items() if v == net.compute_dtype)  # what really runs
+    net = get_model(model, torch_device, dtype)
+    dtype = precision_name(net)  # what really runs (a given model keeps its own precision)
     report("loading", 1.0)
 
     model_views = {"img": torch.from_numpy(images.transpose(0, 3, 1, 2))[None]}
@@ -181,7 +173,7 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
         K = np.stack([tf.K_to_original(k) for tf, k in zip(tfs, K_from_model(pred["camera_intrs"]))])
 
     mask = keep_mask(depth_pred, pred["pts3d_conf"], pred["normals"], filters,
-                     inside=np.stack([_inside_image(tf, w, h) for tf, (w, h) in zip(tfs, views.sizes)]))
+                     inside=np.stack([inside_image(tf, w, h) for tf, (w, h) in zip(tfs, views.sizes)]))
     normals_world = np.einsum("sij,shwj->shwi", sim.R @ pred_c2w[:, :3, :3], pred["normals"]).astype(np.float32)
 
     if "splats" in out:

@@ -79,12 +79,16 @@ def _first(names, n=5) -> str:
     return ", ".join(names[:n]) + (f" ... ({len(names)} in all)" if len(names) > n else "")
 
 
+def _tensor_index(path: Path):
+    """Open handles of a checkpoint's files and the file that holds each tensor name."""
+    handles = {f: _open(f) for f in _safetensors_files(path)}
+    return handles, {name: f for f, h in handles.items() for name in h.keys()}
+
+
 def _checked_handles(model: torch.nn.Module, path: Path):
     """Open the checkpoint's files and compare every tensor name and shape with ``model`` (headers only)."""
     expected = model.state_dict()
-    files = _safetensors_files(path)
-    handles = {f: _open(f) for f in files}
-    where = {name: f for f, h in handles.items() for name in h.keys()}
+    handles, where = _tensor_index(path)
     missing = set(expected) - set(where)
     unexpected = set(where) - set(expected)
     shapes = {}
@@ -131,8 +135,7 @@ def load_weights(model: torch.nn.Module, path) -> torch.nn.Module:
 
 def read_tensors(path, names) -> dict:
     """The named tensors of a checkpoint (file, folder or sharded folder) exactly as stored."""
-    handles = {f: _open(f) for f in _safetensors_files(Path(path))}
-    where = {name: f for f, h in handles.items() for name in h.keys()}
+    handles, where = _tensor_index(Path(path))
     missing = set(names) - set(where)
     if missing:
         raise CheckpointError(f"{path}: checkpoint lacks {_first(missing)}")

@@ -158,11 +158,9 @@ def estimate(num_views: int, precision: str = "auto") -> str:
     ``python -m wm_core bench`` (518x378: bf16 4.0 / 7.4 / 17.2 s and 3.5 / 3.8 / 4.4 GiB for
     1 / 2 / 4 views; fp32 14.3 / 27.4 / 72.6 s and 5.9 / 6.0 / 6.7 GiB). "auto" quotes bf16, which
     it picks on CPUs with AMX or AVX512-BF16."""
-    if precision == "fp32":
-        seconds, memory = 14 * num_views ** 1.15, 5.6 + 0.3 * num_views
-    else:
-        seconds, memory = 4 * num_views ** 1.1, 3.2 + 0.3 * num_views
     label = "fp32" if precision == "fp32" else "bf16"
+    seconds, memory = ((14 * num_views ** 1.15, 5.6 + 0.3 * num_views) if label == "fp32"
+                       else (4 * num_views ** 1.1, 3.2 + 0.3 * num_views))
     return f"~{seconds:.0f} s on a 2-core CPU (full model, {label}), ~{memory:.1f} GB RAM"
 
 

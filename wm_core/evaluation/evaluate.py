@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry import Similarity, fit_similarity
+from ..geometry import Similarity, ViewTransform, fit_similarity
 from ..imageio import read_image
-from ..preprocess import resample_depth, resample_image, view_transform
+from ..preprocess import inside_image, resample_depth, resample_image, view_transform
 from ..training.data import frame_count, scene_dirs
 from . import metrics
 
@@ -95,8 +95,7 @@ def _points_metrics(recon, gt) -> dict:
     v, u = np.mgrid[0:H, 0:W] + 0.5
     gt_pts = []
     for i in range(len(depth_gt)):
-        sx, sy, tx, ty = recon.transforms[i]
-        K = np.array([[sx, 0, tx], [0, sy, ty], [0, 0, 1.0]]) @ gt["K"][i]  # GT K on the processed grid
+        K = ViewTransform(*recon.transforms[i], (W, H)).K_to_processed(gt["K"][i])  # GT K on the processed grid
         rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
         cam = (rays * depth_gt[i].ravel()).T
         gt_pts.append(cam @ gt["c2w"][i][:3, :3].T + gt["c2w"][i][:3, 3])
@@ -146,8 +145,8 @@ def _novel_view_metrics(recon, gt, gaussians: dict | None = None, lpips=None) ->
         h, w = image.shape[:2]
         tf = view_transform(w, h, recon.processed_size, recon.info["options"]["mode"], recon.info["options"]["target_size"])
         targets.append(resample_image(image, tf))
-        Ks.append(np.array([[tf.sx, 0, tf.tx], [0, tf.sy, tf.ty], [0, 0, 1.0]]) @ K)
-        masks.append(resample_depth(np.ones((h, w), np.float32), tf, w, h) > 0)  # inside the image
+        Ks.append(tf.K_to_processed(K))
+        masks.append(inside_image(tf, w, h))
     rendered = render_views(mapped, novel["c2w"], np.stack(Ks), recon.processed_size)
     out = {"psnr": float(np.mean([metrics.psnr(r, g, m) for r, g, m in zip(rendered, targets, masks)])),
            "ssim": float(np.mean([metrics.ssim(r, g, m) for r, g, m in zip(rendered, targets, masks)]))}
@@ -178,7 +177,6 @@ def evaluate(data_root: Path, split: str, model, views: int = 4, max_scenes: int
              prior_sets=tuple(PRIOR_SETS), target_size: int = 252, device: str = "cpu") -> dict:
     """Mean metrics per configuration ("none", "pose", ..., plus "baseline") over the scenes of a split."""
     from ..reconstruct import get_model, reconstruct, resolve_device
-
     from ..training.losses import load_lpips
 
     net = get_model(model, resolve_device(device), "fp32")

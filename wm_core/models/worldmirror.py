@@ -58,8 +58,10 @@ def _parse_flags(cond_flags) -> list[int]:
     return flags
 
 
-def _cast_inputs(args, dtype):
-    return tuple(a.to(dtype) if torch.is_tensor(a) and a.is_floating_point() else a for a in args)
+def _cast_inputs(args, dtype, memory_format=torch.preserve_format):
+    """Floating tensors among ``args`` in ``dtype``; 4-d ones also in ``memory_format``."""
+    return tuple(a.to(dtype, memory_format=memory_format if a.dim() == 4 else torch.preserve_format)
+                 if torch.is_tensor(a) and a.is_floating_point() else a for a in args)
 
 
 def _inputs_to_fp32(module, args):
@@ -72,8 +74,7 @@ def _inputs_to_weight_dtype(module, args):
 
 def _inputs_to_weight_dtype_channels_last(module, args):
     """Convolutions: oneDNN runs bf16 convolutions several times faster on NHWC (channels-last) maps."""
-    return tuple(a.to(module.weight.dtype, memory_format=torch.channels_last)
-                 if torch.is_tensor(a) and a.is_floating_point() and a.dim() == 4 else a for a in args)
+    return _cast_inputs(args, module.weight.dtype, torch.channels_last)
 
 
 def _outputs_to_fp32(value):

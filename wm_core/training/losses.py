@@ -100,14 +100,12 @@ def load_lpips(net: str = "vgg"):
     ImageNet weights already in torch's hub cache (nothing is downloaded). Returns (module or None,
     a sentence for the log saying which and why)."""
     try:
-        import lpips  # noqa: F401
+        import lpips
     except ImportError:
         return None, "LPIPS off: the lpips package is not installed"
     weights = Path(torch.hub.get_dir()) / "checkpoints" / LPIPS_BACKBONE_FILES[net]
     if not weights.is_file():
         return None, f"LPIPS off: the {net} backbone weights are not at {weights} (nothing is downloaded)"
-    import lpips
-
     module = lpips.LPIPS(net=net, spatial=True, verbose=False).eval().requires_grad_(False)
     return module, f"LPIPS on: {net} backbone from {weights}"
 

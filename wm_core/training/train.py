@@ -16,13 +16,16 @@ Config (JSON; every key optional except ``data.root`` and one of ``model`` / ``i
 
 Learning rates: the image encoder gets ``encoder``; modules that are new in WorldMirror (normal head,
 GS branch, prior embedders; the official code's name list misses three of them, SPEC ODDITY-T3)
-get ``new``; the rest ``base``. ``bf16``: forward and backward under bf16 autocast, trained weights
-and optimizer state in fp32; when starting from a checkpoint, frozen linear and convolution
-weights are held in bf16 (with
+get ``new``; the rest ``base``; cosine decay to ``min_lr_ratio`` over the run.
+
+``bf16``: forward and backward under bf16 autocast, trained weights and optimizer state in fp32;
+when starting from a checkpoint, frozen linear and convolution weights are held in bf16 (with
 ``freeze``, how the official 1.26 B-parameter model fine-tunes in 24 GiB) and written back exactly
-as the source stores them; checkpoints are fp32. ``reinit`` re-initialises modules at the start of a run (not on
-resume), e.g. ``"gs_renderer"`` when the Gaussian stage starts from a geometry checkpoint whose
-GS branch was never trained; cosine decay to ``min_lr_ratio`` over the run. Checkpoints
+as the source stores them; checkpoints are fp32. ``reinit`` re-initialises modules at the start of
+a run (not on resume), e.g. ``"gs_renderer"`` when the Gaussian stage starts from a geometry
+checkpoint whose GS branch was never trained.
+
+Checkpoints
 (``<out>/checkpoint/``): ``config.json`` + ``model.safetensors`` (load_pretrained reads them) and
 ``train_state.safetensors`` + ``train_state.json`` (optimizer moments, step, loss history) for resume.
 """
