@@ -19,7 +19,10 @@ def test_bf16_stays_close_to_the_official_outputs(set_name, case_file, tmp_path)
     """Weights stored in bf16 straight from the checkpoint, the sensitive layers in fp32, outputs fp32."""
     fast = wm_core.load_pretrained(golden.hf_layout(tmp_path / set_name, set_name), dtype=torch.bfloat16)
     assert fast.visual_geometry_transformer.frame_blocks[0].attn.qkv.weight.dtype == torch.bfloat16
-    assert all(p.dtype == torch.float32 for p in fast.cam_head.parameters())
+    cam = fast.cam_head  # trunk weights bf16; its norms, embeddings and predictor fp32
+    assert cam.refine_net[0].attn.qkv.weight.dtype == torch.bfloat16 and cam.refine_net[0].norm1.weight.dtype == torch.float32
+    assert all(p.dtype == torch.float32 for m in (cam.param_embed, cam.adapt_norm_gen, cam.param_predictor, cam.token_norm)
+               for p in m.parameters())
     assert fast.depth_head.scratch.output_conv2[-1].weight.dtype == torch.float32  # the last 1x1 conv
     case = golden.load_case(set_name, case_file)
     with torch.no_grad():
@@ -92,12 +95,17 @@ def test_bench_compares_both_precisions_in_one_run(tmp_path, capsys):
 
     out = tmp_path / "bench.json"
     assert main(["--model", "default", "--views", "1", "--height", "56", "--width", "70", "--repeats", "1",
-                 "--accuracy-models", "default", "--accuracy-views", "2", "--json", str(out)]) == 0
+                 "--accuracy-models", "default", "--accuracy-views", "2", "--accuracy-inputs", "2",
+                 "--json", str(out)]) == 0
     rows = json.loads(out.read_text())
     times = [r for r in rows if r["kind"] == "time"]
     assert sorted(r["precision"] for r in times) == ["bf16", "fp32"]
-    assert all(r["seconds"] > 0 and r["peak_gib"] > 0 for r in times)
-    (acc,) = [r for r in rows if r["kind"] == "accuracy"]
-    assert 0 < acc["depth_rel_mean"] < 0.02 and acc["points_rel_extent"] < 0.05 and acc["rotation_deg_max"] < 2
+    assert all(r["seconds"] > 0 and r["peak_gib"] > 0 and not r["cold"] for r in times)
+    fast, official = [r for r in rows if r["kind"] == "accuracy"]
+    assert fast["path"].startswith("bf16") and official["path"].startswith("official")
+    for acc in (fast, official):  # both really differ from fp32, and stay close to it, on both input sets
+        assert len(acc["depth_rel_mean_all"]) == 2 and acc["depth_rel_mean"] <= acc["depth_rel_mean_worst"]
+        assert 0 < acc["depth_rel_mean"] < 0.02 and acc["points_rel_extent"] < 0.05 and acc["rotation_deg_max"] < 2
+    assert fast["depth_rel_mean_all"][0] != fast["depth_rel_mean_all"][1]  # two different input sets
     printed = capsys.readouterr().out
-    assert "| default | 1 | 70x56 | bf16 |" in printed and "bf16 vs fp32" in printed
+    assert "| default | 1 | 70x56 | bf16 |" in printed and "| default | official GPU recipe" in printed

@@ -47,10 +47,11 @@ def _scaled_embedding(height: int, width: int, channels: int, aspect: float, rat
     return emb.permute(1, 2, 0).contiguous().permute(2, 0, 1) if channels_last else emb
 
 
-def add_pos_embed(x: torch.Tensor, aspect: float, ratio: float = 0.1) -> torch.Tensor:
+def add_pos_embed_(x: torch.Tensor, aspect: float, ratio: float = 0.1) -> torch.Tensor:
+    """Adds the scaled grid embedding to the map ``x`` [N, C, H, W] in place (callers pass fresh maps)."""
     H, W = x.shape[-2:]
     channels_last = x.dim() == 4 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last)
-    return x + _scaled_embedding(H, W, x.shape[1], aspect, ratio, x.dtype, x.device, channels_last)
+    return x.add_(_scaled_embedding(H, W, x.shape[1], aspect, ratio, x.dtype, x.device, channels_last))
 
 
 def _resize(x: torch.Tensor, size) -> torch.Tensor:
@@ -61,8 +62,8 @@ class ResidualConvUnit(nn.Module):
     """``conv2(relu(conv1(relu(x)))) + relu(x)``.
 
     The skip adds relu(x), not x: the official unit applies an in-place ReLU to its input before
-    keeping it for the skip, and the checkpoint was trained that way (SPEC ODDITY-2). Reproduced
-    here out of place, so the caller's tensor is left intact.
+    keeping it for the skip, and the checkpoint was trained that way (SPEC ODDITY-2). Here too the
+    ReLU is applied to the input in place: FusionBlock passes maps it no longer reads.
     """
 
     def __init__(self, features: int):
@@ -71,8 +72,8 @@ class ResidualConvUnit(nn.Module):
         self.conv2 = nn.Conv2d(features, features, 3, padding=1)
 
     def forward(self, x):
-        x = F.relu(x)
-        out = self.conv2(F.relu(self.conv1(x), inplace=True))  # in place on fresh tensors only
+        x = F.relu(x, inplace=True)
+        out = self.conv2(F.relu(self.conv1(x), inplace=True))
         return out.add_(x)
 
 
@@ -88,7 +89,7 @@ class FusionBlock(nn.Module):
 
     def forward(self, x, skip=None, size=None):
         if skip is not None:
-            x = x + self.resConfUnit1(skip)
+            x = self.resConfUnit1(skip).add_(x)  # (RCUs take their input over: skip, then the sum)
         x = self.resConfUnit2(x)
         size = size if size is not None else (2 * x.shape[-2], 2 * x.shape[-1])
         return self.out_conv(_resize(x, size))
@@ -120,11 +121,11 @@ class DPTHead(nn.Module):
         self.scratch.refinenet4 = FusionBlock(features, has_skip=False)
         self.scratch.output_conv1 = nn.Conv2d(features, features // 2, 3, padding=1)
         self.scratch.output_conv2 = nn.Sequential(
-            nn.Conv2d(features // 2, cfg.hidden_features, 3, padding=1), nn.ReLU(),
+            nn.Conv2d(features // 2, cfg.hidden_features, 3, padding=1), nn.ReLU(inplace=True),
             nn.Conv2d(cfg.hidden_features, output_dim, 1),
         )
         if with_gs_features:
-            self.input_merger = nn.Sequential(nn.Conv2d(3, features // 2, 7, padding=3), nn.ReLU())
+            self.input_merger = nn.Sequential(nn.Conv2d(3, features // 2, 7, padding=3), nn.ReLU(inplace=True))
 
     def _features(self, levels: list[torch.Tensor], H: int, W: int) -> torch.Tensor:
         """levels: 4 x [N, P, C] patch tokens -> fused map [N, features/2, H, W] (pos-embedded)."""
@@ -136,7 +137,7 @@ class DPTHead(nn.Module):
             x = self.norm(tokens).reshape(tokens.shape[0], h, w, -1).permute(0, 3, 1, 2)
             x = self.projects[k](x)
             if self.use_pos_embed:
-                x = add_pos_embed(x, aspect)
+                x = add_pos_embed_(x, aspect)
             maps.append(self.resize_layers[k](x))
         s = self.scratch
         l1, l2, l3, l4 = (getattr(s, f"layer{k}_rn")(m) for k, m in enumerate(maps, start=1))
@@ -145,7 +146,7 @@ class DPTHead(nn.Module):
         x = s.refinenet2(x, l2, size=l1.shape[-2:])
         x = s.refinenet1(x, l1)
         x = _resize(s.output_conv1(x), (h * self.patch_size, w * self.patch_size))
-        return add_pos_embed(x, aspect) if self.use_pos_embed else x
+        return add_pos_embed_(x, aspect) if self.use_pos_embed else x
 
     def _activate(self, out: torch.Tensor):
         out = out.permute(0, 2, 3, 1)
@@ -164,7 +165,9 @@ class DPTHead(nn.Module):
         value, conf = self._activate(self.scratch.output_conv2(fused))
         if not hasattr(self, "input_merger"):
             return value, conf
-        return value, conf, fused + self.input_merger(images)
+        merged = self.input_merger(images)
+        # In place on the fresh merger output unless autograd needs it (ReLU's backward reads it).
+        return value, conf, (fused + merged) if torch.is_grad_enabled() else merged.add_(fused)
 
     def forward(self, token_list: list[torch.Tensor], images: torch.Tensor, patch_start_idx: int,
                 frames_chunk: int | None = None):
@@ -183,4 +186,4 @@ class DPTHead(nn.Module):
             self._forward_chunk([lv[i:i + chunk] for lv in levels], flat_images[i:i + chunk])
             for i in range(0, B * S, chunk)
         ]
-        return tuple(torch.cat(p, dim=0).unflatten(0, (B, S)) for p in zip(*parts))
+        return tuple((torch.cat(p, dim=0) if len(p) > 1 else p[0]).unflatten(0, (B, S)) for p in zip(*parts))

@@ -18,7 +18,12 @@ class LayerScale(nn.Module):
 
 class Attention(nn.Module):
     """Multi-head softmax attention (scale ``head_dim^-0.5``), optional per-head LayerNorm on q and k,
-    optional 2-D RoPE applied after the q/k norm."""
+    optional 2-D RoPE applied after the q/k norm.
+
+    With q/k norm or RoPE, q and k come from the first two thirds of the ``qkv`` weight (a view) so
+    that both are normalised and rotated in place of their contiguous [B, T, 2, heads, head_dim]
+    slab; the attention reads them through strided views (no copies).
+    """
 
     def __init__(self, dim: int, num_heads: int, qk_norm: bool = False, rope: RotaryEmbedding2D | None = None):
         super().__init__()
@@ -30,13 +35,29 @@ class Attention(nn.Module):
         self.proj = nn.Linear(dim, dim)
         self.rope = rope
 
-    def forward(self, x: torch.Tensor, pos: torch.Tensor | None = None) -> torch.Tensor:
+    def _normed_qk(self, qk: torch.Tensor) -> torch.Tensor:
+        """[B, T, 2, heads, head_dim] -> q_norm(q), k_norm(k) in the same layout."""
+        if isinstance(self.q_norm, nn.Identity):
+            return qk
+        qn, kn = self.q_norm, self.k_norm
+        normed = F.layer_norm(qk, qk.shape[-1:], eps=qn.eps)
+        weight = torch.stack([qn.weight, kn.weight])[:, None]  # [2, 1, head_dim]
+        return torch.addcmul(torch.stack([qn.bias, kn.bias])[:, None], normed, weight)
+
+    def forward(self, x: torch.Tensor, rope_tables: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        """x [B, T, C]; ``rope_tables`` from :meth:`RotaryEmbedding2D.tables` (None: no rotation)."""
         B, T, C = x.shape
-        qkv = self.qkv(x).reshape(B, T, 3, self.num_heads, C // self.num_heads).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv.unbind(0)  # [B, heads, T, head_dim]
-        q, k = self.q_norm(q), self.k_norm(k)
-        if self.rope is not None and pos is not None:
-            q, k = self.rope(q, pos), self.rope(k, pos)
+        heads = (self.num_heads, C // self.num_heads)
+        if isinstance(self.q_norm, nn.Identity) and rope_tables is None:
+            q, k, v = self.qkv(x).unflatten(-1, (3, *heads)).permute(2, 0, 3, 1, 4).unbind(0)
+        else:
+            w, b = self.qkv.weight, self.qkv.bias
+            x = x.to(w.dtype)  # the F.linear calls bypass the module's precision hook
+            qk = self._normed_qk(F.linear(x, w[:2 * C], b[:2 * C]).unflatten(-1, (2, *heads)))
+            if rope_tables is not None:
+                qk = self.rope.apply(qk, rope_tables)
+            q, k = qk.transpose(1, 3).unbind(2)  # [B, heads, T, head_dim] views
+            v = F.linear(x, w[2 * C:], b[2 * C:]).unflatten(-1, heads).transpose(1, 2)
         out = F.scaled_dot_product_attention(q, k, v)
         return self.proj(out.transpose(1, 2).reshape(B, T, C))
 
@@ -60,7 +81,7 @@ class Block(nn.Module):
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
         self.ls2 = LayerScale(dim, init_values)
 
-    def forward(self, x: torch.Tensor, pos: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, rope_tables: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """x [B, T, dim] (the caller's tensor is left intact)."""
-        x = torch.addcmul(x, self.attn(self.norm1(x), pos), self.ls1.gamma)  # x + gamma1 * attn
+        x = torch.addcmul(x, self.attn(self.norm1(x), rope_tables), self.ls1.gamma)  # x + gamma1 * attn
         return torch.addcmul(x, self.mlp(self.norm2(x)), self.ls2.gamma)

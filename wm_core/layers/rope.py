@@ -23,16 +23,23 @@ class RotaryEmbedding2D:
     def __init__(self, base: float):
         self.base = float(base)
 
-    def _rotate(self, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
-        d = x.shape[-1]
-        freqs = 1.0 / self.base ** (torch.arange(0, d, 2, device=x.device, dtype=torch.float32) / d)
-        angles = pos.to(torch.float32)[..., None] * freqs  # [B, T, d/2]
-        angles = torch.cat([angles, angles], dim=-1)[:, None]  # [B, 1, T, d]
-        cos, sin = angles.cos().to(x.dtype), angles.sin().to(x.dtype)
-        a, b = x.chunk(2, dim=-1)
-        return x * cos + torch.cat([-b, a], dim=-1) * sin
+    def tables(self, pos: torch.Tensor, head_dim: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """pos [B, T, 2] integer (row, col) -> ``(cos, signed_sin)`` [B, T, 1, 1, head_dim] in ``dtype``,
+        to broadcast over [B, T, n, heads, head_dim]; computed once per forward and shared by the blocks.
 
-    def __call__(self, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
-        """x: [B, heads, T, head_dim]; pos: [B, T, 2] integer (row, col)."""
-        rows, cols = x.chunk(2, dim=-1)
-        return torch.cat([self._rotate(rows, pos[..., 0]), self._rotate(cols, pos[..., 1])], dim=-1)
+        ``signed_sin`` carries rotate-half's sign: ``rotate_half(x) * sin == swap_quarters(x) * signed_sin``.
+        """
+        d = head_dim // 2
+        freqs = 1.0 / self.base ** (torch.arange(0, d, 2, device=pos.device, dtype=torch.float32) / d)
+        angles = pos.to(torch.float32)[..., None] * freqs  # [B, T, 2 (row, col), d/2]
+        cos, sin = angles.cos(), angles.sin()
+        cos = torch.cat([cos, cos], dim=-1).flatten(-2)  # [B, T, head_dim]: row half, then column half
+        signed_sin = torch.cat([-sin, sin], dim=-1).flatten(-2)
+        return cos[:, :, None, None].to(dtype), signed_sin[:, :, None, None].to(dtype)
+
+    @staticmethod
+    def apply(x: torch.Tensor, tables: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        """x [B, T, n, heads, head_dim] (n = q and k together) -> rotated copy."""
+        cos, signed_sin = tables
+        swapped = x.unflatten(-1, (2, 2, -1)).flip(-2).flatten(-3)  # [a, b] -> [b, a] in each half
+        return torch.addcmul(x * cos, swapped, signed_sin)

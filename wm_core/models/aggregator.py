@@ -86,16 +86,18 @@ class Aggregator(nn.Module):
         tokens = torch.cat([t.to(patches.dtype) for t in special] + [patches], dim=1)
         T, D = tokens.shape[1:]
 
-        pos = None
-        if self.rope is not None:
+        frame_rope = global_rope = None
+        if self.rope is not None:  # cos/sin tables shared by all blocks (positions are the same in each)
             pos = patch_positions(B * S, H // self.patch_size, W // self.patch_size, self.patch_start_idx, images.device)
-        global_pos = None if pos is None else pos.reshape(B, S * T, 2)
+            head_dim, dtype = D // self.frame_blocks[0].attn.num_heads, self.cam_token.dtype
+            frame_rope = self.rope.tables(pos, head_dim, dtype)
+            global_rope = self.rope.tables(pos.reshape(B, S * T, 2), head_dim, dtype)
 
         outputs = []
         for i, (frame_block, global_block) in enumerate(zip(self.frame_blocks, self.global_blocks)):
-            tokens = frame_block(tokens.reshape(B * S, T, D), pos)
+            tokens = frame_block(tokens.reshape(B * S, T, D), frame_rope)
             frame_out = tokens
-            tokens = global_block(tokens.reshape(B, S * T, D), global_pos)
+            tokens = global_block(tokens.reshape(B, S * T, D), global_rope)
             if i in self.intermediate_idxs:
                 outputs.append(torch.cat([frame_out.reshape(B, S, T, D), tokens.reshape(B, S, T, D)], dim=-1)
                                .to(self.cam_token.dtype))  # kept for the heads in the storage dtype

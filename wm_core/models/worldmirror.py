@@ -11,9 +11,9 @@ Output keys and conventions: see :meth:`WorldMirror.forward`.
 Precision (:meth:`WorldMirror.set_precision`): "fp32" is the reference path and equals the
 official outputs; "bf16" stores and runs the encoder, the aggregator and the dense heads in
 bfloat16 (as the official model runs them under CUDA autocast, heads aside) and keeps the
-numerically sensitive layers in fp32: the residual streams of the encoder and the aggregator and
-the LayerNorms that read them, the camera head, each dense head's last 1x1 convolution and
-activation, and the Gaussian parameters' activations (GaussianHead.raw_params returns fp32). Outputs are fp32 either way.
+numerically sensitive layers in fp32: the residual streams of the encoder, the aggregator and the
+camera trunk and the LayerNorms that read them, the camera head's small layers and its refinement
+state, each dense head's last 1x1 convolution and activation, and the Gaussian parameters' activations (GaussianHead.raw_params returns fp32). Outputs are fp32 either way.
 """
 
 import difflib
@@ -117,11 +117,15 @@ class WorldMirror(nn.Module):
         return next(self.parameters())
 
     def fp32_modules(self) -> list[nn.Module]:
-        """The layers kept in fp32 in bf16 mode (see the module docstring): the camera head (216 M
-        parameters of the 1.26 B, but it reads one token per view, and in bf16 its rotations move
-        5x more on the demo model), each dense head's last (1x1) convolution, and the LayerNorms that
-        read an fp32 residual stream (``norm``/``norm1``/``norm2``; q/k norms act on bf16 heads)."""
-        keep = [self.cam_head] if hasattr(self, "cam_head") else []
+        """The layers kept in fp32 in bf16 mode (see the module docstring): the camera head's
+        embeddings, modulation and predictor (its 4-block trunk, 201 M of the 1.26 B parameters,
+        stores bf16 weights and adds to an fp32 residual stream like the aggregator: measured, the
+        rotations move no more than with an fp32 trunk), each dense head's last (1x1) convolution,
+        and the LayerNorms that read an fp32 residual stream (``norm``/``norm1``/``norm2``; q/k norms
+        act on bf16 heads)."""
+        keep = []
+        if hasattr(self, "cam_head"):
+            keep += [m for name, m in self.cam_head.named_children() if name != "refine_net"]
         keep += [head.scratch.output_conv2[-1] for head in self.modules() if isinstance(head, DPTHead)]
         return keep + [m for name, m in self.named_modules() if isinstance(m, nn.LayerNorm)
                        and name.rsplit(".", 1)[-1] in ("norm", "norm1", "norm2")]
