@@ -3,13 +3,17 @@ the same inputs.
 
 Timing: for each precision and view count a fresh child process builds the model (default: the
 full-size architecture with random weights), runs one warm-up forward and ``--repeats`` timed ones
-on the same random images (dense heads chunked as ``wm_core.reconstruct`` chunks them), and reports the median wall time per forward and the process's peak
-RSS (or peak CUDA memory). Accuracy: for each ``--accuracy-models`` entry ("full" = random
-full-size weights, "default" = the bundled demo model, or a checkpoint folder) both precisions run
-on the same inputs and the fast path is compared with fp32: depth relative error (mean and 99th
+on the same random images (dense heads chunked as ``wm_core.reconstruct`` chunks them), and reports
+the median wall time per forward and the process's peak RSS (or peak CUDA memory); ``--repeats 0``
+times one cold forward (for view counts too slow to repeat). Accuracy: for each
+``--accuracy-models`` entry ("full" = random full-size weights, "default" = the bundled demo model,
+or a checkpoint folder) and each of ``--accuracy-inputs`` input sets, the fast path and, for
+scale, the official code's GPU recipe (fp32 weights, encoder and aggregator under bf16 autocast,
+heads fp32; SPEC §5) run against fp32 on the same inputs: depth relative error (mean and 99th
 percentile of |d - d32| / d32), point error relative to the scene extent (mean distance / RMS
 spread of the fp32 points), camera rotation error and translation-direction error in degrees
-(relative poses of each view to the first). Prints a markdown table; ``--json`` writes all rows.
+(relative poses of each view to the first); the table gives the median over the input sets and
+the worst. Prints markdown tables; ``--json`` writes all rows.
 """
 
 from __future__ import annotations
@@ -61,23 +65,23 @@ def _load(model: str, precision: str, device: str):
     return load_pretrained(None if model == "default" else model, device=device, dtype=_dtype(precision))
 
 
-def _images(views: int, height: int, width: int, model: str):
-    """The same inputs in every process: random images for random weights; for trained models the
-    bundled example images (cycled), resized to the bench size."""
+def _images(views: int, height: int, width: int, model: str, seed: int = 0):
+    """The same inputs in every process for a given ``seed``: random images for random weights; for
+    trained models the bundled example images (cycled from image ``seed``), resized to the bench size."""
     import numpy as np
     import torch
 
-    if model == "full":
-        return torch.rand(1, views, 3, height, width, generator=torch.Generator().manual_seed(1))
+    files = []
+    if model != "full":
+        folder = Path(__file__).resolve().parents[1] / "examples" / "images"
+        files = sorted(folder.glob("*.png")) + sorted(folder.glob("*.jpg"))
+    if not files:
+        return torch.rand(1, views, 3, height, width, generator=torch.Generator().manual_seed(1 + seed))
     import cv2
 
     from .imageio import read_image
 
-    folder = Path(__file__).resolve().parents[1] / "examples" / "images"
-    files = sorted(folder.glob("*.png")) + sorted(folder.glob("*.jpg"))
-    if not files:
-        return torch.rand(1, views, 3, height, width, generator=torch.Generator().manual_seed(1))
-    frames = [cv2.resize(read_image(files[i % len(files)]), (width, height), interpolation=cv2.INTER_AREA)
+    frames = [cv2.resize(read_image(files[(seed + i) % len(files)]), (width, height), interpolation=cv2.INTER_AREA)
               for i in range(views)]
     return torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2)[None].float()
 
@@ -107,11 +111,12 @@ def measure(model: str, precision: str, views: int, height: int, width: int, rep
             start = time.perf_counter()
             net({"img": img}, gaussians=gaussians, frames_chunk=head_chunk(net, height, width, views))
             sync()
-            if i:
+            if i or not repeats:
                 times.append(time.perf_counter() - start)
     return {"kind": "time", "model": model, "precision": precision, "views": views, "height": height,
             "width": width, "device": device, "threads": torch.get_num_threads(), "gaussians": gaussians,
-            "seconds": statistics.median(times), "all_seconds": times, "peak_gib": _peak_memory_gib(device)}
+            "cold": not repeats, "seconds": statistics.median(times), "all_seconds": times,
+            "peak_gib": _peak_memory_gib(device)}
 
 
 def _relative_rotation_translation(c2w):
@@ -123,35 +128,67 @@ def _relative_rotation_translation(c2w):
     return rel[:, :3, :3], t / t.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
 
-def accuracy(model: str, views: int, height: int, width: int, device: str) -> dict:
-    """Fast path against fp32 on the same inputs (see the module docstring)."""
+def official_mixed_precision(net):
+    """Run an fp32 model as the official code runs on a bf16 GPU: the encoder and the aggregator
+    under bf16 autocast (for this model's device type), the heads in fp32 (SPEC §5)."""
+    import torch
+
+    agg = net.visual_geometry_transformer
+    autocast = torch.autocast(device_type=next(net.parameters()).device.type, dtype=torch.bfloat16)
+    agg.register_forward_pre_hook(lambda module, args: (autocast.__enter__(), None)[1])
+    agg.register_forward_hook(lambda module, args, out: (autocast.__exit__(None, None, None), out)[1])
+    return net
+
+
+def _errors(ref: dict, out: dict) -> dict:
+    """Depth, point and camera errors of ``out`` against ``ref`` (see the module docstring)."""
     import numpy as np
     import torch
 
     from .geometry import rotation_angle_deg
 
-    img = _images(views, height, width, model).to(device)
-    outputs = {}
-    for precision in PRECISIONS:
-        net = _load(model, precision, device)
-        with torch.no_grad():
-            outputs[precision] = {k: v[0].double().cpu() for k, v in net({"img": img}, gaussians=False).items()
-                                  if k in ("depth", "pts3d", "camera_poses")}
-        del net
-    ref, fast = outputs["fp32"], outputs["bf16"]
-    d32, d16 = ref["depth"][..., 0], fast["depth"][..., 0]
+    d32, d16 = ref["depth"][..., 0], out["depth"][..., 0]
     depth_rel = ((d16 - d32).abs() / d32.abs().clamp_min(1e-12)).flatten().numpy()
-    p32, p16 = ref["pts3d"].reshape(-1, 3), fast["pts3d"].reshape(-1, 3)
+    p32, p16 = ref["pts3d"].reshape(-1, 3), out["pts3d"].reshape(-1, 3)
     extent = (p32 - p32.mean(0)).norm(dim=-1).pow(2).mean().sqrt()
     R32, t32 = _relative_rotation_translation(ref["camera_poses"])
-    R16, t16 = _relative_rotation_translation(fast["camera_poses"])
+    R16, t16 = _relative_rotation_translation(out["camera_poses"])
     rot = rotation_angle_deg(torch.einsum("sji,sjk->sik", R16, R32).numpy())[1:]
     trans = np.degrees(np.arccos(np.clip((t16 * t32).sum(-1).numpy(), -1, 1)))[1:]
     worst = lambda x: float(x.max()) if len(x) else 0.0
-    return {"kind": "accuracy", "model": model, "views": views, "height": height, "width": width, "device": device,
-            "depth_rel_mean": float(depth_rel.mean()), "depth_rel_p99": float(np.percentile(depth_rel, 99)),
+    return {"depth_rel_mean": float(depth_rel.mean()), "depth_rel_p99": float(np.percentile(depth_rel, 99)),
             "points_rel_extent": float((p16 - p32).norm(dim=-1).mean() / extent),
             "rotation_deg_max": worst(rot), "translation_dir_deg_max": worst(trans)}
+
+
+ACCURACY_PATHS = {"bf16": "bf16 (this engine)", "autocast": "official GPU recipe (bf16 autocast)"}
+
+
+def accuracy(model: str, views: int, height: int, width: int, device: str, inputs: int) -> list[dict]:
+    """The fast path and the official mixed-precision recipe against fp32 on ``inputs`` input sets:
+    one row per path with the median and the worst of each error over the sets."""
+    import torch
+
+    images = [_images(views, height, width, model, seed).to(device) for seed in range(inputs)]
+    outputs = {}
+    for path in ("fp32", "bf16", "autocast"):
+        net = _load(model, "bf16" if path == "bf16" else "fp32", device)
+        if path == "autocast":
+            official_mixed_precision(net)
+        with torch.no_grad():
+            outputs[path] = [{k: v[0].double().cpu() for k, v in net({"img": img}, gaussians=False).items()
+                              if k in ("depth", "pts3d", "camera_poses")} for img in images]
+        del net
+    rows = []
+    for path, label in ACCURACY_PATHS.items():
+        errors = [_errors(ref, out) for ref, out in zip(outputs["fp32"], outputs[path])]
+        row = {"kind": "accuracy", "model": model, "path": label, "views": views, "height": height,
+               "width": width, "device": device, "inputs": inputs}
+        for key in errors[0]:
+            values = [e[key] for e in errors]
+            row[key], row[key + "_worst"], row[key + "_all"] = statistics.median(values), max(values), values
+        rows.append(row)
+    return rows
 
 
 def _child(args, *extra) -> dict:
@@ -164,7 +201,7 @@ def _child(args, *extra) -> dict:
     out = subprocess.run(cmd, capture_output=True, text=True)
     if out.returncode != 0:
         raise RuntimeError(f"bench child {' '.join(extra)} failed:\n{out.stderr[-4000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return json.loads(out.stdout.strip().splitlines()[-1])  # a list of rows
 
 
 def print_tables(rows: list[dict]) -> None:
@@ -177,16 +214,19 @@ def print_tables(rows: list[dict]) -> None:
             ref = reference.get((r["model"], r["views"]))
             speedup = f"{ref / r['seconds']:.2f}x" if ref else "-"
             print(f"| {r['model']} | {r['views']} | {r['width']}x{r['height']} | {r['precision']} | {r['device']} | "
-                  f"{r['threads']} | {r['seconds']:.2f} | {r['peak_gib']:.2f} | {speedup} |")
+                  f"{r['threads']} | {r['seconds']:.2f}{' (cold)' if r.get('cold') else ''} | {r['peak_gib']:.2f} | {speedup} |")
     acc = [r for r in rows if r["kind"] == "accuracy"]
     if acc:
-        print("\n| model (bf16 vs fp32) | views | size | depth rel. err mean / p99 | points err / extent | "
-              "rotation err max (deg) | translation dir. err max (deg) |")
-        print("| --- | --- | --- | --- | --- | --- | --- |")
+        print("\n| model | against fp32 | views | size | inputs | depth rel. err mean / p99 | points err / extent | "
+              "rotation err (deg) | translation dir. err (deg) |")
+        print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+        both = lambda r, key, fmt: f"{r[key]:{fmt}} ({r[key + '_worst']:{fmt}})"
         for r in acc:
-            print(f"| {r['model']} | {r['views']} | {r['width']}x{r['height']} | {r['depth_rel_mean']:.2%} / "
-                  f"{r['depth_rel_p99']:.2%} | {r['points_rel_extent']:.2%} | {r['rotation_deg_max']:.3f} | "
-                  f"{r['translation_dir_deg_max']:.3f} |")
+            print(f"| {r['model']} | {r['path']} | {r['views']} | {r['width']}x{r['height']} | {r['inputs']} | "
+                  f"{both(r, 'depth_rel_mean', '.2%')} / {both(r, 'depth_rel_p99', '.2%')} | "
+                  f"{both(r, 'points_rel_extent', '.2%')} | {both(r, 'rotation_deg_max', '.3f')} | "
+                  f"{both(r, 'translation_dir_deg_max', '.3f')} |")
+        print("(median over the input sets, worst in brackets; rotation and translation: the worst view of a set)")
 
 
 def main(argv=None) -> int:
@@ -194,13 +234,16 @@ def main(argv=None) -> int:
     parser.add_argument("--views", type=int, nargs="+", default=[1, 2, 4, 8], help="view counts (default 1 2 4 8)")
     parser.add_argument("--height", type=int, default=378, help="input height, multiple of 14 (default 378)")
     parser.add_argument("--width", type=int, default=518, help="input width, multiple of 14 (default 518)")
-    parser.add_argument("--repeats", type=int, default=3, help="timed forwards per row, after a warm-up (default 3)")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="timed forwards per row, after a warm-up (default 3; 0 = one cold forward)")
     parser.add_argument("--precisions", nargs="+", choices=PRECISIONS, default=list(PRECISIONS))
     parser.add_argument("--model", default="full",
                         help="timed model: 'full' (official size, random weights; default), 'default' or a folder")
     parser.add_argument("--accuracy-models", nargs="*", default=["full", "default"],
                         help="models for the bf16-vs-fp32 accuracy rows (default: full default; none to skip)")
     parser.add_argument("--accuracy-views", type=int, default=2, help="views for the accuracy rows (default 2)")
+    parser.add_argument("--accuracy-inputs", type=int, default=3,
+                        help="input sets per accuracy model; rows give the median and the worst (default 3)")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--geometry-only", action="store_true", help="skip the Gaussian branch")
@@ -214,22 +257,23 @@ def main(argv=None) -> int:
         if args.threads:
             torch.set_num_threads(args.threads)
         if args.child_accuracy:
-            row = accuracy(args.model, args.views[0], args.height, args.width, args.device)
+            result = accuracy(args.model, args.views[0], args.height, args.width, args.device, args.accuracy_inputs)
         else:
-            row = measure(args.model, args.precisions[0], args.views[0], args.height, args.width, args.repeats,
-                          args.device, not args.geometry_only)
-        print(json.dumps(row))
+            result = [measure(args.model, args.precisions[0], args.views[0], args.height, args.width, args.repeats,
+                              args.device, not args.geometry_only)]
+        print(json.dumps(result))
         return 0
     rows = []
     try:
         for views in args.views:
             for precision in args.precisions:
-                row = _child(args, "--model", args.model, "--precisions", precision, "--views", str(views))
+                (row,) = _child(args, "--model", args.model, "--precisions", precision, "--views", str(views))
                 rows.append(row)
                 print(f"{args.model} {views} view(s) {args.width}x{args.height} {precision}: {row['seconds']:.2f} "
                       f"s/forward, peak {row['peak_gib']:.2f} GiB", flush=True)
         for model in args.accuracy_models:
-            rows.append(_child(args, "--child-accuracy", "--model", model, "--views", str(args.accuracy_views)))
+            rows += _child(args, "--child-accuracy", "--model", model, "--views", str(args.accuracy_views),
+                           "--accuracy-inputs", str(args.accuracy_inputs))
     except RuntimeError as e:
         print(e, file=sys.stderr)
         return 1
