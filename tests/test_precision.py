@@ -109,3 +109,20 @@ def test_bench_compares_both_precisions_in_one_run(tmp_path, capsys):
     assert fast["depth_rel_mean_all"][0] != fast["depth_rel_mean_all"][1]  # two different input sets
     printed = capsys.readouterr().out
     assert "| default | 1 | 70x56 | bf16 |" in printed and "| default | official GPU recipe" in printed
+
+
+def test_fused_linear_gelu_matches_linear_then_gelu():
+    """bf16 CPU inference takes oneDNN's fused linear+GELU; training and fp32 take the plain ops."""
+    from wm_core.layers.mlp import linear_gelu, uses_fused_linear_gelu
+
+    torch.manual_seed(0)
+    lin = torch.nn.Linear(64, 256).to(torch.bfloat16)
+    x = torch.randn(2, 10, 64)
+    with torch.no_grad():
+        assert uses_fused_linear_gelu(lin)  # oneDNN ships in torch's x86 CPU builds
+        fused = linear_gelu(x, lin)
+        exact = torch.nn.functional.gelu(torch.nn.functional.linear(x.to(torch.bfloat16), lin.weight, lin.bias).float())
+        assert not uses_fused_linear_gelu(torch.nn.Linear(64, 256))  # fp32: the reference ops
+    assert fused.dtype == torch.bfloat16 and fused.shape == (2, 10, 256)
+    assert ((fused.float() - exact).abs() <= 0.01 * exact.abs() + 1e-2).all()
+    assert not uses_fused_linear_gelu(lin)  # autograd on: plain ops (the fused kernel has no backward)

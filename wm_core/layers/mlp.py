@@ -1,19 +1,39 @@
 """Feed-forward pieces."""
 
+import torch
 from torch import nn
+
+# oneDNN's linear with a fused post-op (the kernel torch.compile's inductor emits on CPU).
+_FUSED_LINEAR = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+
+
+def uses_fused_linear_gelu(linear: nn.Linear) -> bool:
+    """Whether :func:`linear_gelu` takes oneDNN's fused kernel for ``linear`` now: bf16 weights on
+    the CPU, outside autograd."""
+    w = linear.weight
+    return _FUSED_LINEAR and w.dtype == torch.bfloat16 and w.device.type == "cpu" and not torch.is_grad_enabled()
+
+
+def linear_gelu(x: torch.Tensor, linear: nn.Linear) -> torch.Tensor:
+    """``GELU(linear(x))``, exact (erf) GELU. In bf16 CPU inference one oneDNN kernel applies the
+    GELU to the fp32 accumulator (one bf16 rounding instead of two, and no second pass over the
+    4x-wide hidden activations); elsewhere the two ops run as usual."""
+    if uses_fused_linear_gelu(linear):
+        return torch.ops.mkldnn._linear_pointwise(x.to(linear.weight.dtype), linear.weight, linear.bias,
+                                                  "gelu", [], "none")
+    return nn.functional.gelu(linear(x))
 
 
 class Mlp(nn.Module):
-    """``fc2(GELU(fc1(x)))`` with the exact (erf) GELU."""
+    """``fc2(GELU(fc1(x)))`` with the exact (erf) GELU (see :func:`linear_gelu`)."""
 
     def __init__(self, in_features: int, hidden_features: int, out_features: int | None = None):
         super().__init__()
         self.fc1 = nn.Linear(in_features, hidden_features)
-        self.act = nn.GELU()
         self.fc2 = nn.Linear(hidden_features, out_features or in_features)
 
     def forward(self, x):
-        return self.fc2(self.act(self.fc1(x)))
+        return self.fc2(linear_gelu(x, self.fc1))
 
 
 class PatchesToTokens(nn.Module):
