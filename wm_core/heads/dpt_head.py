@@ -166,8 +166,8 @@ class DPTHead(nn.Module):
         if not hasattr(self, "input_merger"):
             return value, conf
         merged = self.input_merger(images)
-        # In place on the fresh merger output unless autograd needs it (ReLU's backward reads it).
-        return value, conf, (fused + merged) if torch.is_grad_enabled() else merged.add_(fused)
+        # Outside autograd in place on the fused map (read above; its layout is the maps' one).
+        return value, conf, (fused + merged) if torch.is_grad_enabled() else fused.add_(merged)
 
     def forward(self, token_list: list[torch.Tensor], images: torch.Tensor, patch_start_idx: int,
                 frames_chunk: int | None = None):

@@ -21,8 +21,8 @@ class Attention(nn.Module):
     optional 2-D RoPE applied after the q/k norm.
 
     With q/k norm or RoPE, q and k come from the first two thirds of the ``qkv`` weight (a view) so
-    that both are normalised and rotated in place of their contiguous [B, T, 2, heads, head_dim]
-    slab; the attention reads them through strided views (no copies).
+    that both are normalised and rotated together, as one contiguous [B, T, 2, heads, head_dim]
+    tensor; the attention reads q, k and v through strided views (no copies).
     """
 
     def __init__(self, dim: int, num_heads: int, qk_norm: bool = False, rope: RotaryEmbedding2D | None = None):

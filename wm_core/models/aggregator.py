@@ -99,8 +99,10 @@ class Aggregator(nn.Module):
             frame_out = tokens
             tokens = global_block(tokens.reshape(B, S * T, D), global_rope)
             if i in self.intermediate_idxs:
-                outputs.append(torch.cat([frame_out.reshape(B, S, T, D), tokens.reshape(B, S, T, D)], dim=-1)
-                               .to(self.cam_token.dtype))  # kept for the heads in the storage dtype
+                level = torch.cat([frame_out.reshape(B, S, T, D), tokens.reshape(B, S, T, D)], dim=-1)
+                # Kept for the heads in the storage dtype, except the last level: the camera head
+                # reads it too, and its camera tokens keep the residual stream's precision.
+                outputs.append(level if i == max(self.intermediate_idxs) else level.to(self.cam_token.dtype))
             if i >= max(self.intermediate_idxs):
                 break
         return outputs
