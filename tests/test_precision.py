@@ -27,6 +27,9 @@ def test_bf16_stays_close_to_the_official_outputs(set_name, case_file, tmp_path)
     case = golden.load_case(set_name, case_file)
     with torch.no_grad():
         out = fast(golden.views_of(case), golden.flags_of(case))
+        levels = fast.visual_geometry_transformer(golden.views_of(case)["img"].float(), {})
+    # the heads' levels in bf16, the last one (the camera head's input) in fp32
+    assert [t.dtype for t in levels] == [torch.bfloat16] * (len(levels) - 1) + [torch.float32]
     for key in ("depth", "pts3d", "normals", "camera_params", "gs_depth"):
         ref = torch.from_numpy(case[f"out_{key}"])
         assert out[key].dtype == torch.float32
