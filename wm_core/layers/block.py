@@ -20,8 +20,8 @@ class Attention(nn.Module):
     """Multi-head softmax attention (scale ``head_dim^-0.5``), optional per-head LayerNorm on q and k,
     optional 2-D RoPE applied after the q/k norm.
 
-    With q/k norm or RoPE, q and k come from the first two thirds of the ``qkv`` weight (a view) so
-    that both are normalised and rotated together, as one contiguous [B, T, 2, heads, head_dim]
+    q and k come from the first two thirds of the ``qkv`` weight (a view), v from the last, so that
+    q and k are normalised and rotated together, as one contiguous [B, T, 2, heads, head_dim]
     tensor; the attention reads q, k and v through strided views (no copies).
     """
 
@@ -48,16 +48,13 @@ class Attention(nn.Module):
         """x [B, T, C]; ``rope_tables`` from :meth:`RotaryEmbedding2D.tables` (None: no rotation)."""
         B, T, C = x.shape
         heads = (self.num_heads, C // self.num_heads)
-        if isinstance(self.q_norm, nn.Identity) and rope_tables is None:
-            q, k, v = self.qkv(x).unflatten(-1, (3, *heads)).permute(2, 0, 3, 1, 4).unbind(0)
-        else:
-            w, b = self.qkv.weight, self.qkv.bias
-            x = x.to(w.dtype)  # the F.linear calls bypass the module's precision hook
-            qk = self._normed_qk(F.linear(x, w[:2 * C], b[:2 * C]).unflatten(-1, (2, *heads)))
-            if rope_tables is not None:
-                qk = self.rope.apply(qk, rope_tables)
-            q, k = qk.transpose(1, 3).unbind(2)  # [B, heads, T, head_dim] views
-            v = F.linear(x, w[2 * C:], b[2 * C:]).unflatten(-1, heads).transpose(1, 2)
+        w, b = self.qkv.weight, self.qkv.bias
+        x = x.to(w.dtype)  # the F.linear calls bypass the module's precision hook
+        qk = self._normed_qk(F.linear(x, w[:2 * C], b[:2 * C]).unflatten(-1, (2, *heads)))
+        if rope_tables is not None:
+            qk = self.rope.apply(qk, rope_tables)
+        q, k = qk.transpose(1, 3).unbind(2)  # [B, heads, T, head_dim] views
+        v = F.linear(x, w[2 * C:], b[2 * C:]).unflatten(-1, heads).transpose(1, 2)
         out = F.scaled_dot_product_attention(q, k, v)
         return self.proj(out.transpose(1, 2).reshape(B, T, C))
 

@@ -94,6 +94,7 @@ class Aggregator(nn.Module):
             global_rope = self.rope.tables(pos.reshape(B, S * T, 2), head_dim, dtype)
 
         outputs = []
+        last = max(self.intermediate_idxs)
         for i, (frame_block, global_block) in enumerate(zip(self.frame_blocks, self.global_blocks)):
             tokens = frame_block(tokens.reshape(B * S, T, D), frame_rope)
             frame_out = tokens
@@ -102,7 +103,7 @@ class Aggregator(nn.Module):
                 level = torch.cat([frame_out.reshape(B, S, T, D), tokens.reshape(B, S, T, D)], dim=-1)
                 # Kept for the heads in the storage dtype, except the last level: the camera head
                 # reads it too, and its camera tokens keep the residual stream's precision.
-                outputs.append(level if i == max(self.intermediate_idxs) else level.to(self.cam_token.dtype))
-            if i >= max(self.intermediate_idxs):
+                outputs.append(level if i == last else level.to(self.cam_token.dtype))
+            if i == last:
                 break
         return outputs

@@ -14,7 +14,8 @@ bfloat16 (as the official model runs them under CUDA autocast, heads aside) and 
 numerically sensitive layers in fp32: the residual streams of the encoder, the aggregator and the
 camera trunk and the LayerNorms that read them, the last aggregator level (the camera head reads
 its camera tokens), the camera head's small layers and its refinement state, each dense head's
-last 1x1 convolution and activation, and the Gaussian parameters' activations (GaussianHead.raw_params returns fp32). Outputs are fp32 either way.
+last 1x1 convolution and activation, and the Gaussian parameters' activations
+(GaussianHead.raw_params returns fp32). Outputs are fp32 either way.
 """
 
 import difflib
