@@ -133,10 +133,16 @@ def official_mixed_precision(net):
     under bf16 autocast (for this model's device type), the heads in fp32 (SPEC §5)."""
     import torch
 
-    agg = net.visual_geometry_transformer
     autocast = torch.autocast(device_type=next(net.parameters()).device.type, dtype=torch.bfloat16)
-    agg.register_forward_pre_hook(lambda module, args: (autocast.__enter__(), None)[1])
-    agg.register_forward_hook(lambda module, args, out: (autocast.__exit__(None, None, None), out)[1])
+
+    def enter(module, args):
+        autocast.__enter__()
+
+    def leave(module, args, out):
+        autocast.__exit__(None, None, None)
+
+    net.visual_geometry_transformer.register_forward_pre_hook(enter)
+    net.visual_geometry_transformer.register_forward_hook(leave)
     return net
 
 
@@ -170,15 +176,17 @@ def accuracy(model: str, views: int, height: int, width: int, device: str, input
     import torch
 
     images = [_images(views, height, width, model, seed).to(device) for seed in range(inputs)]
-    outputs = {}
-    for path in ("fp32", "bf16", "autocast"):
-        net = _load(model, "bf16" if path == "bf16" else "fp32", device)
-        if path == "autocast":
-            official_mixed_precision(net)
+
+    def run(net):
         with torch.no_grad():
-            outputs[path] = [{k: v[0].double().cpu() for k, v in net({"img": img}, gaussians=False).items()
-                              if k in ("depth", "pts3d", "camera_poses")} for img in images]
-        del net
+            return [{k: v[0].double().cpu() for k, v in net({"img": img}, gaussians=False).items()
+                     if k in ("depth", "pts3d", "camera_poses")} for img in images]
+
+    reference = _load(model, "fp32", device)
+    outputs = {"fp32": run(reference)}
+    outputs["autocast"] = run(official_mixed_precision(reference))  # the same fp32 weights
+    del reference
+    outputs["bf16"] = run(_load(model, "bf16", device))
     rows = []
     for path, label in ACCURACY_PATHS.items():
         errors = [_errors(ref, out) for ref, out in zip(outputs["fp32"], outputs[path])]
@@ -213,8 +221,9 @@ def print_tables(rows: list[dict]) -> None:
         for r in times:
             ref = reference.get((r["model"], r["views"]))
             speedup = f"{ref / r['seconds']:.2f}x" if ref else "-"
+            seconds = f"{r['seconds']:.2f}" + (" (cold)" if r.get("cold") else "")
             print(f"| {r['model']} | {r['views']} | {r['width']}x{r['height']} | {r['precision']} | {r['device']} | "
-                  f"{r['threads']} | {r['seconds']:.2f}{' (cold)' if r.get('cold') else ''} | {r['peak_gib']:.2f} | {speedup} |")
+                  f"{r['threads']} | {seconds} | {r['peak_gib']:.2f} | {speedup} |")
     acc = [r for r in rows if r["kind"] == "accuracy"]
     if acc:
         print("\n| model | against fp32 | views | size | inputs | depth rel. err mean / p99 | points err / extent | "
