@@ -155,12 +155,12 @@ def prior_arguments(settings, cameras_json: Path | None) -> list:
 
 def estimate(num_views: int, precision: str = "auto") -> str:
     """A rough time and memory estimate for the full model on a 2-core CPU, from
-    ``python -m wm_core bench`` (518x378: bf16 4.0 / 7.4 / 17.2 s and 3.5 / 3.8 / 4.4 GiB for
-    1 / 2 / 4 views; fp32 14.3 / 27.4 / 72.6 s and 5.9 / 6.0 / 6.7 GiB). "auto" quotes bf16, which
-    it picks on CPUs with AMX or AVX512-BF16."""
+    ``python -m wm_core bench`` (518x378: bf16 3.8 / 6.6 / 14.8 / 36 s and 3.1 / 3.4 / 4.0 / 4.7 GiB
+    for 1 / 2 / 4 / 8 views; fp32 14.0 / 25.9 / 59.9 / 133 s and 6.0 / 6.1 / 6.7 / 8.1 GiB). "auto"
+    quotes bf16, which it picks on CPUs with AMX or AVX512-BF16."""
     label = "fp32" if precision == "fp32" else "bf16"
-    seconds, memory = ((14 * num_views ** 1.15, 5.6 + 0.3 * num_views) if label == "fp32"
-                       else (4 * num_views ** 1.1, 3.2 + 0.3 * num_views))
+    seconds, memory = ((14 * num_views ** 1.08, 5.6 + 0.3 * num_views) if label == "fp32"
+                       else (3.7 * num_views ** 1.1, 2.95 + 0.22 * num_views))
     return f"~{seconds:.0f} s on a 2-core CPU (full model, {label}), ~{memory:.1f} GB RAM"
 
 

@@ -4,6 +4,7 @@ import bpy
 
 from . import gather
 from .operators import _RUNNING, reconstruction_root
+from .preferences import preferences
 
 
 class _Panel:
@@ -39,8 +40,6 @@ class WORLDMIRROR_PT_main(_Panel, bpy.types.Panel):
         try:
             job = gather.gather_job(context)
             layout.label(text=f"{len(job.names)} views -> 518 px wide model input", icon="IMAGE_DATA")
-            from .preferences import preferences
-
             layout.label(text=gather.estimate(len(job.names), preferences(context).precision), icon="TIME")
         except gather.GatherError as e:
             layout.label(text=str(e), icon="INFO")
@@ -68,8 +67,6 @@ class WORLDMIRROR_PT_model(_Panel, bpy.types.Panel):
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
-        from .preferences import preferences
-
         prefs = preferences(context)
         self.layout.prop(prefs, "model_source")
         if prefs.model_source == "BUNDLED":
