@@ -1,5 +1,7 @@
-"""The add-on suite (tests/blender) runs inside Blender through the repo's `blender` launcher:
-on bpy 5.0 (.venv) and on the 4.2 LTS minimum (.venv-bpy42), or on a real Blender ($BLENDER)."""
+"""The add-on suite (tests/blender) runs inside Blender through the repo's `blender` launcher, on
+every Blender of the supported matrix (each a PyPI bpy environment made by tools/venv.sh): 4.2 LTS
+(our minimum), 4.5 LTS, 5.0 (.venv, the development environment) and 5.3 (the current release); or
+on a real Blender ($BLENDER) instead."""
 
 import os
 import subprocess
@@ -8,7 +10,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-ENVIRONMENTS = {"bpy-5.0": REPO / ".venv", "bpy-4.2": REPO / ".venv-bpy42"}
+ENVIRONMENTS = {"bpy-4.2": REPO / ".venv-bpy42", "bpy-4.5": REPO / ".venv-bpy45", "bpy-5.0": REPO / ".venv",
+                "bpy-5.3": REPO / ".venv-bpy53"}
 
 
 @pytest.mark.parametrize("name", [n for n in ENVIRONMENTS if not os.environ.get("BLENDER") or n == "bpy-5.0"])
