@@ -38,3 +38,52 @@ def set_linear_interpolation(obj):
         for fcurve in fcurves_of(owner):
             for key in fcurve.keyframe_points:
                 key.interpolation = "LINEAR"
+
+
+# --- Materials: 5.0 gives every new material a node tree and deprecates use_nodes ---------------
+
+def new_node_material(name):
+    """A new material with a node tree (4.2-4.5 need ``use_nodes = True`` for one)."""
+    material = bpy.data.materials.new(name)
+    if material.node_tree is None:
+        material.use_nodes = True
+    return material
+
+
+# --- Geometry-nodes modifier inputs: 5.3 moved them from ID properties to RNA -------------------
+# 4.2-5.2: ``modifier["Socket_2"]`` (an ID property per input socket identifier);
+# 5.3+: ``modifier.properties.inputs.Socket_2.value``.
+
+MODIFIER_INPUTS_IN_RNA = "properties" in bpy.types.NodesModifier.bl_rna.properties
+
+
+def modifier_input_ui(modifier, identifier):
+    """(owner, property path) of a geometry-nodes modifier's input socket ``identifier``, as
+    ``layout.prop(owner, path)`` takes them."""
+    if MODIFIER_INPUTS_IN_RNA:
+        return getattr(modifier.properties.inputs, identifier), "value"
+    return modifier, f'["{identifier}"]'
+
+
+def get_modifier_input(modifier, identifier):
+    """The value of a geometry-nodes modifier's input socket ``identifier``."""
+    if MODIFIER_INPUTS_IN_RNA:
+        return getattr(modifier.properties.inputs, identifier).value
+    return modifier[identifier]
+
+
+def set_modifier_input(modifier, identifier, value):
+    """Set a geometry-nodes modifier's input socket ``identifier`` (a float input keeps float
+    values: an ID property would otherwise change type)."""
+    if MODIFIER_INPUTS_IN_RNA:
+        getattr(modifier.properties.inputs, identifier).value = value
+    else:
+        modifier[identifier] = float(value) if isinstance(modifier.get(identifier), float) else value
+
+
+# --- Native 3D Gaussian splats (5.3+): a POINTCLOUD whose data ``type`` is 'GAUSSIAN_SPLAT' -----
+# Before 5.3 point clouds have no ``type`` and no ``resize()``: Gaussians are instanced meshes.
+
+_POINTCLOUD = bpy.types.PointCloud.bl_rna
+NATIVE_GAUSSIAN_SPLATS = ("resize" in _POINTCLOUD.functions and "type" in _POINTCLOUD.properties
+                          and "GAUSSIAN_SPLAT" in _POINTCLOUD.properties["type"].enum_items.keys())

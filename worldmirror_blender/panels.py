@@ -2,7 +2,7 @@
 
 import bpy
 
-from . import gather
+from . import compat, gather
 from .operators import _RUNNING, reconstruction_root
 from .preferences import preferences
 
@@ -127,7 +127,7 @@ class WORLDMIRROR_PT_live(_Panel, bpy.types.Panel):
                     box.label(text=obj.name)
                     for item in md.node_group.interface.items_tree:
                         if getattr(item, "in_out", None) == "INPUT" and item.socket_type != "NodeSocketGeometry":
-                            box.prop(md, f'["{item.identifier}"]', text=item.name)
+                            box.prop(*compat.modifier_input_ui(md, item.identifier), text=item.name)
         row = layout.row()
         row.operator("worldmirror.align_to_floor", icon="AXIS_TOP")
         row.operator("worldmirror.set_active_camera", icon="CAMERA_DATA")

@@ -19,30 +19,22 @@ upgraded add-on whose groups change builds new ones instead of reusing old, inco
   once; BLENDED in EEVEE), and ``image_material(path)`` "WorldMirror Image <image> v1" (Image
   Texture on the "UVMap" UV map).
 
-Modifier inputs live in ID properties keyed by socket identifier ("Socket_2"); users and the UI
-address them by socket name through ``set_modifier_input`` / ``get_modifier_input``.
+Modifier inputs are stored per socket identifier ("Socket_2"; where depends on the version, see
+compat); users and the UI address them by socket name through ``set_modifier_input`` /
+``get_modifier_input``.
 """
 
 from pathlib import Path
 
 import bpy
 
+from .. import compat
+
 NODES_VERSION = 1
 POINTS_GROUP = f"WorldMirror Points v{NODES_VERSION}"
 GAUSSIANS_GROUP = f"WorldMirror Gaussians v{NODES_VERSION}"
 POINT_MATERIAL = f"WorldMirror Point Colour v{NODES_VERSION}"
 GAUSSIAN_MATERIAL = f"WorldMirror Gaussian v{NODES_VERSION}"
-
-
-# --- version differences (Blender 4.2 LTS .. 5.0) ---------------------------------------------
-
-def _new_node_material(name):
-    """A new material with a node tree: 4.2 needs ``use_nodes = True``; 5.0 always uses nodes and
-    deprecates the property."""
-    material = bpy.data.materials.new(name)
-    if bpy.app.version < (5, 0, 0):
-        material.use_nodes = True
-    return material
 
 
 # --- modifier inputs by socket name -----------------------------------------------------------
@@ -57,14 +49,13 @@ def _input_identifier(group, name):
 def set_modifier_input(modifier, name, value):
     """Set the geometry-nodes ``modifier``'s input socket called ``name`` (a float input keeps
     float values) and tag the object for re-evaluation."""
-    key = _input_identifier(modifier.node_group, name)
-    modifier[key] = float(value) if isinstance(modifier.get(key), float) else value
+    compat.set_modifier_input(modifier, _input_identifier(modifier.node_group, name), value)
     modifier.id_data.update_tag()
 
 
 def get_modifier_input(modifier, name):
     """The value of the geometry-nodes ``modifier``'s input socket called ``name``."""
-    return modifier[_input_identifier(modifier.node_group, name)]
+    return compat.get_modifier_input(modifier, _input_identifier(modifier.node_group, name))
 
 
 def add_modifier(obj, group, inputs):
@@ -211,7 +202,7 @@ def gaussians_group():
 
 def _emission_material(name):
     """A new material whose surface is an Emission shader -> (material, builder, emission, output)."""
-    material = _new_node_material(name)
+    material = compat.new_node_material(name)
     material.node_tree.nodes.clear()
     b = _Builder(material.node_tree)
     emission = b.node("ShaderNodeEmission", 100, 0)
