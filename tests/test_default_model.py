@@ -34,3 +34,21 @@ def test_cli_uses_the_default_model_and_says_so(tmp_path):
     assert "small demo model" in out.stderr and "tencent/HunyuanWorld-Mirror" in out.stderr
     info = json.loads((tmp_path / "o" / "result.json").read_text())
     assert info["options"]["model"] == "default (small demo model)"
+
+
+def test_the_model_declares_its_input_size_and_reconstruct_uses_it(tmp_path):
+    """The demo model runs at its training size unless the caller sets one; the official model at 518."""
+    import pytest
+
+    from wm_core.config import ConfigError
+    from wm_core.reconstruct import reconstruct
+
+    assert wm_core.parse_config({}).pipeline.target_size == 518
+    images = [np.random.default_rng(i).uniform(0, 1, (120, 160, 3)).astype(np.float32) for i in range(2)]
+    declared = json.loads((DEFAULT_MODEL_DIR / "config.json").read_text())["overrides"]["pipeline"]["target_size"]
+    default = reconstruct(images, gaussians=False)
+    assert default.info["options"]["target_size"] == declared and max(default.processed_size) == declared
+    explicit = reconstruct(images, target_size=224, gaussians=False)
+    assert explicit.info["options"]["target_size"] == 224 and max(explicit.processed_size) == 224
+    with pytest.raises(ConfigError, match="pipeline.target_size"):
+        wm_core.parse_config({"worldmirror": {}, "overrides": {"pipeline": {"target_size": 150}}})

@@ -12,14 +12,21 @@ from wm_core.models.priors import normalize_depth_prior, normalize_intrinsics_pr
 TOL = dict(rtol=1e-4, atol=1e-4)
 
 
-def match_splats(mine: dict, ref: dict, voxel: float):
-    """Compare merged Gaussians as sets: each reference Gaussian is paired with our nearest centre."""
-    a, b = mine["means"], torch.from_numpy(ref["means"])
-    assert a.shape == b.shape, f"{a.shape[0]} Gaussians after the merge, official {b.shape[0]}"
-    nearest = torch.cat([torch.cdist(b[i:i + 2048], a).argmin(dim=1) for i in range(0, len(b), 2048)])
-    assert torch.unique(nearest).numel() == len(b), "Gaussian centres do not pair up one to one"
+def match_splats(mine: dict, ref: dict):
+    """Compare merged Gaussians as sets, each reference Gaussian paired with our nearest centre
+    (float64 distances). A centre within rounding of a voxel boundary may land in the neighbouring
+    voxel: that one reassignment changes the count by at most one and the two voxels it touches;
+    every other Gaussian must match at 1e-4."""
+    a, b = mine["means"].double(), torch.from_numpy(ref["means"]).double()
+    assert abs(len(a) - len(b)) <= 1, f"{len(a)} Gaussians after the merge, official {len(b)}"
+    dist, nearest = torch.cat([torch.cdist(b[i:i + 2048], a) for i in range(0, len(b), 2048)]).min(dim=1)
+    close = torch.ones(len(b), dtype=torch.bool)
     for key in SPLAT_KEYS:
-        np.testing.assert_allclose(mine[key][nearest].numpy(), ref[key], **TOL, err_msg=key)
+        diff = (mine[key][nearest].double() - torch.from_numpy(ref[key]).double()).abs()
+        close &= (diff <= 1e-4 + 1e-4 * torch.from_numpy(ref[key]).double().abs()).reshape(len(b), -1).all(dim=1)
+    assert (~close).sum() <= 2, f"{int((~close).sum())} of {len(b)} merged Gaussians differ (max distance "\
+                                f"{dist.max():.2e})"
+    assert torch.unique(nearest[close]).numel() == int(close.sum()), "Gaussian centres do not pair up one to one"
 
 
 @pytest.mark.parametrize("set_name,file", cases())
@@ -33,7 +40,19 @@ def test_outputs_match_official(set_name, file):
     assert len(pred["splats"]) == B
     for b in range(B):
         ref = {k: case[f"out_splats_b{b}_{k}"] for k in SPLAT_KEYS}
-        match_splats(pred["splats"][b], ref, voxel=0.002)
+        match_splats(pred["splats"][b], ref)
+
+
+@pytest.mark.parametrize("set_name,file", cases())
+def test_gaussians_before_the_merge_match_official(set_name, file):
+    """The per-pixel Gaussians, element by element, before any voxel assignment."""
+    case = load_case(set_name, file)
+    with torch.no_grad():
+        pred = model(set_name)(views_of(case), cond_flags=flags_of(case), merge_gaussians=False)
+    for b, splats in enumerate(pred["splats"]):
+        for key in ("means", "quats", "scales", "opacities"):
+            ref = case[f"inter_splats_raw_{key}"][b]
+            np.testing.assert_allclose(splats[key].numpy().reshape(ref.shape), ref, **TOL, err_msg=key)
 
 
 @pytest.mark.parametrize("set_name,file", cases())

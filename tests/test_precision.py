@@ -1,6 +1,10 @@
 """The bf16 fast path against the fp32 reference, the memory guard and geometry-only runs."""
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,8 +12,12 @@ import torch
 
 import golden
 import wm_core
+from wm_core import precision
 from wm_core.memory import MemoryBudgetError, activation_bytes, check_fits, head_chunk
-from wm_core.reconstruct import ReconstructionError, reconstruct, resolve_dtype
+from wm_core.reconstruct import ReconstructionError, reconstruct
+
+REPO = Path(__file__).resolve().parents[1]
+CPU = torch.device("cpu")
 
 IMAGES = [np.random.default_rng(i).uniform(0, 1, (84, 112, 3)).astype(np.float32) for i in range(3)]
 
@@ -56,9 +64,12 @@ def test_reconstruct_in_bf16_records_it_and_matches_fp32(tiny_model_dir):
     assert fast.info["options"]["dtype"] == "bf16" and ref.info["options"]["dtype"] == "fp32"
     rel = np.abs(fast.depth - ref.depth) / ref.depth
     assert np.median(rel) < 0.01
-    assert resolve_dtype("auto", torch.device("cpu")) in ("bf16", "fp32")
+    emulated = not precision.bf16_is_native(CPU)  # the same probe reconstruct asks
+    assert fast.info["notes"] == ([precision.emulation_note(CPU)] if emulated else []) and ref.info["notes"] == []
+    auto = reconstruct(IMAGES, model=str(tiny_model_dir), dtype="auto")
+    assert auto.info["options"]["dtype"] == ("fp32" if emulated else "bf16") and auto.info["notes"] == []
     with pytest.raises(ReconstructionError, match="choose from"):
-        reconstruct(IMAGES, model=str(tiny_model_dir), dtype="fp16")
+        reconstruct("/no/such/folder", model=str(tiny_model_dir), dtype="fp16")  # refused before the inputs
 
 
 def test_geometry_only_skips_the_gaussians(tiny_model_dir, tmp_path):
@@ -111,21 +122,65 @@ def test_bench_compares_both_precisions_in_one_run(tmp_path, capsys):
         assert 0 < acc["depth_rel_mean"] < 0.02 and acc["points_rel_extent"] < 0.05 and acc["rotation_deg_max"] < 2
     assert fast["depth_rel_mean_all"][0] != fast["depth_rel_mean_all"][1]  # two different input sets
     printed = capsys.readouterr().out
-    assert "| default | 1 | 70x56 | bf16 |" in printed and "| default | official GPU recipe" in printed
+    bf16 = "bf16" if precision.bf16_is_native(CPU) else "bf16 (emulated)"
+    assert f"| default | 1 | 70x56 | {bf16} |" in printed and "| default | official GPU recipe" in printed
+    assert [r["fused_linear_gelu"] for r in sorted(times, key=lambda r: r["precision"])] == \
+        [precision.fused_linear_gelu_runs(), False]
 
 
 def test_fused_linear_gelu_matches_linear_then_gelu():
-    """bf16 CPU inference takes oneDNN's fused linear+GELU; training and fp32 take the plain ops."""
+    """bf16 CPU inference takes oneDNN's fused linear+GELU where the probe saw it run; training,
+    fp32 and CPUs where it cannot run take the plain ops."""
     from wm_core.layers.mlp import linear_gelu, uses_fused_linear_gelu
 
     torch.manual_seed(0)
     lin = torch.nn.Linear(64, 256).to(torch.bfloat16)
     x = torch.randn(2, 10, 64)
     with torch.no_grad():
-        assert uses_fused_linear_gelu(lin)  # oneDNN ships in torch's x86 CPU builds
+        assert uses_fused_linear_gelu(lin) == precision.fused_linear_gelu_runs()
         fused = linear_gelu(x, lin)
         exact = torch.nn.functional.gelu(torch.nn.functional.linear(x.to(torch.bfloat16), lin.weight, lin.bias).float())
         assert not uses_fused_linear_gelu(torch.nn.Linear(64, 256))  # fp32: the reference ops
     assert fused.dtype == torch.bfloat16 and fused.shape == (2, 10, 256)
     assert ((fused.float() - exact).abs() <= 0.01 * exact.abs() + 1e-2).all()
     assert not uses_fused_linear_gelu(lin)  # autograd on: plain ops (the fused kernel has no backward)
+
+
+def _run(code_or_args, env_extra, **kw):
+    env = dict(os.environ, PYTHONPATH=str(REPO), **env_extra)
+    return subprocess.run([sys.executable, *code_or_args], cwd=REPO, env=env, capture_output=True, text=True, **kw)
+
+
+def test_bf16_falls_back_to_the_plain_ops_where_the_fused_kernel_cannot_run(tmp_path):
+    """oneDNN limited to AVX2 (what an AVX2-only CPU gives it) cannot create the bf16 kernel: the probe
+    says so, and a bf16 reconstruction still runs, on the plain ops, instead of crashing."""
+    avx2 = {"ONEDNN_MAX_CPU_ISA": "AVX2"}
+    report = _run(["-c", "import json; from wm_core import precision; print(json.dumps(precision.runtime_report()))"],
+                  avx2)
+    assert report.returncode == 0, report.stderr
+    cpu = json.loads(report.stdout)["cpu"]
+    assert cpu["fused_linear_gelu"] is False and cpu["auto"] == ("bf16" if cpu["bf16_native"] else "fp32")
+    import cv2
+
+    rng = np.random.default_rng(0)
+    for i in range(2):
+        cv2.imwrite(str(tmp_path / f"v{i}.png"), rng.integers(0, 255, (84, 112, 3), dtype=np.uint8))
+    out = _run(["-m", "wm_core", "reconstruct", str(tmp_path), "--out", str(tmp_path / "o"), "--dtype", "bf16",
+                "--formats"], avx2)
+    assert out.returncode == 0, out.stderr
+    info = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert info["options"]["dtype"] == "bf16"
+    assert len(info["notes"]) == (0 if cpu["bf16_native"] else 1)  # emulated bf16 is said, in one line
+    assert all(f"note: {note}\n" in out.stderr and note.startswith("bf16 is emulated") for note in info["notes"])
+
+
+def test_precision_choices_and_the_runtime_report():
+    assert precision.resolve("auto", CPU).name == ("bf16" if precision.bf16_is_native(CPU) else "fp32")
+    assert precision.resolve("fp32", CPU) == precision.Precision("fp32")
+    assert precision.resolve("bf16", CPU).dtype == torch.bfloat16
+    assert (precision.resolve("bf16", CPU).note is None) == precision.bf16_is_native(CPU)
+    with pytest.raises(precision.PrecisionError, match="choose from"):
+        precision.resolve("fp16", CPU)
+    report = precision.runtime_report()["cpu"]
+    assert report == {"auto": precision.resolve("auto", CPU).name, "bf16_native": precision.bf16_is_native(CPU),
+                      "fused_linear_gelu": precision.fused_linear_gelu_runs()}

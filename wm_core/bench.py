@@ -13,7 +13,9 @@ heads fp32; SPEC §5) run against fp32 on the same inputs: depth relative error 
 percentile of |d - d32| / d32), point error relative to the scene extent (mean distance / RMS
 spread of the fp32 points), camera rotation error and translation-direction error in degrees
 (relative poses of each view to the first); the table gives the median over the input sets and
-the worst. Prints markdown tables; ``--json`` writes all rows.
+the worst. Prints markdown tables; ``--json`` writes all rows. bf16 runs on every machine: where it
+is not native (``precision.bf16_is_native``) its rows say "emulated", and the rows record whether
+the fused linear + GELU kernel ran (``precision.fused_linear_gelu_runs``).
 """
 
 from __future__ import annotations
@@ -27,13 +29,9 @@ import sys
 import time
 from pathlib import Path
 
-PRECISIONS = ("fp32", "bf16")
+from .precision import DTYPES, bf16_is_native, fused_linear_gelu_runs
 
-
-def _dtype(precision: str):
-    import torch
-
-    return {"fp32": torch.float32, "bf16": torch.bfloat16}[precision]
+PRECISIONS = tuple(DTYPES)
 
 
 def random_full_model(dtype, device="cpu"):
@@ -61,8 +59,8 @@ def _load(model: str, precision: str, device: str):
     from .weights import load_pretrained
 
     if model == "full":
-        return random_full_model(_dtype(precision), device)
-    return load_pretrained(None if model == "default" else model, device=device, dtype=_dtype(precision))
+        return random_full_model(DTYPES[precision], device)
+    return load_pretrained(None if model == "default" else model, device=device, dtype=DTYPES[precision])
 
 
 def _images(views: int, height: int, width: int, model: str, seed: int = 0):
@@ -116,7 +114,8 @@ def measure(model: str, precision: str, views: int, height: int, width: int, rep
     return {"kind": "time", "model": model, "precision": precision, "views": views, "height": height,
             "width": width, "device": device, "threads": torch.get_num_threads(), "gaussians": gaussians,
             "cold": not repeats, "seconds": statistics.median(times), "all_seconds": times,
-            "peak_gib": _peak_memory_gib(device)}
+            "peak_gib": _peak_memory_gib(device), "bf16_native": bf16_is_native(torch.device(device)),
+            "fused_linear_gelu": precision == "bf16" and device == "cpu" and fused_linear_gelu_runs()}
 
 
 def _relative_rotation_translation(c2w):
@@ -222,7 +221,8 @@ def print_tables(rows: list[dict]) -> None:
             ref = reference.get((r["model"], r["views"]))
             speedup = f"{ref / r['seconds']:.2f}x" if ref else "-"
             seconds = f"{r['seconds']:.2f}" + (" (cold)" if r.get("cold") else "")
-            print(f"| {r['model']} | {r['views']} | {r['width']}x{r['height']} | {r['precision']} | {r['device']} | "
+            label = r["precision"] + (" (emulated)" if r["precision"] == "bf16" and not r["bf16_native"] else "")
+            print(f"| {r['model']} | {r['views']} | {r['width']}x{r['height']} | {label} | {r['device']} | "
                   f"{r['threads']} | {seconds} | {r['peak_gib']:.2f} | {speedup} |")
     acc = [r for r in rows if r["kind"] == "accuracy"]
     if acc:

@@ -60,7 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="K written when intrinsics are given: the given K (default) or the predicted one")
     p.add_argument("--mode", choices=["crop", "pad", "resize"], default="crop",
                    help="fit to the model size: centre crop (official default), white pad, or resize")
-    p.add_argument("--size", type=int, default=518, help="model input size, a multiple of 14 (default 518)")
+    p.add_argument("--size", type=int, default=None,
+                   help="model input size, a multiple of 14 (default: the size the model declares; 518 for the "
+                        "official model, 154 for the bundled demo model)")
     p.add_argument("--fps", type=float, help="video input: frames per second to sample")
     p.add_argument("--max-frames", type=int, help="video input: at most this many frames, evenly spread")
     p.add_argument("--frames", type=_frame_range, metavar="START:STOP[:STEP]",
@@ -71,8 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--memory-limit", type=float, metavar="GIB",
                    help="refuse runs estimated to need more than this (default: the free memory)")
     p.add_argument("--dtype", default="auto", choices=["auto", "fp32", "bf16"],
-                   help="precision: bf16 (fast; sensitive layers in fp32), fp32 (the reference path), or auto "
-                        "(default: bf16 where the CPU has AMX/AVX512-BF16 or the GPU supports bf16)")
+                   help="precision: bf16 (fast where native; sensitive layers in fp32), fp32 (the reference path), "
+                        "or auto (default: bf16 where the CPU has AMX/AVX512-BF16 or the GPU supports bf16, else "
+                        "fp32; elsewhere bf16 is emulated, slower than fp32 but half the weight memory)")
     d = FilterOptions()
     p.add_argument("--conf-percentile", type=float, default=d.confidence_percentile,
                    help=f"drop the lowest N %% point confidences per view (default {d.confidence_percentile})")
@@ -106,6 +109,13 @@ class Progress:
             bar = "#" * int(20 * fraction)
             print(f"\r{stage:>9s} [{bar:<20s}] {100 * fraction:3.0f}% {time.perf_counter() - self.start:6.1f}s",
                   end="", file=sys.stderr, flush=True)
+
+    def note(self, text: str):
+        """A one-line remark for the user (``{"note": ...}`` in JSON mode)."""
+        if self.as_json:
+            print(json.dumps({"note": text}), flush=True)
+        else:
+            print(f"\nnote: {text}", file=sys.stderr, flush=True)
 
     def done(self, message: dict):
         if self.as_json:

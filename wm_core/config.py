@@ -86,6 +86,15 @@ class GSRendererConfig:
 
 
 @dataclass(frozen=True)
+class PipelineConfig:
+    """Inference defaults a checkpoint declares (not part of the network): ``target_size`` is the
+    model input size (pixels, a multiple of the patch size) that reconstruct uses when the caller
+    sets none; the official 1.0 model runs at 518, the bundled demo model at its training size."""
+
+    target_size: int = 518
+
+
+@dataclass(frozen=True)
 class WorldMirrorConfig:
     img_size: int = 518
     patch_size: int = 14
@@ -108,6 +117,7 @@ class WorldMirrorConfig:
     dpt: DPTConfig = field(default_factory=DPTConfig)
     gs_dpt: GSDPTConfig = field(default_factory=GSDPTConfig)
     gs_renderer: GSRendererConfig = field(default_factory=GSRendererConfig)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
 
     @property
     def uses_dinov2(self) -> bool:
@@ -136,6 +146,7 @@ _SECTIONS = {
     "dpt": DPTConfig,
     "gs_dpt": GSDPTConfig,
     "gs_renderer": GSRendererConfig,
+    "pipeline": PipelineConfig,
 }
 _OFFICIAL_KWARGS = {f.name for f in dataclasses.fields(WorldMirrorConfig)} - set(_SECTIONS)
 
@@ -206,6 +217,10 @@ def validate_config(cfg: WorldMirrorConfig) -> None:
             raise ConfigError(f"img_size {cfg.img_size} must be a multiple of patch_size {cfg.patch_size}")
     elif "conv" not in pe:
         raise ConfigError(f"unknown patch_embed {pe!r}; known: {sorted(DINOV2_VARIANTS)}, 'conv', 'conv+mlp'")
+    size = cfg.pipeline.target_size
+    if not isinstance(size, int) or size <= 0 or size % cfg.patch_size:
+        raise ConfigError(f"overrides.pipeline.target_size must be a positive multiple of patch_size "
+                          f"{cfg.patch_size}, got {size!r}")
     agg = cfg.aggregator
     if cfg.embed_dim % agg.num_heads:
         raise ConfigError(f"embed_dim {cfg.embed_dim} is not divisible by aggregator.num_heads {agg.num_heads}")

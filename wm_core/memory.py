@@ -15,6 +15,8 @@ import os
 import sys
 from pathlib import Path
 
+from .precision import precision_name
+
 GIB = 2**30
 # Bytes per (token x channel) per view held during the aggregator (kept levels + working set), by
 # storage precision; bytes per pixel per view of image, dense outputs and per-pixel Gaussians; bytes
@@ -61,13 +63,6 @@ def available_bytes(device) -> int | None:
         return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
     except (ValueError, OSError, AttributeError):
         return None
-
-
-def precision_name(model) -> str:
-    """"bf16" or "fp32": what a WorldMirror computes in (``set_precision``)."""
-    import torch
-
-    return "bf16" if model.compute_dtype == torch.bfloat16 else "fp32"
 
 
 def head_chunk(model, height: int, width: int, views: int, budget: int = HEAD_BUDGET) -> int:

@@ -20,12 +20,12 @@ from .filtering import FilterOptions, keep_mask
 from .geometry import K_from_model, K_to_model, Similarity, c2w_from_camera_params, fit_similarity
 from .heads.gaussian_head import voxel_merge
 from .inputs import Priors, PriorError, load_priors, load_views
-from .memory import GIB, check_fits, head_chunk, precision_name
+from .memory import GIB, check_fits, head_chunk
+from .precision import PrecisionError, emulation_note, precision_name, resolve as resolve_precision
 from .preprocess import inside_image, processed_size, resample_depth, resample_image, view_transform
 from .reconstruction import Reconstruction
 from .weights import load_pretrained
 
-DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 DEFAULT_MAX_VIEWS = 64
 _MODEL_CACHE: dict = {}
 
@@ -47,32 +47,16 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
-def resolve_dtype(dtype: str, device: torch.device) -> str:
-    """"auto" -> "bf16" where bf16 is native and fast (CUDA with bf16 support; a CPU with AMX or
-    AVX512-BF16), else "fp32" (the reference, equal to the official outputs)."""
-    if dtype != "auto":
-        if dtype not in DTYPES:
-            raise ReconstructionError(f"dtype {dtype!r} is not available; choose from {['auto', *DTYPES]}")
-        return dtype
-    if device.type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-    if device.type == "cpu":
-        native = getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)() or \
-            getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)()
-        return "bf16" if native else "fp32"
-    return "fp32"
-
-
 def get_model(model, device: torch.device, dtype: str):
-    """A loaded WorldMirror: ``model`` itself, or one loaded once per (path, device, dtype) and kept;
-    ``dtype`` as :func:`resolve_dtype` takes it."""
+    """A loaded WorldMirror: ``model`` itself, or one loaded once per (path, device, precision) and
+    kept; ``dtype`` is "auto", "fp32" or "bf16" (``precision.resolve``)."""
     if isinstance(model, torch.nn.Module):
         return model.to(device)
-    dtype = resolve_dtype(dtype, device)
-    key = (str(model), str(device), dtype)
+    precision = resolve_precision(dtype, device)
+    key = (str(model), str(device), precision.name)
     if key not in _MODEL_CACHE:
         _MODEL_CACHE.clear()  # keep one model resident
-        _MODEL_CACHE[key] = load_pretrained(model, device=device, dtype=DTYPES[dtype])
+        _MODEL_CACHE[key] = load_pretrained(model, device=device, dtype=precision.dtype)
     return _MODEL_CACHE[key]
 
 
@@ -91,7 +75,7 @@ def _median_depth_ratio(prior_depth: np.ndarray, pred_depth: np.ndarray) -> floa
 
 def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None, depth=None,
                 depth_scale: float = 0.001, use_poses: bool = True, use_intrinsics: bool = True,
-                use_depth: bool = True, mode: str = "crop", target_size: int = 518, fps: float | None = None,
+                use_depth: bool = True, mode: str = "crop", target_size: int | None = None, fps: float | None = None,
                 max_frames: int | None = None, max_views: int = DEFAULT_MAX_VIEWS, device: str = "cpu",
                 dtype: str = "fp32", filters: FilterOptions = FilterOptions(), voxel_size: float = 0.002,
                 pose_output: str = "aligned", intrinsics_output: str = "prior", gaussians: bool = True,
@@ -109,11 +93,19 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     Gaussian branch (empty Gaussian arrays; less memory and time). Before the forward pass the
     memory it needs is compared with what is free (or ``memory_limit_gib``): a
     ``memory.MemoryBudgetError`` names the largest view count that fits.
+    ``target_size``: the model input size; None takes the one the model declares
+    (``config.pipeline.target_size``: 518 for the official model, 154 for the demo model). ``dtype``:
+    "auto", "fp32" or "bf16" (``precision.resolve``; emulated bf16 is noted in ``info["notes"]``).
     ``progress(stage, fraction)`` reports "loading", "encoding", "heads", "merging".
     """
     if pose_output not in ("aligned", "prior") or intrinsics_output not in ("prior", "predicted"):
         raise ReconstructionError(f"pose_output must be aligned|prior and intrinsics_output prior|predicted, "
                                   f"got {pose_output!r}, {intrinsics_output!r}")
+    torch_device = resolve_device(device)
+    try:
+        resolve_precision(dtype, torch_device)  # refuse an unknown precision before any work
+    except PrecisionError as e:
+        raise ReconstructionError(str(e)) from None
     report = progress or (lambda stage, fraction: None)
     report("loading", 0.0)
     views = load_views(inputs, fps=fps, max_frames=max_frames)
@@ -127,13 +119,15 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
         priors.c2w = None
     if not use_intrinsics:
         priors.K = None
+    report("loading", 0.3)
+    net = get_model(model, torch_device, dtype)
+    dtype = precision_name(net)  # what really runs (a given model keeps its own precision)
+    notes = [note] if dtype == "bf16" and (note := emulation_note(torch_device)) else []
+    if target_size is None:
+        target_size = net.config.pipeline.target_size
     size = processed_size(views.sizes, mode, target_size)
     tfs = [view_transform(w, h, size, mode, target_size) for w, h in views.sizes]
     images = np.stack([resample_image(im, tf) for im, tf in zip(views.images, tfs)])
-    report("loading", 0.5)
-    torch_device = resolve_device(device)
-    net = get_model(model, torch_device, dtype)
-    dtype = precision_name(net)  # what really runs (a given model keeps its own precision)
     report("loading", 1.0)
 
     model_views = {"img": torch.from_numpy(images.transpose(0, 3, 1, 2))[None]}
@@ -197,6 +191,7 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
                     "device": str(torch_device), "dtype": dtype,
                     "model": "default (small demo model)" if model is None else str(model)},
         "sources": [str(s) if s is not None else None for s in views.sources],
+        "notes": notes,
     }
     return Reconstruction(
         names=views.names,

@@ -3,21 +3,22 @@
 import torch
 from torch import nn
 
-# oneDNN's linear with a fused post-op (the kernel torch.compile's inductor emits on CPU).
-_FUSED_LINEAR = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+from ..precision import fused_linear_gelu_runs
 
 
 def uses_fused_linear_gelu(linear: nn.Linear) -> bool:
     """Whether :func:`linear_gelu` takes oneDNN's fused kernel for ``linear`` now: bf16 weights on
-    the CPU, outside autograd."""
+    the CPU, outside autograd, on a CPU where the kernel runs (``precision.fused_linear_gelu_runs``)."""
     w = linear.weight
-    return _FUSED_LINEAR and w.dtype == torch.bfloat16 and w.device.type == "cpu" and not torch.is_grad_enabled()
+    return (w.dtype == torch.bfloat16 and w.device.type == "cpu" and not torch.is_grad_enabled()
+            and fused_linear_gelu_runs())
 
 
 def linear_gelu(x: torch.Tensor, linear: nn.Linear) -> torch.Tensor:
     """``GELU(linear(x))``, exact (erf) GELU. In bf16 CPU inference one oneDNN kernel applies the
     GELU to the fp32 accumulator (one bf16 rounding instead of two, and no second pass over the
-    4x-wide hidden activations); elsewhere the two ops run as usual."""
+    4x-wide hidden activations; the kernel torch.compile's inductor emits); elsewhere the two ops
+    run as usual."""
     if uses_fused_linear_gelu(linear):
         return torch.ops.mkldnn._linear_pointwise(x.to(linear.weight.dtype), linear.weight, linear.bias,
                                                   "gelu", [], "none")
