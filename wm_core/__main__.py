@@ -1,8 +1,8 @@
-"""Command line: ``python -m wm_core <command> ...`` (``reconstruct``, ``train``, ``eval``, ``bench``)."""
+"""Command line: ``python -m wm_core <command> ...`` (``reconstruct``, ``serve``, ``train``, ``eval``, ``bench``)."""
 
 import sys
 
-COMMANDS = {"reconstruct": "wm_core.cli", "train": "wm_core.training.train", "eval": "wm_core.evaluation.evaluate", "bench": "wm_core.bench"}
+COMMANDS = {"reconstruct": "wm_core.cli", "serve": "wm_core.serve", "train": "wm_core.training.train", "eval": "wm_core.evaluation.evaluate", "bench": "wm_core.bench"}
 
 
 def main(argv=None) -> int:

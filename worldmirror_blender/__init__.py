@@ -27,11 +27,12 @@ def register():
 def unregister():
     import bpy
 
-    from . import operators
+    from . import operators, worker
 
     for run in list(operators._RUNNING.values()):
         run.worker.cancel()
     operators._RUNNING.clear()
+    worker.RESIDENT.close()
     bpy.types.TOPBAR_MT_file_import.remove(operators.menu_import)
     del bpy.types.Scene.worldmirror
     for cls in reversed(_classes()):

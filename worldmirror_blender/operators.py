@@ -72,7 +72,10 @@ class _Run:
             args.append("--no-gaussians")
         if job.video_frames is not None:
             args += ["--frames", f"{job.video_frames.start}:{job.video_frames.stop}:{job.video_frames.step}"]
-        self.worker = worker.WorkerRun(worker.resolve_python(python or prefs.worker_python), args)
+        key = (worker.worker_key(prefs.model_arguments(), prefs.device, prefs.precision)
+               if prefs.resident_worker else None)
+        self.worker = worker.start_run(worker.resolve_python(python or prefs.worker_python), args, key,
+                                       60 * prefs.worker_idle_minutes)
 
     def finish(self, context, name: str):
         """Import the result on the main thread; always removes the work folder."""
@@ -89,7 +92,10 @@ class _Run:
                 remove_reconstruction(selected)
             return root
         finally:
-            shutil.rmtree(self.workdir, ignore_errors=True)
+            self.cleanup()
+
+    def cleanup(self):
+        shutil.rmtree(self.workdir, ignore_errors=True)
 
 
 def _camera(name: str):
@@ -154,6 +160,11 @@ class WORLDMIRROR_OT_reconstruct(bpy.types.Operator):
 
     def _end(self, context, run):
         settings = context.scene.worldmirror
+        if run.worker.cancelled:
+            run.cleanup()
+            settings.status, settings.progress = "cancelled", 0.0
+            self.report({"WARNING"}, "WorldMirror: reconstruction cancelled")
+            return {"CANCELLED"}
         try:
             root = run.finish(context, _unique_name("WorldMirror"))
         except (worker.WorkerError, ValueError, RuntimeError, OSError) as e:

@@ -34,6 +34,11 @@ def requirements_file() -> Path:
     return worker.PACKAGE_ROOT / "requirements" / "worker.txt"
 
 
+def _resident_changed(prefs, context):
+    if not prefs.resident_worker and not worker.RESIDENT.busy:
+        worker.RESIDENT.close()
+
+
 class WorldMirrorPreferences(bpy.types.AddonPreferences):
     bl_idname = ADDON_ID
 
@@ -56,6 +61,15 @@ class WorldMirrorPreferences(bpy.types.AddonPreferences):
                ("bf16", "BF16", "Fast: bfloat16 weights and maths, sensitive layers in FP32"),
                ("fp32", "FP32", "Reference precision (equals the official outputs; slower)")])
     runtime_status: bpy.props.StringProperty(name="Runtime", default="not tested")
+    resident_worker: bpy.props.BoolProperty(
+        name="Keep the model loaded", default=True, update=_resident_changed,
+        description="One worker process keeps the model in memory between Reconstructs, so only the first one "
+                    "loads it. It ends with Blender, after the idle time, on Cancel, and when the model, device, "
+                    "precision or worker Python change; off: a new worker process for every Reconstruct")
+    worker_idle_minutes: bpy.props.IntProperty(
+        name="Unload after (minutes)", default=10, min=0,
+        description="End the resident worker (and free its memory) after this many minutes without a "
+                    "Reconstruct; 0: keep it until Blender quits")
 
     def model_arguments(self) -> list:
         """The worker's --model option (none: the bundled demo model)."""
@@ -85,6 +99,11 @@ class WorldMirrorPreferences(bpy.types.AddonPreferences):
         col.label(text=f"Runtime: {self.runtime_status}")
         col.prop(self, "device")
         col.prop(self, "precision")
+        row = col.row()
+        row.prop(self, "resident_worker")
+        sub = row.row()
+        sub.active = self.resident_worker
+        sub.prop(self, "worker_idle_minutes")
 
 
 class WORLDMIRROR_OT_test_runtime(bpy.types.Operator):

@@ -1,17 +1,23 @@
 """The inference worker: ``python -m wm_core reconstruct ... --json-progress`` in a child process
-with a Python that has torch (never Blender's own). No bpy here, so it is testable anywhere.
+with a Python that has torch (never Blender's own), or one resident ``python -m wm_core serve``
+process that keeps the model loaded between runs (see wm_core/serve.py). No bpy here, so it is
+testable anywhere.
 
 Protocol: one JSON object per stdout line: ``{"stage", "fraction", "elapsed"}`` while running,
 ``{"stage": "done", ...}`` at the end, or ``{"error", "type"}``; the result folder holds
-``result.npz`` + ``result.json`` (see wm_core.reconstruction).
+``result.npz`` + ``result.json`` (see wm_core.reconstruction). The resident worker adds the
+request id to each line and ends each request with ``{"id", "exit", "model_loads", "model_cached"}``.
 """
 
 from __future__ import annotations
 
+import atexit
+import itertools
 import json
 import os
 import queue
 import re
+import signal
 import subprocess
 import sys
 import threading
@@ -77,38 +83,56 @@ def setup_commands(venv: Path, requirements: Path, base_python: str = sys.execut
             [str(venv_python(venv)), "-m", "pip", "install", "-r", str(requirements)]]
 
 
-class WorkerRun:
-    """One reconstruction in a child process; poll it (UI) or wait for it (background mode)."""
+def worker_key(model_args: list[str], device: str, precision: str) -> tuple:
+    """What a resident worker is started for: the model (for a folder also its newest file's time, so
+    weights replaced in place are loaded again), the device and the precision."""
+    stamp = 0
+    if len(model_args) == 2 and Path(model_args[1]).is_dir():
+        stamp = max((e.stat().st_mtime_ns for e in os.scandir(model_args[1]) if e.is_file()), default=0)
+    return (*model_args, stamp, device, precision)
 
-    def __init__(self, python: Path, args: list[str]):
+
+def _spawn(command: list[str], python: Path, stdin=subprocess.DEVNULL) -> subprocess.Popen:
+    try:
+        return subprocess.Popen(command, stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                env=worker_env(), cwd=str(PACKAGE_ROOT))
+    except OSError as e:
+        raise WorkerError(f"could not start the worker {python}: {e}") from None
+
+
+def _end_process(process: subprocess.Popen, grace: float = 5.0) -> None:
+    """Terminate, then kill after ``grace`` seconds."""
+    if process.poll() is None:
+        process.terminate()
+        try:
+            process.wait(timeout=grace)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+    if process.stdin is not None:
+        try:
+            process.stdin.close()
+        except OSError:
+            pass
+
+
+class _Run:
+    """One reconstruction as the operator sees it: poll it (UI) or wait for it (background mode).
+    ``returncode`` is set once every event of the run is queued (the CLI's exit code, negative for a
+    signal)."""
+
+    def __init__(self, python: Path):
         self.python = python
-        self.command = [str(python), "-m", "wm_core", "reconstruct", *args, "--json-progress"]
         self.events: queue.Queue = queue.Queue()
         self.done: dict | None = None
         self.error: str | None = None
+        self.cancelled = False
+        self.returncode: int | None = None
         self._stderr: list[str] = []
-        try:
-            self.process = subprocess.Popen(self.command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                            env=worker_env(), cwd=str(PACKAGE_ROOT))
-        except OSError as e:
-            raise WorkerError(f"could not start the worker {python}: {e}") from None
-        self._threads = [threading.Thread(target=self._read_stdout, daemon=True),
-                         threading.Thread(target=self._read_stderr, daemon=True)]
-        for t in self._threads:
-            t.start()
 
-    def _read_stdout(self):
-        for line in self.process.stdout:
-            try:
-                event = json.loads(line)
-            except ValueError:
-                continue  # stray prints from libraries
-            self.events.put(event)
-
-    def _read_stderr(self):
-        for line in self.process.stderr:
-            self._stderr.append(line.rstrip())
-            del self._stderr[:-50]
+    def _stderr_line(self, line: str) -> None:
+        self._stderr.append(line.rstrip())
+        del self._stderr[:-50]
 
     def poll(self) -> list[dict]:
         """Events since the last call; updates ``done``/``error``."""
@@ -127,18 +151,24 @@ class WorkerRun:
 
     @property
     def finished(self) -> bool:
-        return self.process.poll() is not None and not any(t.is_alive() for t in self._threads)
+        return self.returncode is not None
 
     def outcome(self) -> dict:
         """The final ``done`` event of a finished run, or WorkerError with the reason."""
         self.poll()
-        code = self.process.returncode
+        code = self.returncode
         if code == 0 and self.done is not None:
             return self.done
+        if self.cancelled:
+            raise WorkerError("cancelled")
         if self.error:
             raise WorkerError(self.error)
         if code is not None and code < 0:
-            raise WorkerError(f"the worker was killed (signal {-code})")
+            try:
+                name = signal.Signals(-code).name
+            except ValueError:
+                name = f"signal {-code}"
+            raise WorkerError(f"the worker was killed ({name}); the next run starts a new one")
         missing = next((m.group(1) for line in self._stderr if (m := re.search(r"No module named '([\w.]+)'", line))), None)
         if missing:
             raise WorkerError(f"the worker Python {self.python} lacks the runtime (no module {missing!r}): use "
@@ -157,12 +187,163 @@ class WorkerRun:
         for event in self.poll():
             report(event)
 
+
+class WorkerRun(_Run):
+    """One reconstruction in a child process of its own."""
+
+    def __init__(self, python: Path, args: list[str]):
+        super().__init__(python)
+        self.command = [str(python), "-m", "wm_core", "reconstruct", *args, "--json-progress"]
+        self.process = _spawn(self.command, python)
+        stderr = threading.Thread(target=self._read_stderr, daemon=True)
+        stderr.start()
+        threading.Thread(target=self._read_stdout, args=(stderr,), daemon=True).start()
+
+    def _read_stdout(self, stderr: threading.Thread):
+        for line in self.process.stdout:
+            try:
+                self.events.put(json.loads(line))
+            except ValueError:
+                continue  # stray prints from libraries
+        stderr.join()
+        self.process.stdout.close()
+        self.process.stderr.close()
+        self.returncode = self.process.wait()
+
+    def _read_stderr(self):
+        for line in self.process.stderr:
+            self._stderr_line(line)
+
     def cancel(self):
         """End the child (terminate, then kill)."""
-        if self.process.poll() is None:
-            self.process.terminate()
+        self.cancelled = True
+        _end_process(self.process)
+
+
+class ResidentRun(_Run):
+    """One reconstruction on the resident worker; ``model_cached`` says whether it found its model loaded."""
+
+    def __init__(self, owner: ResidentWorker, python: Path, run_id: int):
+        super().__init__(python)
+        self.owner, self.id = owner, run_id
+        self.process: subprocess.Popen | None = None
+        self.model_cached: bool | None = None
+
+    def cancel(self):
+        """End the resident worker itself: a stuck run cannot be trusted (the next run starts a new one)."""
+        self.cancelled = True
+        self.owner.kill()
+
+
+class ResidentWorker:
+    """One ``python -m wm_core serve`` process kept between runs, for the worker Python and key it was
+    started for. A run with another Python or key, or after the process ended (idle timeout, crash,
+    cancel), starts a new one; one run at a time."""
+
+    IDLE_MARGIN = 5.0  # seconds: start afresh rather than race the worker's own idle timeout
+
+    def __init__(self):
+        self.process: subprocess.Popen | None = None
+        self.key: tuple | None = None
+        self.run: ResidentRun | None = None  # the latest run
+        self._ids = itertools.count(1)
+        self._idle_since = 0.0
+        self._idle_timeout = 0.0
+
+    @property
+    def alive(self) -> bool:
+        return self.process is not None and self.process.poll() is None
+
+    @property
+    def busy(self) -> bool:
+        return self.alive and self.run is not None and not self.run.finished
+
+    def submit(self, python: Path, args: list[str], key: tuple = (), idle_timeout: float = 600) -> ResidentRun:
+        """Start ``python -m wm_core reconstruct ARGS`` on the resident worker (``idle_timeout`` seconds, 0 = none)."""
+        if self.busy:
+            raise WorkerError("the resident worker is busy with another reconstruction")
+        key = (str(python), *key)
+        stale = self._idle_timeout and time.monotonic() - self._idle_since > self._idle_timeout - self.IDLE_MARGIN
+        if not self.alive or key != self.key or stale:
+            self.close()
+        run = self.run = ResidentRun(self, python, next(self._ids))
+        if self.process is None:
+            command = [str(python), "-m", "wm_core", "serve", "--idle-timeout", str(idle_timeout)]
+            self.process, self.key = _spawn(command, python, stdin=subprocess.PIPE), key
+            stderr = threading.Thread(target=self._read_stderr, args=(self.process,), daemon=True)
+            stderr.start()
+            threading.Thread(target=self._read_stdout, args=(self.process, stderr), daemon=True).start()
+        run.process, self._idle_timeout = self.process, idle_timeout
+        try:
+            self.process.stdin.write(json.dumps({"id": run.id, "args": list(args), "idle_timeout": idle_timeout}) + "\n")
+            self.process.stdin.flush()
+        except OSError:
+            pass  # the worker is gone; its reader reports why
+        return run
+
+    def _current(self, process) -> ResidentRun | None:
+        run = self.run
+        return run if run is not None and run.process is process else None
+
+    def _read_stdout(self, process: subprocess.Popen, stderr: threading.Thread):
+        for line in process.stdout:
             try:
-                self.process.wait(timeout=5)
+                event = json.loads(line)
+            except ValueError:
+                continue
+            run = self._current(process)
+            if run is None or event.get("id") != run.id:
+                continue
+            if "exit" in event:
+                self._idle_since = time.monotonic()
+                run.model_cached = event.get("model_cached")
+                run.returncode = event["exit"]
+            else:
+                event.pop("id")
+                run.events.put(event)
+        stderr.join(timeout=5)
+        process.stdout.close()
+        code = process.wait()
+        run = self._current(process)
+        if run is not None and run.returncode is None:
+            run.returncode = code
+
+    def _read_stderr(self, process: subprocess.Popen):
+        for line in process.stderr:
+            run = self._current(process)
+            if run is not None:
+                run._stderr_line(line)
+        process.stderr.close()
+
+    def close(self) -> None:
+        """End the worker: EOF on its stdin (a run in progress stops and cleans up), then terminate."""
+        process, self.process, self.key = self.process, None, None
+        if process is not None:
+            try:
+                process.stdin.close()
+            except OSError:
+                pass
+            try:
+                process.wait(timeout=10)
             except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
+                _end_process(process)
+
+    def kill(self) -> None:
+        """End the worker now (terminate, then kill)."""
+        process, self.process, self.key = self.process, None, None
+        if process is not None:
+            _end_process(process)
+
+
+RESIDENT = ResidentWorker()  # the add-on's one resident worker
+atexit.register(RESIDENT.close)
+
+
+def start_run(python: Path, args: list[str], key: tuple | None = None, idle_timeout: float = 600) -> _Run:
+    """A reconstruction on the resident worker for ``key``, or with ``key`` None (the preference off) in a
+    process of its own, as it is too while the resident worker is busy with another scene's run."""
+    if key is not None and not RESIDENT.busy:
+        return RESIDENT.submit(python, args, key, idle_timeout)
+    if key is None and not RESIDENT.busy:
+        RESIDENT.close()
+    return WorkerRun(python, args)

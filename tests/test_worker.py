@@ -1,0 +1,199 @@
+"""The add-on's worker client (worldmirror_blender/worker.py, bpy-free) against the real
+``python -m wm_core serve``: this environment's Python, the bundled demo model, two small views.
+
+Every test ends the processes it started.
+"""
+
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from worldmirror_blender import worker
+
+ROOT = Path(__file__).resolve().parents[1]
+IMAGES = [str(ROOT / "examples" / "images" / f"view_0{i}.png") for i in (0, 1)]
+PYTHON = Path(sys.executable)
+FAST = ["--size", "140", "--formats"]  # result.npz/json only
+TIMEOUT_S = 120
+
+
+def args(out, inputs=IMAGES):
+    return [*inputs, "--out", str(out), *FAST]
+
+
+def quick(tmp_path):
+    """A request refused at once (its output folder exists): no model, a second or two."""
+    (tmp_path / "exists").mkdir(exist_ok=True)
+    return args(tmp_path / "exists")
+
+
+def finish(run, timeout=TIMEOUT_S):
+    """Wait for ``run`` (bounded) and return the events it reported."""
+    events, deadline = [], time.monotonic() + timeout
+    while not run.finished:
+        assert time.monotonic() < deadline, "the run did not end"
+        events += run.poll()
+        time.sleep(0.05)
+    return events + run.poll()
+
+
+def wait_for(predicate, timeout=30):
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.05)
+
+
+@pytest.fixture
+def resident():
+    client = worker.ResidentWorker()
+    yield client
+    client.kill()
+
+
+def test_two_runs_share_one_process_and_the_model(resident, tmp_path):
+    first = resident.submit(PYTHON, args(tmp_path / "a"), key=("demo",))
+    stages = {e["stage"] for e in finish(first)}
+    assert first.outcome()["out"] == str(tmp_path / "a") and first.model_cached is False
+    assert {"loading", "encoding", "heads", "writing", "done"} <= stages
+    pid = first.process.pid
+    second = resident.submit(PYTHON, args(tmp_path / "b"), key=("demo",))
+    finish(second)
+    assert second.outcome()["num_views"] == 2
+    assert second.process.pid == pid and second.model_cached is True  # no second load
+    # The same numbers as a process of its own (the reconstruct CLI).
+    alone = worker.WorkerRun(PYTHON, args(tmp_path / "c"))
+    finish(alone)
+    alone.outcome()
+    served, single = np.load(tmp_path / "b" / "result.npz"), np.load(tmp_path / "c" / "result.npz")
+    for name in ("points", "c2w", "depth", "gaussian_means"):
+        np.testing.assert_array_equal(served[name], single[name], err_msg=name)
+
+
+def test_an_error_is_the_clis_line_and_the_worker_stays(resident, tmp_path):
+    bad = args(tmp_path / "x", [str(tmp_path / "missing")])
+    alone = worker.WorkerRun(PYTHON, bad)
+    finish(alone)
+    with pytest.raises(worker.WorkerError) as expected:
+        alone.outcome()
+    run = resident.submit(PYTHON, bad)
+    finish(run)
+    with pytest.raises(worker.WorkerError) as got:
+        run.outcome()
+    assert str(got.value) == str(expected.value) == f"{tmp_path / 'missing'}: no such file or directory"
+    assert run.returncode == alone.returncode == 1
+    pid = run.process.pid
+    good = resident.submit(PYTHON, args(tmp_path / "a"))
+    finish(good)
+    assert good.outcome()["num_views"] == 2 and good.process.pid == pid
+
+
+def test_a_killed_worker_is_reported_and_replaced(resident, tmp_path):
+    run = resident.submit(PYTHON, args(tmp_path / "a"))
+    wait_for(lambda: any(e.get("stage") == "encoding" for e in run.poll()), TIMEOUT_S)
+    run.process.send_signal(signal.SIGKILL)
+    finish(run)
+    with pytest.raises(worker.WorkerError, match=r"killed \(SIGKILL\); the next run starts a new one"):
+        run.outcome()
+    assert not resident.alive and not resident.busy
+    again = resident.submit(PYTHON, args(tmp_path / "b"))
+    finish(again)
+    assert again.outcome()["num_views"] == 2 and again.process.pid != run.process.pid
+
+
+def test_cancel_ends_the_worker(resident, tmp_path):
+    run = resident.submit(PYTHON, args(tmp_path / "a"))
+    wait_for(lambda: any(e.get("stage") == "encoding" for e in run.poll()), TIMEOUT_S)
+    run.cancel()
+    finish(run)
+    assert run.process.poll() is not None and not resident.alive
+    with pytest.raises(worker.WorkerError, match="cancelled"):
+        run.outcome()
+
+
+def test_another_key_or_python_starts_a_new_worker(resident, tmp_path):
+    first = resident.submit(PYTHON, quick(tmp_path), key=("model A", "cpu", "fp32"))
+    finish(first)
+    again = resident.submit(PYTHON, quick(tmp_path), key=("model A", "cpu", "fp32"))
+    finish(again)
+    assert again.process is first.process
+    other = resident.submit(PYTHON, quick(tmp_path), key=("model B", "cpu", "fp32"))
+    finish(other)
+    assert other.process is not first.process and first.process.poll() == 0  # ended cleanly
+    python = tmp_path / "venv" / "bin" / "python"  # the same interpreter under another path
+    python.parent.mkdir(parents=True)
+    python.symlink_to(PYTHON)
+    last = resident.submit(python, quick(tmp_path), key=("model B", "cpu", "fp32"))
+    finish(last)
+    assert last.process is not other.process and other.process.poll() == 0
+
+
+def test_worker_key_follows_the_model_files(tmp_path):
+    (tmp_path / "config.json").write_text("{}")
+    key = worker.worker_key(["--model", str(tmp_path)], "cpu", "auto")
+    assert key == worker.worker_key(["--model", str(tmp_path)], "cpu", "auto")
+    os.utime(tmp_path / "config.json", ns=(0, time.time_ns() + 10**9))
+    assert key != worker.worker_key(["--model", str(tmp_path)], "cpu", "auto")
+    assert worker.worker_key([], "cpu", "auto") != worker.worker_key([], "cpu", "bf16")
+
+
+def test_eof_ends_it_even_mid_run(resident, tmp_path):
+    idle = resident.submit(PYTHON, quick(tmp_path))
+    finish(idle)
+    idle_process = resident.process
+    resident.close()
+    assert idle_process.poll() == 0  # close() waited for it
+    run = resident.submit(PYTHON, args(tmp_path / "a"))
+    wait_for(lambda: any(e.get("stage") == "encoding" for e in run.poll()), TIMEOUT_S)
+    run.process.stdin.close()  # as when Blender ends, even by a crash
+    assert run.process.wait(timeout=60) == 0
+    finish(run)
+    assert run.returncode == 130 and "interrupted" in (run.error or "")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["exists"]  # no partial output left
+
+
+def test_idle_timeout_ends_it(resident, tmp_path):
+    run = resident.submit(PYTHON, quick(tmp_path), idle_timeout=1)
+    finish(run)
+    assert run.process.wait(timeout=30) == 0 and not resident.alive
+    later = resident.submit(PYTHON, quick(tmp_path), idle_timeout=1)
+    finish(later)
+    assert later.process is not run.process
+
+
+def test_the_idle_margin_starts_afresh_before_the_worker_would_time_out(resident, tmp_path):
+    run = resident.submit(PYTHON, quick(tmp_path), idle_timeout=worker.ResidentWorker.IDLE_MARGIN + 30)
+    finish(run)
+    resident._idle_since -= 31  # as if 31 s had passed: 4 s before the worker's own timeout
+    later = resident.submit(PYTHON, quick(tmp_path))
+    finish(later)
+    assert later.process is not run.process and run.process.poll() == 0
+
+
+def test_start_run_without_a_key_is_todays_one_process_per_run(tmp_path, monkeypatch):
+    monkeypatch.setattr(worker, "RESIDENT", worker.ResidentWorker())
+    resident = worker.start_run(PYTHON, quick(tmp_path), key=())
+    try:
+        finish(resident)
+        assert isinstance(resident, worker.ResidentRun) and worker.RESIDENT.alive
+        alone = worker.start_run(PYTHON, quick(tmp_path), key=None)
+        finish(alone)
+        assert isinstance(alone, worker.WorkerRun) and resident.process.poll() == 0  # the resident one ended
+        assert alone.process.args[2:4] == ["wm_core", "reconstruct"]
+    finally:
+        worker.RESIDENT.kill()
+
+
+def test_serve_without_the_runtime_says_what_is_missing(resident, tmp_path):
+    python = ROOT / ".venv-bpy42" / "bin" / "python"  # Blender's kind of Python: numpy, no cv2/torch
+    if not python.exists():
+        pytest.skip("no .venv-bpy42 here")
+    run = resident.submit(python, args(tmp_path / "a"))
+    finish(run)
+    with pytest.raises(worker.WorkerError, match="lacks the runtime"):
+        run.outcome()
