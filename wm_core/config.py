@@ -12,9 +12,14 @@ Two on-disk forms are accepted:
 from __future__ import annotations
 
 import dataclasses
+import json
 import warnings
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Mapping
+
+# The bundled small demo model (config.json + model.safetensors + MODEL_CARD.md).
+DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "assets" / "default_model"
 
 # Image-encoder variants: name -> (width, depth, heads); all use patch 14, 4 registers, MLP FFN.
 DINOV2_VARIANTS = {
@@ -249,3 +254,16 @@ def validate_config(cfg: WorldMirrorConfig) -> None:
     for act in (cfg.camera_head.trans_act, cfg.camera_head.quat_act, cfg.camera_head.fov_act):
         if act not in ("linear", "relu", "exp"):
             raise ConfigError(f"camera head activation {act!r} is not one of 'linear', 'relu', 'exp'")
+
+
+def declared_target_size(model_dir=None) -> int:
+    """The input size a checkpoint folder's ``config.json`` declares (``pipeline.target_size``; the
+    bundled demo model's for None), read without torch; ConfigError if it cannot be read."""
+    file = Path(model_dir or DEFAULT_MODEL_DIR) / "config.json"
+    try:
+        config = json.loads(file.read_text())
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"{file}: cannot read the model configuration ({e})") from None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # bookkeeping keys of released configs
+        return parse_config(config).pipeline.target_size

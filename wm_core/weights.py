@@ -16,12 +16,11 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
-from .config import ConfigError, parse_config
+from .config import DEFAULT_MODEL_DIR, ConfigError, parse_config
 from .models.worldmirror import WorldMirror
 
 OFFICIAL_HUB_ID = "tencent/HunyuanWorld-Mirror"
 CHECKPOINT_FILES = ("config.json", "model.safetensors")
-DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "assets" / "default_model"
 DEFAULT_MODEL_NOTE = ("the bundled default model is a small demo model trained on synthetic scenes (see "
                       "wm_core/assets/default_model/MODEL_CARD.md); for real footage use the official checkpoint: "
                       f"a folder with config.json + model.safetensors of {OFFICIAL_HUB_ID}")

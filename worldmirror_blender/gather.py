@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import functools
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import bpy
 
 from .build.cameras import animated_camera_priors, camera_priors
+from .core import config as config_module
 from .core import exporters, formats
 
 IMAGE_SUFFIXES = formats.IMAGE_SUFFIXES
@@ -153,15 +156,56 @@ def prior_arguments(settings, cameras_json: Path | None) -> list:
     return args
 
 
-def estimate(num_views: int, precision: str = "auto") -> str:
-    """A rough time and memory estimate for the full model on a 2-core CPU, from
-    ``python -m wm_core bench`` (518x378: bf16 3.8 / 6.6 / 14.8 / 36 s and 3.1 / 3.4 / 4.0 / 4.7 GiB
-    for 1 / 2 / 4 / 8 views; fp32 14.0 / 25.9 / 59.9 / 133 s and 6.0 / 6.1 / 6.7 / 8.1 GiB). "auto"
-    quotes bf16, which it picks on CPUs with AMX or AVX512-BF16."""
-    label = "fp32" if precision == "fp32" else "bf16"
-    seconds, memory = ((14 * num_views ** 1.08, 5.6 + 0.3 * num_views) if label == "fp32"
-                       else (3.7 * num_views ** 1.1, 2.95 + 0.22 * num_views))
-    return f"~{seconds:.0f} s on a 2-core CPU (full model, {label}), ~{memory:.1f} GB RAM"
+def model_input_size(prefs) -> int | None:
+    """The input size the chosen model declares (its config.json, read without torch), which the
+    worker uses; None where it cannot be known here (a hub id, an unreadable folder)."""
+    if prefs.model_source == "HUB":
+        return None
+    folder = Path(bpy.path.abspath(prefs.checkpoint_path)) if prefs.model_source == "CHECKPOINT" else None
+    config = (folder or config_module.DEFAULT_MODEL_DIR) / "config.json"
+    try:
+        return _declared_size(str(folder or ""), config.stat().st_mtime_ns)
+    except (OSError, config_module.ConfigError):
+        return None
+
+
+@functools.lru_cache(maxsize=8)
+def _declared_size(folder: str, mtime_ns: int) -> int:  # the panel redraws often: read each config once
+    return config_module.declared_target_size(folder or None)
+
+
+def resolved_precision(prefs) -> tuple[str | None, bool]:
+    """(precision the worker will run: "fp32", "bf16" or None if not known yet, whether bf16 is
+    emulated there) from the Precision preference and the runtime report the worker gave on
+    Test runtime (``wm_core.precision.runtime_report``, kept in ``prefs.runtime_precision``)."""
+    try:
+        report = json.loads(prefs.runtime_precision) if prefs.runtime_precision else None
+    except ValueError:
+        report = None
+    device = prefs.device if prefs.device != "auto" else ("cuda" if report and "cuda" in report else "cpu")
+    info = (report or {}).get(device)
+    if prefs.precision == "fp32":
+        return "fp32", False
+    if prefs.precision == "bf16":
+        return "bf16", info is not None and not info["bf16_native"]
+    return (info["auto"], False) if info else (None, False)
+
+
+def estimate(num_views: int, prefs) -> str:
+    """A rough time and memory estimate for the full model on a 2-core CPU in the precision that will
+    run (:func:`resolved_precision`), from ``python -m wm_core bench`` on an AMX Xeon (518x378:
+    bf16 3.8 / 6.6 / 14.8 / 36 s and 3.1 / 3.4 / 4.0 / 4.7 GiB for 1 / 2 / 4 / 8 views; fp32 14.0 /
+    25.9 / 59.9 / 133 s and 6.0 / 6.1 / 6.7 / 8.1 GiB). Emulated bf16 is slower than fp32."""
+    fp32 = (14 * num_views ** 1.08, 5.6 + 0.3 * num_views)
+    bf16 = (3.7 * num_views ** 1.1, 2.95 + 0.22 * num_views)
+    precision, emulated = resolved_precision(prefs)
+    if precision is None:
+        return (f"~{bf16[0]:.0f}-{fp32[0]:.0f} s on a 2-core CPU (full model, Auto: bf16 or fp32, Test runtime "
+                f"tells), ~{bf16[1]:.1f}-{fp32[1]:.1f} GB RAM")
+    if emulated:
+        return f"over {fp32[0]:.0f} s on a 2-core CPU (full model, bf16 emulated: slower than fp32), ~{bf16[1]:.1f} GB RAM"
+    seconds, memory = fp32 if precision == "fp32" else bf16
+    return f"~{seconds:.0f} s on a 2-core CPU (full model, {precision}), ~{memory:.1f} GB RAM"
 
 
 def clip_distortion_warning(clip) -> str | None:

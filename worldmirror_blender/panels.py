@@ -39,8 +39,11 @@ class WORLDMIRROR_PT_main(_Panel, bpy.types.Panel):
         layout.prop(s, "max_views")
         try:
             job = gather.gather_job(context)
-            layout.label(text=f"{len(job.names)} views -> 518 px wide model input", icon="IMAGE_DATA")
-            layout.label(text=gather.estimate(len(job.names), preferences(context).precision), icon="TIME")
+            prefs = preferences(context)
+            size = gather.model_input_size(prefs)
+            target = f"{size} px model input" if size else "the model's own input size"
+            layout.label(text=f"{len(job.names)} views -> {target}", icon="IMAGE_DATA")
+            layout.label(text=gather.estimate(len(job.names), prefs), icon="TIME")
         except gather.GatherError as e:
             layout.label(text=str(e), icon="INFO")
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 from pathlib import Path
 
@@ -61,6 +62,8 @@ class WorldMirrorPreferences(bpy.types.AddonPreferences):
                ("bf16", "BF16", "Fast: bfloat16 weights and maths, sensitive layers in FP32"),
                ("fp32", "FP32", "Reference precision (equals the official outputs; slower)")])
     runtime_status: bpy.props.StringProperty(name="Runtime", default="not tested")
+    runtime_precision: bpy.props.StringProperty(
+        options={"HIDDEN"}, description="The worker's precision report from Test runtime (JSON), for the estimate")
     resident_worker: bpy.props.BoolProperty(
         name="Keep the model loaded", default=True, update=_resident_changed,
         description="One worker process keeps the model in memory between Reconstructs, so only the first one "
@@ -120,7 +123,9 @@ class WORLDMIRROR_OT_test_runtime(bpy.types.Operator):
             prefs.runtime_status = str(e)
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
-        prefs.runtime_status = f"torch {info['torch']} ({', '.join(info['devices'])})"
+        auto = info["precision"]["cpu"]["auto"]
+        prefs.runtime_status = f"torch {info['torch']} ({', '.join(info['devices'])}; Auto runs {auto} on the CPU)"
+        prefs.runtime_precision = json.dumps(info["precision"])
         self.report({"INFO"}, prefs.runtime_status)
         return {"FINISHED"}
 

@@ -59,10 +59,11 @@ def worker_env() -> dict:
 
 
 def check_runtime(python: Path, timeout: float = 120) -> dict:
-    """{"torch": version, "devices": [...]} from the worker Python, or WorkerError saying what is missing."""
+    """{"torch": version, "devices": [...], "precision": wm_core.precision.runtime_report()} from the
+    worker Python, or WorkerError saying what is missing."""
     code = ("import json, torch; d = ['cpu'] + (['cuda'] if torch.cuda.is_available() else []) + "
-            "(['mps'] if torch.backends.mps.is_available() else []); import wm_core; "
-            "print(json.dumps({'torch': torch.__version__, 'devices': d}))")
+            "(['mps'] if torch.backends.mps.is_available() else []); from wm_core import precision; "
+            "print(json.dumps({'torch': torch.__version__, 'devices': d, 'precision': precision.runtime_report()}))")
     try:
         out = subprocess.run([str(python), "-c", code], capture_output=True, text=True, timeout=timeout,
                              env=worker_env())

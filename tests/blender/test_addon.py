@@ -205,6 +205,19 @@ def test_runtime_actions(addon):
     prefs = bpy.context.preferences.addons[MODULE].preferences
     assert bpy.ops.worldmirror.test_runtime() == {"FINISHED"}
     assert prefs.runtime_status.startswith("torch 2.") and "cpu" in prefs.runtime_status
+    report = json.loads(prefs.runtime_precision)["cpu"]  # the worker's own probe (wm_core.precision)
+    assert f"Auto runs {report['auto']} on the CPU" in prefs.runtime_status
+    gather = __import__(f"{MODULE}.worldmirror_blender.gather", fromlist=["estimate"])
+    try:
+        prefs.precision = "auto"
+        assert f"(full model, {report['auto']})" in gather.estimate(2, prefs)  # what will run, not a guess
+        prefs.precision = "bf16"
+        assert ("bf16 emulated" in gather.estimate(2, prefs)) == (not report["bf16_native"])
+        assert gather.model_input_size(prefs) == 518  # the golden tiny model declares none: the official size
+        prefs.model_source = "BUNDLED"  # the demo model declares its training size (read without torch)
+        assert gather.model_input_size(prefs) == 154
+    finally:
+        prefs.precision, prefs.model_source = "auto", "CHECKPOINT"
     assert not bpy.app.online_access  # the bpy module is offline: set-up stops before the network
     with pytest.raises(RuntimeError) as err:
         bpy.ops.worldmirror.setup_runtime(base_python="/usr/bin/python3.11")
