@@ -62,8 +62,9 @@ re-initialises the Gaussian parameter head (`"reinit": ["gs_renderer"]`) so that
 
 ## Held-out metrics
 
-`python -m wm_core eval --data data/synth --split test --model wm_core/assets/default_model --views 4 --size 154`:
-4 views per held-out scene through `wm_core.reconstruct`, scored on the model's predicted cameras (never on
+`python -m wm_core eval --data data/synth --split test --model wm_core/assets/default_model --views 4`:
+4 views per held-out scene through `wm_core.reconstruct` at its default settings (the input size this model
+declares in its `config.json`, `pipeline.target_size` = its training size, {config['overrides']['pipeline']['target_size']} px), scored on the model's predicted cameras (never on
 returned priors). Columns: no priors, each prior, all priors, and the trivial baselines (a flat plane at the
 median depth, identity poses, constant fronto-parallel normals, random Gaussians). Novel views (psnr, ssim): the
 held-out frames between the 4 reconstructed ones, rendered from the predicted Gaussians with their ground-truth

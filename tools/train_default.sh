@@ -13,5 +13,5 @@ done
 .venv/bin/python -m wm_core train configs/train_default_geometry.json
 .venv/bin/python -m wm_core train configs/train_default_gaussians.json
 .venv/bin/python -c "import torch, wm_core; wm_core.save_pretrained(wm_core.load_pretrained('runs/default_gaussians/checkpoint'), 'wm_core/assets/default_model', dtype=torch.bfloat16)"
-.venv/bin/python -m wm_core eval --data data/synth --split test --model wm_core/assets/default_model --out runs/default_eval --views 4 --size 154
+.venv/bin/python -m wm_core eval --data data/synth --split test --model wm_core/assets/default_model --out runs/default_eval --views 4
 .venv/bin/python tools/model_card.py

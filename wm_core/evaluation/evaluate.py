@@ -174,7 +174,7 @@ def random_gaussians(recon, rng: np.random.Generator) -> dict:
 
 
 def evaluate(data_root: Path, split: str, model, views: int = 4, max_scenes: int | None = None,
-             prior_sets=tuple(PRIOR_SETS), target_size: int = 252, device: str = "cpu") -> dict:
+             prior_sets=tuple(PRIOR_SETS), target_size: int | None = None, device: str = "cpu") -> dict:
     """Mean metrics per configuration ("none", "pose", ..., plus "baseline") over the scenes of a split."""
     from ..reconstruct import get_model, reconstruct, resolve_device
     from ..training.losses import load_lpips
@@ -242,7 +242,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, required=True, help="report folder")
     p.add_argument("--views", type=int, default=4, help="views per scene (default 4)")
     p.add_argument("--max-scenes", type=int, help="evaluate at most this many scenes")
-    p.add_argument("--size", type=int, default=252, help="model input width (multiple of 14; default 252)")
+    p.add_argument("--size", type=int, default=None,
+                   help="model input size (multiple of 14; default: the size the model declares, as reconstruct)")
     p.add_argument("--priors", nargs="+", choices=list(PRIOR_SETS), default=list(PRIOR_SETS),
                    help="prior configurations to run (default all)")
     args = p.parse_args(argv)
