@@ -42,7 +42,11 @@ def logit(p):
 
 @pytest.fixture
 def scene():
-    """Three cameras of different sizes; points unprojected from known pixels (none in view 2)."""
+    return make_scene(40)
+
+
+def make_scene(n):
+    """Three cameras of different sizes; n points unprojected from known pixels (none in view 2)."""
     rng = np.random.default_rng(0)
     names = ["a.png", "sub/b.jpg", "c.JPG"]
     sizes = [(640, 480), (500, 375), (518, 392)]
@@ -54,7 +58,6 @@ def scene():
         q = rng.normal(size=4)
         c2w[i, :3, :3] = quat_to_matrix(q / np.linalg.norm(q))
         c2w[i, :3, 3] = rng.normal(size=3) * 2
-    n = 40
     image_index = rng.integers(0, 2, n)
     px = rng.uniform(0, 1, n) * np.array(sizes)[image_index, 0]
     py = rng.uniform(0, 1, n) * np.array(sizes)[image_index, 1]
@@ -143,6 +146,23 @@ def test_points_ply_rejects_bad_input(tmp_path, bad, match):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_points_ply_bytes(tmp_path):
+    """The exact file: ASCII header, then one packed little-endian 31-byte record per point."""
+    rng = np.random.default_rng(7)
+    n = 5
+    xyz, normals = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))  # float64, rounded to float32
+    rgb, conf = rng.integers(0, 256, (n, 3), dtype=np.uint8), rng.uniform(1, 9, n)
+    path = tmp_path / "points.ply"
+    write_points_ply(path, xyz, rgb, conf, normals)
+    header = ("ply\nformat binary_little_endian 1.0\nelement vertex 5\n"
+              + "".join(f"property float {k}\n" for k in "xyz")
+              + "".join(f"property uchar {k}\n" for k in ("red", "green", "blue"))
+              + "".join(f"property float {k}\n" for k in ("confidence", "nx", "ny", "nz"))
+              + "end_header\n").encode()
+    body = b"".join(struct.pack("<3f3B4f", *xyz[i], *rgb[i], conf[i], *normals[i]) for i in range(n))
+    assert path.read_bytes() == header + body
+
+
 # ---------------------------------------------------------------- PLY Gaussians
 
 
@@ -183,6 +203,21 @@ def test_gaussians_round_trip(tmp_path):
                                atol=1e-6)
     q = g["quats"] / np.linalg.norm(g["quats"], axis=1, keepdims=True)
     np.testing.assert_allclose(back["quats"], q, atol=1e-6)
+
+
+def test_gaussians_ply_bytes(tmp_path):
+    """The exact file: ASCII header, then 17 little-endian float32 per Gaussian, each value
+    computed in float64 and rounded once."""
+    g = {k: v.astype(np.float64) for k, v in gaussians(6).items()}
+    path = tmp_path / "splats.ply"
+    write_gaussians_ply(path, **g)
+    header = ("ply\nformat binary_little_endian 1.0\nelement vertex 6\n"
+              + "".join(f"property float {k}\n" for k in GAUSSIAN_PROPS) + "end_header\n").encode()
+    alpha = np.clip(g["opacities"], 1e-6, 1 - 1e-6)
+    q = g["quats"] / np.linalg.norm(g["quats"], axis=1, keepdims=True)
+    body = b"".join(struct.pack("<17f", *g["means"][i], 0, 0, 0, *g["sh_dc"][i], logit(alpha[i]),
+                                *np.log(g["scales"][i]), *q[i]) for i in range(6))
+    assert path.read_bytes() == header + body
 
 
 def trainer_file(path, n, order, text=False, byte_order="<", extra=()):
@@ -536,3 +571,111 @@ def test_colmap_without_points(tmp_path, scene):
     rec = pycolmap.Reconstruction(str(tmp_path))
     assert (rec.num_images(), rec.num_points3D()) == (3, 0)
     assert Path(tmp_path / "points3D.bin").read_bytes() == bytes(8)
+
+
+def test_colmap_binary_only_unless_text_is_asked(tmp_path, scene):
+    write_colmap(tmp_path / "both", **scene)
+    write_colmap(tmp_path / "bin", **scene, text=False)
+    assert sorted(p.name for p in (tmp_path / "bin").iterdir()) == ["cameras.bin", "images.bin", "points3D.bin"]
+    check_colmap_model(parse_colmap_binary(tmp_path / "bin"), scene)
+    for name in ("cameras.bin", "images.bin", "points3D.bin"):  # the same binary model either way
+        assert (tmp_path / "bin" / name).read_bytes() == (tmp_path / "both" / name).read_bytes()
+
+
+def test_colmap_point_budget_keeps_a_consistent_spread_subset(tmp_path):
+    import pycolmap
+    n, budget = 3000, 600
+    scene = make_scene(n)
+    image_index, px, py = scene["tracks"]
+    write_colmap(tmp_path / "a", **scene, max_points=budget)
+    rec = pycolmap.Reconstruction(str(tmp_path / "a"))
+    assert (rec.num_images(), rec.num_points3D()) == (3, budget)
+    ids = np.array(sorted(rec.points3D))
+    assert ids.min() >= 1 and ids.max() <= n  # the input's ids: point3D_id = input index + 1
+    for pid, pt in rec.points3D.items():
+        np.testing.assert_array_equal(pt.xyz, scene["points_xyz"][pid - 1])
+        np.testing.assert_array_equal(pt.color, scene["points_rgb"][pid - 1])
+        el, = pt.track.elements
+        p2d = rec.images[el.image_id].points2D[el.point2D_idx]
+        assert el.image_id == image_index[pid - 1] + 1 and p2d.point3D_id == pid
+        np.testing.assert_array_equal(p2d.xy, [px[pid - 1], py[pid - 1]])
+    observed = [p.point3D_id for img in rec.images.values() for p in img.points2D]
+    assert sorted(observed) == ids.tolist()  # every observation names a kept point, once each
+    # Spread: each image and each half of the input order keeps about its share.
+    for i in (0, 1):
+        share = (image_index == i).mean()
+        assert abs(len(rec.images[i + 1].points2D) - share * budget) < 0.15 * share * budget
+    assert abs((ids > n // 2).mean() - 0.5) < 0.1
+    # Deterministic; a budget of 0 or >= N keeps every point, exactly as without one.
+    write_colmap(tmp_path / "b", **scene, max_points=budget)
+    write_colmap(tmp_path / "all", **scene)
+    write_colmap(tmp_path / "big", **scene, max_points=n)
+    for name in ("images.bin", "points3D.bin", "images.txt", "points3D.txt"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+        assert (tmp_path / "all" / name).read_bytes() == (tmp_path / "big" / name).read_bytes()
+    assert pycolmap.Reconstruction(str(tmp_path / "all")).num_points3D() == n
+    text, binary = parse_colmap_text(tmp_path / "a"), parse_colmap_binary(tmp_path / "a")
+    assert sorted(text[2]) == sorted(binary[2]) == ids.tolist()  # text and binary keep the same points
+    with pytest.raises(ValueError, match="max_points must be >= 0"):
+        write_colmap(tmp_path / "c", **scene, max_points=-1)
+
+
+# ---------------------------------------------------------------- a result folder (wm_core.output)
+
+
+def small_reconstruction(seed=0):
+    """A 2-view Reconstruction on a 24x20 grid from 48x40 originals (numpy only, no model)."""
+    from wm_core.reconstruction import Reconstruction
+
+    rng = np.random.default_rng(seed)
+    s, h, w = 2, 20, 24
+    K = np.tile(np.array([[40.0, 0, 24], [0, 40.0, 20], [0, 0, 1]]), (s, 1, 1))
+    c2w = np.tile(np.eye(4), (s, 1, 1))
+    c2w[1, :3, 3] = [0.3, 0, 0]
+    dense = lambda *shape: rng.uniform(1, 3, (s, h, w, *shape)).astype(np.float32)  # noqa: E731
+    normals = rng.normal(size=(s, h, w, 3)).astype(np.float32)
+    return Reconstruction(
+        names=["a.png", "b.png"], original_sizes=np.array([[48, 40]] * s), transforms=np.array([[0.5, 0.5, 0, 0]] * s),
+        crop_boxes=np.array([[0, 0, 48, 40]] * s), c2w=c2w, K=K, K_processed=K * [[0.5], [0.5], [1]],
+        images=rng.integers(0, 256, (s, h, w, 3), dtype=np.uint8), depth=dense(), depth_conf=dense(),
+        points=dense(3), points_conf=dense(), normals_cam=normals, normals_world=normals, normals_conf=dense(),
+        mask=rng.uniform(size=(s, h, w)) < 0.8, gaussian_means=np.zeros((0, 3), np.float32),
+        gaussian_scales=np.zeros((0, 3), np.float32), gaussian_quats=np.zeros((0, 4), np.float32),
+        gaussian_opacities=np.zeros(0, np.float32), gaussian_sh_dc=np.zeros((0, 3), np.float32))
+
+
+def test_write_outputs_colmap_text_only_when_asked(tmp_path):
+    from wm_core.output import DEFAULT_FORMATS, FORMATS, write_outputs
+
+    assert "colmap-text" in FORMATS and "colmap-text" not in DEFAULT_FORMATS and "colmap" in DEFAULT_FORMATS
+    recon = small_reconstruction()
+    originals = np.random.default_rng(1).uniform(0, 1, (2, 40, 48, 3)).astype(np.float32)
+    bins = ["cameras.bin", "images.bin", "points3D.bin"]
+    txts = ["cameras.txt", "images.txt", "points3D.txt"]
+    for formats, expected in ((DEFAULT_FORMATS, bins), (["colmap"], bins), (["colmap", "colmap-text"], bins + txts),
+                              (["colmap-text"], bins + txts)):
+        out = tmp_path / "-".join(formats)
+        out.mkdir()
+        files = write_outputs(recon, out, formats, original_images=originals)
+        assert sorted(p.name for p in (out / "colmap" / "sparse" / "0").iterdir()) == sorted(expected), formats
+        assert files["colmap"] == "colmap" and len(list((out / "colmap" / "images").iterdir())) == 2
+    assert not (tmp_path / "points").exists()
+
+
+def test_write_outputs_colmap_budget_and_full_points_ply(tmp_path):
+    import pycolmap
+
+    from wm_core.output import COLMAP_POINTS, write_outputs
+
+    assert COLMAP_POINTS == 300_000
+    recon = small_reconstruction()
+    n = int(recon.mask.sum())
+    originals = np.zeros((2, 40, 48, 3), np.float32)
+    write_outputs(recon, tmp_path, ["points", "colmap"], original_images=originals, colmap_points=100)
+    ply = PlyData.read(str(tmp_path / "points.ply"))["vertex"].data
+    assert len(ply) == n > 100  # points.ply keeps every point
+    rec = pycolmap.Reconstruction(str(tmp_path / "colmap" / "sparse" / "0"))
+    assert rec.num_points3D() == 100
+    for pid, pt in rec.points3D.items():  # point3D_id = row of points.ply + 1
+        np.testing.assert_array_equal(pt.xyz, [ply["x"][pid - 1], ply["y"][pid - 1], ply["z"][pid - 1]])
+    assert sum(len(img.points2D) for img in rec.images.values()) == 100

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from .filtering import FilterOptions
-from .output import FORMATS
+from .output import COLMAP_POINTS, DEFAULT_FORMATS, FORMATS
 
 EPILOG = """\
 priors: --cameras gives poses and/or intrinsics per image name (schema of the cameras.json this
@@ -37,6 +37,16 @@ def _frame_range(text: str) -> range:
     if len(frames) == 0 or frames.start < 0 or frames.step < 1:
         raise argparse.ArgumentTypeError(f"{text!r} selects no frame (need 0 <= START < STOP, STEP >= 1)")
     return frames
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -87,9 +97,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-depth", type=float, default=d.min_depth, help="drop pixels nearer than this (model units)")
     p.add_argument("--voxel-size", type=float, default=0.002,
                    help="Gaussian merge voxel in model units (default 0.002, official; 0 = one per pixel)")
-    p.add_argument("--formats", nargs="*", choices=FORMATS, default=list(FORMATS), metavar="FORMAT",
-                   help=f"files to write besides result.npz/json: {' '.join(FORMATS)} (default all; "
-                        "none after --formats writes only the result files)")
+    p.add_argument("--formats", nargs="*", choices=FORMATS, default=list(DEFAULT_FORMATS), metavar="FORMAT",
+                   help=f"files to write besides result.npz/json: {' '.join(FORMATS)} (default: all but "
+                        "colmap-text; colmap is the binary COLMAP model, colmap-text adds its .txt files; none "
+                        "after --formats writes only the result files)")
+    p.add_argument("--colmap-points", type=_count, default=COLMAP_POINTS, metavar="N",
+                   help=f"at most N points in the COLMAP model, a seeded random subset (default {COLMAP_POINTS}; "
+                        "0 = all; points.ply keeps every point)")
     p.add_argument("--json-progress", action="store_true", help="print one JSON object per line (for tools)")
     return p
 
@@ -194,7 +208,7 @@ def main(argv=None) -> int:
             voxel_size=args.voxel_size, pose_output=args.pose_output, intrinsics_output=args.intrinsics_output,
             gaussians=not args.no_gaussians, memory_limit_gib=args.memory_limit, progress=progress)
         progress("writing", 0.0)
-        write_outputs(recon, tmp, args.formats, original_images=views.images)
+        write_outputs(recon, tmp, args.formats, original_images=views.images, colmap_points=args.colmap_points)
         progress("writing", 1.0)
         _publish(tmp, args.out)
         tmp = None

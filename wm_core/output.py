@@ -8,7 +8,8 @@ Folder layout (``formats`` picks the optional parts; ``result.npz``/``result.jso
 | ``points.ply`` | kept points: x y z, red green blue (uint8), confidence, nx ny nz (world normals) |
 | ``gaussians.ply`` | standard 3DGS layout (opacity as a logit, log scales, rot = w x y z) |
 | ``cameras.json`` | schema 1: per image name, width, height, K (original pixels), c2w (OpenCV) |
-| ``colmap/sparse/0/*.bin, *.txt`` + ``colmap/images/`` | COLMAP model (PINHOLE per image) and its images |
+| ``colmap/sparse/0/*.bin`` + ``colmap/images/`` | COLMAP model (PINHOLE per image, at most ``colmap_points`` points) and its images |
+| ``colmap/sparse/0/*.txt`` | ``colmap-text`` only (not a default): the same model as COLMAP text files |
 | ``depth/<stem>.npy``, ``depth/<stem>.png`` | z-depth float32, and 16-bit PNG (metres per unit in result.json) |
 | ``normals/<stem>.png`` | camera-frame normals as (n + 1) / 2 * 255 |
 """
@@ -25,7 +26,9 @@ from .exporters import write_cameras_json, write_colmap, write_gaussians_ply, wr
 from .imageio import write_depth_png16, write_normals_png
 from .reconstruction import Reconstruction
 
-FORMATS = ("points", "gaussians", "cameras", "colmap", "depth", "normals")
+FORMATS = ("points", "gaussians", "cameras", "colmap", "colmap-text", "depth", "normals")
+DEFAULT_FORMATS = tuple(f for f in FORMATS if f != "colmap-text")  # COLMAP text only when asked
+COLMAP_POINTS = 300_000  # default point budget of the COLMAP model (what 3DGS trainers start from)
 
 
 def _stems(names: list) -> list:
@@ -33,10 +36,14 @@ def _stems(names: list) -> list:
     return stems if len(set(stems)) == len(stems) else [n.replace(".", "_") for n in names]
 
 
-def write_outputs(recon: Reconstruction, directory: Path, formats=FORMATS, original_images=None) -> dict:
+def write_outputs(recon: Reconstruction, directory: Path, formats=DEFAULT_FORMATS, original_images=None,
+                  colmap_points=COLMAP_POINTS) -> dict:
     """Write the chosen ``formats`` and the result files into ``directory``; returns {kind: relative path(s)}.
 
     ``original_images``: the input images as displayed (float32 RGB, original size) for COLMAP.
+    ``colmap-text`` writes the COLMAP model with its text files too (it implies ``colmap``).
+    ``colmap_points``: at most this many points in the COLMAP model, a seeded uniformly random subset
+    (0 = all; point3D_id = row in points.ply + 1 either way); points.ply keeps every point.
     """
     directory = Path(directory)
     unknown = sorted(set(formats) - set(FORMATS))
@@ -56,7 +63,7 @@ def write_outputs(recon: Reconstruction, directory: Path, formats=FORMATS, origi
         write_cameras_json(directory / "cameras.json", recon.names, sizes, recon.K, recon.c2w, recon.frame)
         files["cameras"] = "cameras.json"
     stems = _stems(recon.names)
-    if "colmap" in formats:
+    if "colmap" in formats or "colmap-text" in formats:
         if original_images is None:
             raise ValueError("the COLMAP export needs the original images")
         image_dir = directory / "colmap" / "images"
@@ -72,7 +79,7 @@ def write_outputs(recon: Reconstruction, directory: Path, formats=FORMATS, origi
         x = (col + 0.5 - tf[:, 2]) / tf[:, 0]
         y = (row + 0.5 - tf[:, 3]) / tf[:, 1]
         write_colmap(directory / "colmap" / "sparse" / "0", colmap_names, sizes, recon.K, recon.c2w, xyz, rgb,
-                     (view, x, y))
+                     (view, x, y), max_points=colmap_points, text="colmap-text" in formats)
         files["colmap"] = "colmap"
     if "depth" in formats:
         (directory / "depth").mkdir(exist_ok=True)

@@ -3,7 +3,10 @@
 * ``ply``: point clouds (``x y z red green blue confidence nx ny nz``) and 3D Gaussians in the
   standard 3D Gaussian Splatting layout (write and read).
 * ``cameras_json``: ``cameras.json`` (schema 1), K and camera-to-world per image (write and read).
-* ``colmap``: a COLMAP sparse model, binary and text, PINHOLE cameras, one track element per point.
+* ``colmap``: a COLMAP sparse model, binary (and text unless ``text=False``), PINHOLE cameras, one
+  track element per point, optionally a seeded random subset of the points (``max_points``).
+
+Files are packed as numpy arrays and written with one buffer per array: no Python loop per point.
 
 Conventions: OpenCV camera axes (x right, y down, z forward); ``c2w`` = camera-to-world 4x4;
 ``K`` in pixels of the original image, COLMAP's pixel convention (pixel (i, j) covers

@@ -1,13 +1,15 @@
 """COLMAP sparse model from known cameras and points: ``cameras``, ``images`` and ``points3D``,
-in binary (``.bin``) and text (``.txt``) side by side, describing the same model.
+in binary (``.bin``) and, when asked, text (``.txt``) side by side, describing the same model.
 
 One PINHOLE camera per image (fx fy cx cy at the original resolution; COLMAP's pixel convention is
 ours, so cx, cy are copied unchanged), camera_id = image_id = index + 1, image poses
-world-to-camera (qw qx qy qz, tx ty tz). Point i gets point3D_id i + 1, its colour, ERROR = 0
-(not measured) and one track element: the pixel it came from, stored as a 2-D point of its image
-(POINTS2D in point order). No rigs/frames files: COLMAP >= 3.12 makes trivial ones for such
-models. Binary layout as COLMAP reads it: little-endian, uint64 counts, uint32 camera/image ids,
-int32 model id, uint64 width/height, float64 values, NUL-terminated names, uint64 point3D ids.
+world-to-camera (qw qx qy qz, tx ty tz). Input point i gets point3D_id i + 1 (also when the model
+keeps a subset), its colour, ERROR = 0 (not measured) and one track element: the pixel it came
+from, stored as a 2-D point of its image (POINTS2D in point order). No rigs/frames files: COLMAP
+>= 3.12 makes trivial ones for such models. Binary layout as COLMAP reads it: little-endian, uint64
+counts, uint32 camera/image ids, int32 model id, uint64 width/height, float64 values,
+NUL-terminated names, uint64 point3D ids. Everything is packed with numpy structured arrays and
+written buffer by buffer (no Python loop per point or observation).
 """
 
 from pathlib import Path
@@ -19,6 +21,7 @@ from . import atomic_open, checked_array
 from .cameras_json import check_names, check_view, checked_cameras
 
 PINHOLE = 1  # COLMAP camera model id (4 params: fx fy cx cy)
+SEED = 0  # of the random subset kept under a point budget
 
 _CAMERA = np.dtype([("camera_id", "<u4"), ("model_id", "<i4"), ("width", "<u8"),
                     ("height", "<u8"), ("params", "<f8", (4,))])
@@ -38,13 +41,26 @@ def _line(values):
     return " ".join(str(v) for v in values) + "\n"
 
 
-def write_colmap(model_dir, names, sizes, K, c2w, points_xyz, points_rgb, tracks):
+def decimate(n, max_points, seed=SEED):
+    """Sorted indices of the points a budget of ``max_points`` keeps out of ``n``: all of them when
+    ``max_points`` is 0 or >= n, else a uniformly random subset drawn with ``seed`` (the same
+    input always gives the same subset; every region keeps the same share of its points)."""
+    if max_points < 0:
+        raise ValueError(f"max_points must be >= 0 (0 = all), got {max_points}")
+    if max_points == 0 or max_points >= n:
+        return np.arange(n)
+    return np.sort(np.random.default_rng(seed).choice(n, max_points, replace=False))
+
+
+def write_colmap(model_dir, names, sizes, K, c2w, points_xyz, points_rgb, tracks, *,
+                 max_points=0, text=True):
     """Write the model into ``model_dir`` (created if needed; e.g. ``<out>/colmap/sparse/0``).
 
     names [S] image file names (no whitespace: COLMAP's text format splits on spaces), sizes [S]
     (width, height) of the original images, K [S,3,3] without skew, c2w [S,4,4]; points_xyz
     [N,3], points_rgb [N,3] uint8, tracks = (image_index [N] int, x [N], y [N]) = the pixel of
-    the original image each point came from.
+    the original image each point came from. ``max_points``: keep at most this many points (a
+    seeded random subset, see ``decimate``; 0 = all); ``text``: also write the ``.txt`` files.
     """
     model_dir = Path(model_dir)
     names, K, c2w = checked_cameras(model_dir, names, sizes, K, c2w)
@@ -76,12 +92,19 @@ def write_colmap(model_dir, names, sizes, K, c2w, points_xyz, points_rgb, tracks
         raise ValueError(f"tracks: point {i} at ({px[i]}, {py[i]}) lies outside image "
                          f"{names[image_index[i]]!r} ({len(outside)} such points)")
 
+    keep = decimate(n, max_points)
+    ids = keep + 1
+    view = image_index[keep]
+    m = len(keep)
     # 2-D points: each image lists its observations in point order.
-    order = np.argsort(image_index, kind="stable")
-    counts = np.bincount(image_index, minlength=s)
+    order = np.argsort(view, kind="stable")
+    counts = np.bincount(view, minlength=s)
     starts = np.cumsum(counts) - counts
-    point2d_idx = np.empty(n, np.int64)
-    point2d_idx[order] = np.arange(n) - starts[image_index[order]]
+    point2d_idx = np.empty(m, np.int64)
+    point2d_idx[order] = np.arange(m) - starts[view[order]]
+    p2d = np.empty(m, _POINT2D)
+    p2d["xy"][:, 0], p2d["xy"][:, 1] = px[keep[order]], py[keep[order]]
+    p2d["point3D_id"] = ids[order]
 
     R_w2c = c2w[:, :3, :3].transpose(0, 2, 1)
     t_w2c = -np.einsum("sij,sj->si", R_w2c, c2w[:, :3, 3])
@@ -93,50 +116,55 @@ def write_colmap(model_dir, names, sizes, K, c2w, points_xyz, points_rgb, tracks
     cams["model_id"] = PINHOLE
     cams["width"], cams["height"] = np.array(sizes, np.int64).reshape(s, 2).T
     cams["params"] = params
+    imgs = np.zeros(s, _IMAGE)
+    imgs["image_id"] = imgs["camera_id"] = np.arange(1, s + 1)
+    imgs["qvec"], imgs["tvec"] = qvec, t_w2c
+    images_bin = [_u64(s)]  # per image: record, name, observation count, its slice of p2d
+    for i, name in enumerate(names):
+        images_bin += [imgs[i:i + 1], name.encode("utf-8") + b"\0", _u64(counts[i]),
+                       p2d[starts[i]:starts[i] + counts[i]]]
+
+    pts3d = np.empty(m, _POINT3D)
+    pts3d["point3D_id"] = ids
+    pts3d["xyz"], pts3d["rgb"], pts3d["error"] = xyz[keep], rgb[keep], 0.0
+    pts3d["track_length"], pts3d["image_id"] = 1, view + 1
+    pts3d["point2D_idx"] = point2d_idx
+
+    files = {
+        "cameras.bin": [_u64(s), cams],
+        "images.bin": images_bin,
+        "points3D.bin": [_u64(m), pts3d],
+    }
+    if text:
+        files |= _text_files(names, sizes, params, qvec, t_w2c, p2d, counts, starts, pts3d)
+    for file_name, chunks in files.items():  # everything is packed before the first write
+        with atomic_open(model_dir / file_name) as f:
+            for chunk in chunks:
+                f.write(chunk)
+
+
+def _text_files(names, sizes, params, qvec, t_w2c, p2d, counts, starts, pts3d):
+    """{file name: [bytes]} of cameras.txt, images.txt and points3D.txt for the packed model
+    (values as Python's shortest round-trip repr, so the text holds the binary's numbers)."""
+    s, m = len(names), len(pts3d)
     cam_txt = ["# Camera list with one line of data per camera:\n",
                "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n", f"# Number of cameras: {s}\n"]
     cam_txt += [_line([i + 1, "PINHOLE", w, h, *p]) for i, ((w, h), p)
                 in enumerate(zip(sizes, params.tolist()))]
-
-    img_bin = [_u64(s)]
     img_txt = ["# Image list with two lines of data per image:\n",
                "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n",
                "#   POINTS2D[] as (X, Y, POINT3D_ID)\n",
-               f"# Number of images: {s}, mean observations per image: {n / max(s, 1)}\n"]
+               f"# Number of images: {s}, mean observations per image: {m / max(s, 1)}\n"]
+    xs, ys, pid = *p2d["xy"].T.tolist(), p2d["point3D_id"].tolist()
     for i, name in enumerate(names):
-        rec = np.zeros(1, _IMAGE)
-        rec["image_id"] = rec["camera_id"] = i + 1
-        rec["qvec"], rec["tvec"] = qvec[i], t_w2c[i]
-        pts = order[starts[i]:starts[i] + counts[i]]
-        p2d = np.zeros(len(pts), _POINT2D)
-        p2d["xy"] = np.stack([px[pts], py[pts]], 1)
-        p2d["point3D_id"] = pts + 1
-        img_bin += [rec.tobytes(), name.encode("utf-8") + b"\0", _u64(len(pts)),
-                    p2d.tobytes()]
         img_txt.append(_line([i + 1, *qvec[i].tolist(), *t_w2c[i].tolist(), i + 1, name]))
-        img_txt.append(_line(v for x, y, p in zip(px[pts].tolist(), py[pts].tolist(),
-                                                  (pts + 1).tolist()) for v in (x, y, p)))
-
-    pts3d = np.zeros(n, _POINT3D)
-    pts3d["point3D_id"] = np.arange(1, n + 1)
-    pts3d["xyz"], pts3d["rgb"], pts3d["error"] = xyz, rgb, 0.0
-    pts3d["track_length"], pts3d["image_id"] = 1, image_index + 1
-    pts3d["point2D_idx"] = point2d_idx
+        rows = slice(starts[i], starts[i] + counts[i])
+        img_txt.append(" ".join(map("%r %r %d".__mod__, zip(xs[rows], ys[rows], pid[rows]))) + "\n")
     pt_txt = ["# 3D point list with one line of data per point:\n",
               "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n",
-              f"# Number of points: {n}, mean track length: {1.0 if n else 0.0}\n"]
-    pt_txt += [_line([i + 1, *p, *c, 0.0, im + 1, j]) for i, (p, c, im, j) in
-               enumerate(zip(xyz.tolist(), rgb.tolist(), image_index.tolist(),
-                             point2d_idx.tolist()))]
-
-    files = {
-        "cameras.bin": _u64(s) + cams.tobytes(),
-        "images.bin": b"".join(img_bin),
-        "points3D.bin": _u64(n) + pts3d.tobytes(),
-        "cameras.txt": "".join(cam_txt).encode("utf-8"),
-        "images.txt": "".join(img_txt).encode("utf-8"),
-        "points3D.txt": "".join(pt_txt).encode("utf-8"),
-    }
-    for file_name, data in files.items():  # everything is encoded before the first write
-        with atomic_open(model_dir / file_name) as f:
-            f.write(data)
+              f"# Number of points: {m}, mean track length: {1.0 if m else 0.0}\n"]
+    columns = (pts3d["point3D_id"].tolist(), *pts3d["xyz"].T.tolist(), *pts3d["rgb"].T.tolist(),
+               pts3d["image_id"].tolist(), pts3d["point2D_idx"].tolist())
+    pt_txt += map("%d %r %r %r %d %d %d 0.0 %d %d\n".__mod__, zip(*columns))
+    return {name: ["".join(lines).encode("utf-8")] for name, lines in
+            (("cameras.txt", cam_txt), ("images.txt", img_txt), ("points3D.txt", pt_txt))}

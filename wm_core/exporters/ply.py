@@ -1,4 +1,4 @@
-"""PLY point clouds and 3D Gaussians (binary little-endian, written with numpy structured arrays).
+"""PLY point clouds and 3D Gaussians (binary little-endian, packed numpy rows written at once).
 
 Gaussian files use the 3D Gaussian Splatting layout that splat viewers read, all float32:
 ``x y z nx ny nz f_dc_0 f_dc_1 f_dc_2 opacity scale_0 scale_1 scale_2 rot_0 rot_1 rot_2 rot_3``
@@ -26,22 +26,23 @@ _PLY_TO_NUMPY = {
     "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
     "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
 }
-_NUMPY_TO_PLY = {"f4": "float", "u1": "uchar"}
+# Vertex rows exactly as written: little-endian, packed, in header order.
+_POINT = np.dtype([("xyz", "<f4", (3,)), ("rgb", "u1", (3,)), ("confidence", "<f4"),
+                   ("normal", "<f4", (3,))])
+_POINT_PROPS = ([("float", k) for k in "xyz"] + [("uchar", k) for k in ("red", "green", "blue")]
+                + [("float", k) for k in ("confidence", "nx", "ny", "nz")])
+_GAUSSIAN_ROW = ["x", "y", "z", "nx", "ny", "nz", *_GAUSSIAN_PROPS[3:]]  # all float32
 
 
-def _write_vertex_ply(path, props):
-    """Write ``props`` ({name: [N] float32 or uint8 array}, in order) as one vertex element."""
-    n = len(next(iter(props.values())))
-    dtype = np.dtype([(name, "<" + col.dtype.str[1:]) for name, col in props.items()])
-    data = np.empty(n, dtype)
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
-    for name, col in props.items():
-        data[name] = col
-        header.append(f"property {_NUMPY_TO_PLY[col.dtype.str[1:]]} {name}")
+def _write_vertex_ply(path, props, rows):
+    """Write ``rows`` (a C-contiguous array, one packed little-endian vertex per row) as the
+    vertex element of a binary PLY whose properties are ``props`` [(PLY type, name)], in order."""
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(rows)}"]
+    header += [f"property {kind} {name}" for kind, name in props]
     header.append("end_header\n")
     with atomic_open(path) as f:
         f.write("\n".join(header).encode("ascii"))
-        f.write(data)  # the structured array's buffer, no copy
+        f.write(rows)  # the array's buffer, no copy
 
 
 def write_points_ply(path, xyz, rgb, confidence, normals):
@@ -49,14 +50,12 @@ def write_points_ply(path, xyz, rgb, confidence, normals):
     float. xyz [N,3], rgb [N,3] uint8, confidence [N], normals [N,3]; N = 0 gives an empty PLY."""
     xyz = checked_array("xyz", xyz, (None, 3))
     n = len(xyz)
-    rgb = checked_array("rgb", rgb, (n, 3), np.uint8)
-    confidence = checked_array("confidence", confidence, (n,))
-    normals = checked_array("normals", normals, (n, 3))
-    props = {k: xyz[:, i] for i, k in enumerate("xyz")}
-    props |= {k: rgb[:, i] for i, k in enumerate(("red", "green", "blue"))}
-    props["confidence"] = confidence
-    props |= {k: normals[:, i] for i, k in enumerate(("nx", "ny", "nz"))}
-    _write_vertex_ply(path, props)
+    rows = np.empty(n, _POINT)
+    rows["rgb"] = checked_array("rgb", rgb, (n, 3), np.uint8)
+    rows["confidence"] = checked_array("confidence", confidence, (n,))
+    rows["normal"] = checked_array("normals", normals, (n, 3))
+    rows["xyz"] = xyz
+    _write_vertex_ply(path, _POINT_PROPS, rows)
 
 
 def write_gaussians_ply(path, means, scales, quats, opacities, sh_dc):
@@ -78,14 +77,12 @@ def write_gaussians_ply(path, means, scales, quats, opacities, sh_dc):
     if (norm == 0).any():
         raise ValueError("quats: zero quaternion")
     alpha = np.clip(opacities, OPACITY_EPS, 1 - OPACITY_EPS)
-    zeros = np.zeros(n, np.float32)
-    props = {k: means[:, i] for i, k in enumerate("xyz")}
-    props |= {"nx": zeros, "ny": zeros, "nz": zeros}
-    props |= {f"f_dc_{i}": sh_dc[:, i] for i in range(3)}
-    props["opacity"] = np.log(alpha / (1 - alpha)).astype(np.float32)
-    props |= {f"scale_{i}": np.log(scales[:, i]).astype(np.float32) for i in range(3)}
-    props |= {f"rot_{i}": (quats / norm)[:, i].astype(np.float32) for i in range(4)}
-    _write_vertex_ply(path, props)
+    rows = np.empty((n, len(_GAUSSIAN_ROW)), "<f4")  # math in float64, rounded once on assignment
+    rows[:, 0:3], rows[:, 3:6], rows[:, 6:9] = means, 0.0, sh_dc
+    rows[:, 9] = np.log(alpha / (1 - alpha))
+    rows[:, 10:13] = np.log(scales)
+    rows[:, 13:17] = quats / norm
+    _write_vertex_ply(path, [("float", k) for k in _GAUSSIAN_ROW], rows)
 
 
 def _read_header(f):
