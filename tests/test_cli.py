@@ -172,7 +172,8 @@ def test_help_mentions_every_option():
     options = ["--out", "--overwrite", "--model", "--cameras", "--depth-dir", "--depth-scale", "--no-poses",
                "--no-intrinsics", "--pose-output", "--intrinsics-output", "--mode", "--size", "--fps",
                "--max-frames", "--max-views", "--device", "--dtype", "--conf-percentile", "--no-edge-filter",
-               "--depth-edge", "--normal-edge", "--min-depth", "--voxel-size", "--formats", "--json-progress"]
+               "--depth-edge", "--normal-edge", "--min-depth", "--voxel-size", "--formats", "--colmap-points",
+               "colmap-text", "--json-progress"]
     missing = [o for o in options if o not in r.stdout]
     assert not missing, f"--help does not mention {missing}"
 
@@ -243,6 +244,35 @@ def test_monocular_single_image(tmp_path, tiny_model_dir):
         assert np.isfinite(z["K"]).all() and z["K"][0, 0, 0] > 0
     assert (out / "points.ply").stat().st_size > 0
     assert partials(tmp_path) == []
+
+
+def test_default_colmap_is_binary_within_the_point_budget(tmp_path, tiny_model_dir):
+    import pycolmap
+    from plyfile import PlyData
+
+    write_images(tmp_path / "images", 2)
+    out = tmp_path / "out"
+    r = run_cli(tmp_path / "images", "--out", out, "--colmap-points", "50", *FAST, model=tiny_model_dir)
+    assert r.code == 0, r.output
+    model = out / "colmap" / "sparse" / "0"
+    assert sorted(p.name for p in model.iterdir()) == ["cameras.bin", "images.bin", "points3D.bin"]
+    rec = pycolmap.Reconstruction(str(model))
+    assert rec.num_points3D() == 50 and rec.num_images() == 2
+    observed = sorted(p.point3D_id for img in rec.images.values() for p in img.points2D)
+    assert observed == sorted(rec.points3D)
+    assert PlyData.read(str(out / "points.ply"))["vertex"].count == json.loads((out / "result.json").read_text())[
+        "num_points"] > 50
+
+
+def test_colmap_points_must_be_a_count(capsys):
+    from wm_core.cli import build_parser
+
+    args = build_parser().parse_args(["in", "--out", "o"])
+    assert args.colmap_points == 300_000 and "colmap" in args.formats and "colmap-text" not in args.formats
+    for bad in ("-1", "many"):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(["in", "--out", "o", "--colmap-points", bad])
+        assert "--colmap-points" in capsys.readouterr().err
 
 
 # --- B. bad input ----------------------------------------------------------------------------------------------
