@@ -207,6 +207,8 @@ def main(argv=None) -> int:
             max_views=args.max_views, device=args.device, dtype=args.dtype, filters=filters,
             voxel_size=args.voxel_size, pose_output=args.pose_output, intrinsics_output=args.intrinsics_output,
             gaussians=not args.no_gaussians, memory_limit_gib=args.memory_limit, progress=progress)
+        for note in recon.info["notes"]:
+            progress.note(note)
         progress("writing", 0.0)
         write_outputs(recon, tmp, args.formats, original_images=views.images, colmap_points=args.colmap_points)
         progress("writing", 1.0)
