@@ -16,6 +16,7 @@ from . import gather, worker
 from .build import scene as scene_build
 from .build.cameras import apply_camera_to_scene
 from .build.gaussians import export_gaussian_ply, import_gaussian_ply
+from .build.points import KIND
 from .core import exporters
 from .preferences import preferences
 
@@ -40,7 +41,8 @@ def remove_reconstruction(root) -> None:
             # Object and data (e.g. an animated lens) each hold an action before slotted actions (4.4+).
             actions = {a for a in (_action(obj), _action(data)) if a is not None}
             bpy.data.objects.remove(obj)
-            pools = {bpy.types.Mesh: bpy.data.meshes, bpy.types.Camera: bpy.data.cameras}
+            pools = {bpy.types.Mesh: bpy.data.meshes, bpy.types.Camera: bpy.data.cameras,
+                     bpy.types.PointCloud: bpy.data.pointclouds}
             if data is not None and data.users == 0 and type(data) in pools:
                 pools[type(data)].remove(data)
             for action in actions:
@@ -311,7 +313,7 @@ def export_reconstruction(root, out: Path, fmt: str) -> None:
     out.mkdir(parents=True, exist_ok=True)
     world = np.array(root.matrix_world)
     if fmt == "PLY":
-        splats = [o for o in children if o.type == "MESH" and "wm_rotation" in o.data.attributes]
+        splats = [o for o in children if o.get(KIND) == "gaussians"]
         if not splats:
             raise ValueError(f"{root.name} has no Gaussians to export")
         export_gaussian_ply(splats[0], out / "gaussians.ply")
@@ -327,7 +329,7 @@ def export_reconstruction(root, out: Path, fmt: str) -> None:
     if fmt == "CAMERAS":
         exporters.write_cameras_json(out / "cameras.json", names, sizes, Ks, c2w, "blender_world")
         return
-    points = [o for o in children if o.type == "MESH" and "wm_view" in o.data.attributes]
+    points = [o for o in children if o.get(KIND) == "points"]
     if not points:
         raise ValueError(f"{root.name} has no point cloud to export")
     mesh = points[0].data

@@ -49,6 +49,7 @@ def configure(model_dir: Path):
 
 def scene_state():
     """Names of every datablock that an import could create: equal before/after a failed run."""
-    pools = ("objects", "meshes", "cameras", "materials", "node_groups", "images", "collections", "actions")
+    pools = ("objects", "meshes", "pointclouds", "cameras", "materials", "node_groups", "images", "collections",
+             "actions")
     return {p: sorted(x.name for x in getattr(bpy.data, p)) for p in pools}
 

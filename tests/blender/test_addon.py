@@ -16,6 +16,7 @@ from bpy_extras.object_utils import world_to_camera_view
 from mathutils import Vector
 
 from addon import MODULE, REPO, built_zip, configure, install, scene_state, tiny_model_dir
+from worldmirror_blender.compat import NATIVE_GAUSSIAN_SPLATS
 
 EXAMPLES = REPO / "examples" / "images"
 CAMERAS = json.loads((REPO / "examples" / "cameras.json").read_text())
@@ -75,8 +76,8 @@ def test_reconstruct_without_priors_builds_every_output(scene):
     inputs = {i.name for i in modifier.node_group.interface.items_tree if getattr(i, "in_out", "") == "INPUT"}
     assert {"Confidence Threshold", "Point Radius", "Viewport Density"} <= inputs
     splats = children[f"{root.name} Gaussians"]
-    assert splats.data.attributes["wm_rotation"].data_type == "QUATERNION"
-    assert json.loads(root["wm_reconstruction"])["num_gaussians"] == len(splats.data.vertices) > 0
+    assert splats["wm_kind"] == "gaussians" and splats.type == ("POINTCLOUD" if NATIVE_GAUSSIAN_SPLATS else "MESH")
+    assert json.loads(root["wm_reconstruction"])["num_gaussians"] == len(splats.data.attributes["position"].data) > 0
     cams = sorted((o for o in root.children_recursive if o.type == "CAMERA" and "wm_view_index" in o),
                   key=lambda o: o["wm_view_index"])
     assert len(cams) == 6 and all(c.data.background_images for c in cams)
@@ -234,8 +235,10 @@ def test_import_result_folder_and_gaussian_ply(addon, empty_scene, tmp_path):
     subprocess.run(cmd, check=True, capture_output=True, cwd=REPO)
     assert bpy.ops.worldmirror.import_result(filepath=str(result / "result.json")) == {"FINISHED"}
     assert bpy.ops.worldmirror.import_result(filepath=str(result / "gaussians.ply")) == {"FINISHED"}
-    splats = [o for o in bpy.data.objects if o.type == "MESH" and "wm_rotation" in o.data.attributes]
-    assert len(splats) == 2 and len(splats[0].data.vertices) == len(splats[1].data.vertices)
+    splats = [o for o in bpy.data.objects if o.get("wm_kind") == "gaussians"]
+    sizes = [len(o.data.attributes["position"].data) for o in splats]
+    assert len(splats) == 2 and sizes[0] == sizes[1]
+    assert {o.type for o in splats} == {"POINTCLOUD" if NATIVE_GAUSSIAN_SPLATS else "MESH"}
     before = scene_state()
     with pytest.raises(RuntimeError, match="no result.json"):
         bpy.ops.worldmirror.import_result(filepath=str(tmp_path))
@@ -245,7 +248,8 @@ def test_import_result_folder_and_gaussian_ply(addon, empty_scene, tmp_path):
 def test_replace_selected_leaves_no_orphans(scene):
     assert bpy.ops.worldmirror.reconstruct() == {"FINISHED"}
     first = bpy.data.objects[scene.worldmirror.status.removeprefix("done: ")]
-    counts = {p: len(getattr(bpy.data, p)) for p in ("objects", "meshes", "cameras", "collections", "actions")}
+    counts = {p: len(getattr(bpy.data, p)) for p in ("objects", "meshes", "pointclouds", "cameras", "collections",
+                                                     "actions")}
     bpy.context.view_layer.objects.active = first
     scene.worldmirror.replace_selected = True
     assert bpy.ops.worldmirror.reconstruct() == {"FINISHED"}

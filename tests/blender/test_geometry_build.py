@@ -1,11 +1,16 @@
 """Point clouds, Gaussians and depth meshes built in Blender: attributes, live modifier inputs,
-instances, materials, 3DGS PLY round trips and tiny Cycles renders."""
+instances, materials, 3DGS PLY round trips and tiny Cycles renders.
+
+The Gaussian tests marked ``instanced`` cover the instanced-ellipsoid path (before Blender 5.3)
+and are skipped where Blender has native splats (test_native_splats.py covers those); the PLY
+round trips run on either representation."""
 
 import bpy
 import numpy as np
 import pytest
 from mathutils import Matrix, Quaternion
 
+from worldmirror_blender import compat
 from worldmirror_blender.build import nodes
 from worldmirror_blender.build.depth_meshes import create_depth_mesh
 from worldmirror_blender.build.gaussians import (SH_C0, create_gaussians, export_gaussian_ply,
@@ -13,6 +18,8 @@ from worldmirror_blender.build.gaussians import (SH_C0, create_gaussians, export
 from worldmirror_blender.build.points import create_point_cloud
 
 HAS_GEOMETRY_SET = hasattr(bpy.types.Object, "evaluated_geometry")  # 4.3+
+instanced = pytest.mark.skipif(compat.NATIVE_GAUSSIAN_SPLATS,
+                               reason="this Blender builds native splats (test_native_splats.py)")
 
 
 def srgb_to_linear_reference(c):
@@ -52,6 +59,17 @@ def random_cloud(n, rng):
     return (rng.normal(size=(n, 3)).astype(np.float32), rng.integers(0, 256, (n, 3), dtype=np.uint8),
             rng.uniform(1, 5, n).astype(np.float32), rng.normal(size=(n, 3)).astype(np.float32),
             rng.integers(0, 8, n))
+
+
+def gaussian_arrays(obj):
+    """(means, scales, unit quats w-x-y-z, opacities, sh_dc) stored on a Gaussians object of
+    either representation (gaussians.py docstring)."""
+    if obj.type == "POINTCLOUD":
+        radiance = read(obj.data, "radiance:base", 4, "vector")
+        return (read(obj.data, "position", 3, "vector"), read(obj.data, "scale", 3, "vector"),
+                read(obj.data, "rotation", 4), radiance[:, 3], radiance[:, :3])
+    return (read(obj.data, "position", 3, "vector"), read(obj.data, "wm_scale", 3, "vector"),
+            read(obj.data, "wm_rotation", 4), read(obj.data, "wm_opacity", 1), read(obj.data, "wm_sh_dc", 3, "vector"))
 
 
 def random_gaussians(n, rng):
@@ -145,8 +163,26 @@ def test_groups_and_materials_are_made_once(empty_scene):
     g2 = create_gaussians("G2", *random_gaussians(5, rng), empty_scene.collection)
     assert a.modifiers[0].node_group == b.modifiers[0].node_group
     assert g1.modifiers[0].node_group == g2.modifiers[0].node_group
-    assert sorted(g.name for g in bpy.data.node_groups) == [nodes.GAUSSIANS_GROUP, nodes.POINTS_GROUP]
-    assert sorted(m.name for m in bpy.data.materials) == [nodes.GAUSSIAN_MATERIAL, nodes.POINT_MATERIAL]
+    if compat.NATIVE_GAUSSIAN_SPLATS:  # native splats have no material
+        assert sorted(g.name for g in bpy.data.node_groups) == [nodes.POINTS_GROUP, nodes.SPLATS_GROUP]
+        assert sorted(m.name for m in bpy.data.materials) == [nodes.POINT_MATERIAL]
+    else:
+        assert sorted(g.name for g in bpy.data.node_groups) == [nodes.GAUSSIANS_GROUP, nodes.POINTS_GROUP]
+        assert sorted(m.name for m in bpy.data.materials) == [nodes.GAUSSIAN_MATERIAL, nodes.POINT_MATERIAL]
+    assert [o["wm_kind"] for o in (a, g1)] == ["points", "gaussians"]
+
+
+def test_modifier_inputs_resolve_for_the_ui(empty_scene):
+    """The live panel draws each input as layout.prop(owner, path): that path reaches the value."""
+    obj = create_point_cloud("A", *random_cloud(5, np.random.default_rng(2)), empty_scene.collection)
+    md = obj.modifiers[0]
+    nodes.set_modifier_input(md, "Point Radius", 0.25)
+    for item in md.node_group.interface.items_tree:
+        if item.item_type == "SOCKET" and item.in_out == "INPUT" and item.socket_type != "NodeSocketGeometry":
+            owner, path = compat.modifier_input_ui(md, item.identifier)
+            assert owner.path_resolve(path) == nodes.get_modifier_input(md, item.name)
+    owner, path = compat.modifier_input_ui(md, nodes._input_identifier(md.node_group, "Point Radius"))
+    assert owner.path_resolve(path) == pytest.approx(0.25)
 
 
 def test_point_material_reads_wm_color(empty_scene):
@@ -160,6 +196,7 @@ def test_point_material_reads_wm_color(empty_scene):
 
 # --- Gaussians --------------------------------------------------------------------------------
 
+@instanced
 def test_gaussian_attributes(empty_scene):
     rng = np.random.default_rng(3)
     means, scales, quats, opacities, sh_dc = random_gaussians(200, rng)
@@ -190,6 +227,7 @@ def test_gaussian_attributes(empty_scene):
     assert nodes.get_modifier_input(md, "Material").name == nodes.GAUSSIAN_MATERIAL
 
 
+@instanced
 def test_gaussian_instances_rotate_and_scale(empty_scene):
     rng = np.random.default_rng(4)
     means, scales, quats, opacities, sh_dc = random_gaussians(6, rng)
@@ -214,6 +252,7 @@ def test_gaussian_instances_rotate_and_scale(empty_scene):
     assert len(instance_matrices(obj)) == 0  # viewport only; renders keep them (test_render_splats)
 
 
+@instanced
 def test_gaussian_instances_carry_colour_and_opacity(empty_scene):
     """Realizing the instances (a test-only modifier) shows each instance's wm_color / wm_opacity."""
     rng = np.random.default_rng(5)
@@ -270,13 +309,15 @@ def test_ply_round_trip(empty_scene, tmp_path):
     obj = create_gaussians("Splats", means, scales, quats, opacities, sh_dc, empty_scene.collection)
     export_gaussian_ply(obj, tmp_path / "splats.ply")
     back = import_gaussian_ply(tmp_path / "splats.ply", empty_scene.collection)
-    assert back.name == "splats" and back.modifiers[0].node_group.name == nodes.GAUSSIANS_GROUP
-    for name, width, key in [("position", 3, "vector"), ("wm_scale", 3, "vector"), ("wm_opacity", 1, "value"),
-                             ("wm_sh_dc", 3, "vector"), ("wm_color", 4, "color")]:
-        np.testing.assert_allclose(read(back.data, name, width, key), read(obj.data, name, width, key),
-                                   rtol=1e-5, atol=1e-6)
-    q_in, q_out = read(obj.data, "wm_rotation", 4), read(back.data, "wm_rotation", 4)
+    assert back.name == "splats" and back["wm_kind"] == "gaussians"
+    assert back.modifiers[0].node_group == obj.modifiers[0].node_group
+    (m_in, s_in, q_in, o_in, sh_in), (m_out, s_out, q_out, o_out, sh_out) = gaussian_arrays(obj), gaussian_arrays(back)
+    for a, b in ((m_in, m_out), (s_in, s_out), (o_in, o_out), (sh_in, sh_out)):
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.abs(np.sum(q_in * q_out, axis=1)), 1.0, atol=1e-6)  # q and -q are one rotation
+    if obj.type == "MESH":
+        np.testing.assert_allclose(read(back.data, "wm_color", 4, "color"), read(obj.data, "wm_color", 4, "color"),
+                                   rtol=1e-5, atol=1e-6)
 
 
 def test_ply_export_applies_the_world_matrix(empty_scene, tmp_path):
@@ -295,14 +336,14 @@ def test_ply_export_applies_the_world_matrix(empty_scene, tmp_path):
         export_gaussian_ply(obj, tmp_path / "world.ply")
         back = import_gaussian_ply(tmp_path / "world.ply", empty_scene.collection)
         m = np.array(obj.matrix_world)
-        np.testing.assert_allclose(read(back.data, "position", 3, "vector"), means @ m[:3, :3].T + m[:3, 3],
-                                   rtol=1e-5, atol=1e-5)
-        q_out, s_out = read(back.data, "wm_rotation", 4), read(back.data, "wm_scale", 3, "vector")
+        m_out, s_out, q_out, o_out, sh_out = gaussian_arrays(back)
+        np.testing.assert_allclose(m_out, means @ m[:3, :3].T + m[:3, 3], rtol=1e-5, atol=1e-5)
         expected = m[:3, :3] @ splat_covariances(scales, quats) @ m[:3, :3].T
         np.testing.assert_allclose(splat_covariances(s_out, q_out), expected, rtol=1e-4, atol=1e-6)
         if similarity:  # the axes stay the same: quaternions rotated, sigmas scaled
             np.testing.assert_allclose(s_out, 2 * scales, rtol=1e-5)
-        np.testing.assert_allclose(read(back.data, "wm_sh_dc", 3, "vector"), sh_dc, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(sh_out, sh_dc, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(o_out, opacities, atol=1e-6)
 
 
 def test_transform_gaussians_handles_a_mirror():
@@ -407,17 +448,18 @@ def test_depth_mesh_image_material(empty_scene, tmp_path):
 
 # --- Cycles renders ---------------------------------------------------------------------------
 
-def render(scene, tmp_path):
-    """Render a 32 x 24 Cycles CPU frame through an orthographic camera looking down -z at the
-    4 x 3 units around the origin (8 px per unit, x to the right); -> linear RGBA [24, 32, 4],
-    top row first, as stored in the EXR (premultiplied alpha, transparent film)."""
+def render(scene, tmp_path, samples=16):
+    """Render a 32 x 24 Cycles CPU frame (``samples`` per pixel) through an orthographic camera
+    looking down -z at the 4 x 3 units around the origin (8 px per unit, x to the right); ->
+    linear RGBA [24, 32, 4], top row first, as stored in the EXR (premultiplied alpha,
+    transparent film)."""
     camera = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
     camera.data.type, camera.data.ortho_scale = "ORTHO", 4.0
     camera.location = (0, 0, 10)
     scene.collection.objects.link(camera)
     scene.camera = camera
     scene.render.engine = "CYCLES"
-    scene.cycles.device, scene.cycles.samples, scene.cycles.use_denoising = "CPU", 16, False
+    scene.cycles.device, scene.cycles.samples, scene.cycles.use_denoising = "CPU", samples, False
     scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 32, 24, 100
     scene.render.film_transparent = True
     scene.view_settings.view_transform = "Standard"
@@ -447,6 +489,7 @@ def test_render_points(empty_scene, tmp_path):
     np.testing.assert_allclose(pixel_at(frame, 0, 1.2), [0, 0, 0, 0], atol=0.02)  # background
 
 
+@instanced
 def test_render_splats_colour_and_opacity(empty_scene, tmp_path):
     srgb = np.array([[1.0, 0.5, 0.0], [1.0, 1.0, 1.0]])
     sh_dc = (srgb - 0.5) / SH_C0

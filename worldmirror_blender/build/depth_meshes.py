@@ -8,7 +8,7 @@ are dropped. UV map "UVMap" puts each vertex on its pixel centre: on the process
 u = (col + 0.5) / W, v = 1 - (row + 0.5) / H; or, given ``image_transform`` = (sx, sy, tx, ty, width,
 height) of the view (x_processed = s * x_original + t), on the ORIGINAL image, so the source file
 textures the mesh exactly through any crop or pad. Point attributes ``wm_confidence`` FLOAT and
-``wm_normal`` FLOAT_VECTOR (world normals).
+``wm_normal`` FLOAT_VECTOR (world normals). Tagged ``obj["wm_kind"] = "depth"``.
 """
 
 import numpy as np
@@ -87,4 +87,4 @@ def create_depth_mesh(name, points, mask, depth, normals_world, confidence, imag
     mesh.update()
     if image_path is not None:
         mesh.materials.append(nodes.image_material(image_path))
-    return new_object(name, mesh, collection)
+    return new_object(name, mesh, collection, "depth")

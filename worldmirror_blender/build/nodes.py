@@ -13,6 +13,11 @@ upgraded add-on whose groups change builds new ones instead of reusing old, inco
   ``Scale Factor`` (default 2: the sphere spans about 2 sigma). Instances stay instances (never
   realised); the point attributes (``wm_color``, ``wm_opacity``, ...) propagate to the INSTANCE
   domain, where the material's INSTANCER Attribute nodes read them.
+* ``splats_group()`` "WorldMirror Splats v1" on a native Gaussian-splat point cloud (5.3+):
+  keeps the points whose opacity (the alpha of ``radiance:base``, read as a colour) is
+  ``>= Opacity Threshold`` (same ``Viewport Density``) and multiplies ``scale`` by ``Scale Factor``
+  (default 1: the splats as they are). The output stays a Gaussian-splat point cloud, which the
+  render engines draw as their own.
 * Materials (emission, i.e. unlit: the colours already are the captured radiance):
   "WorldMirror Point Colour v1" (``wm_color``), "WorldMirror Gaussian v1" (INSTANCER ``wm_color``,
   alpha = INSTANCER ``wm_opacity`` on front faces, transparent back faces so one splat is seen
@@ -33,6 +38,7 @@ from .. import compat
 NODES_VERSION = 1
 POINTS_GROUP = f"WorldMirror Points v{NODES_VERSION}"
 GAUSSIANS_GROUP = f"WorldMirror Gaussians v{NODES_VERSION}"
+SPLATS_GROUP = f"WorldMirror Splats v{NODES_VERSION}"
 POINT_MATERIAL = f"WorldMirror Point Colour v{NODES_VERSION}"
 GAUSSIAN_MATERIAL = f"WorldMirror Gaussian v{NODES_VERSION}"
 
@@ -112,13 +118,11 @@ def _new_group(name, inputs):
     return group
 
 
-def _selection(b, group_in, attribute, threshold_input):
-    """Boolean field: ``attribute >= threshold`` and, in the viewport only, a random
-    ``Viewport Density`` fraction of the points (stable per point index)."""
-    attr = b.node("GeometryNodeInputNamedAttribute", -700, 200, data_type="FLOAT")
-    b.set(attr, "Name", attribute)
+def _selection(b, group_in, value, threshold_input):
+    """Boolean field: ``value`` (a float output socket) ``>= threshold`` and, in the viewport
+    only, a random ``Viewport Density`` fraction of the points (stable per point index)."""
     compare = b.node("FunctionNodeCompare", -500, 200, data_type="FLOAT", operation="GREATER_EQUAL")
-    b.link(attr, "Attribute", compare, "A")
+    b.tree.links.new(value, _socket(compare.inputs, "A"))
     b.link(group_in, threshold_input, compare, "B")
     viewport = b.node("GeometryNodeIsViewport", -700, 0)
     render = b.node("FunctionNodeBooleanMath", -500, 0, operation="NOT")
@@ -139,6 +143,13 @@ _DENSITY = ("Viewport Density", "NodeSocketFloat", 1.0, 0.0, 1.0,
 _MATERIAL = ("Material", "NodeSocketMaterial", None, None, None, "Material to draw with")
 
 
+def _float_attribute(b, name):
+    """The output socket of a FLOAT Named Attribute node reading ``name``."""
+    attr = b.node("GeometryNodeInputNamedAttribute", -700, 200, data_type="FLOAT")
+    b.set(attr, "Name", name)
+    return _socket(attr.outputs, "Attribute")
+
+
 def points_group():
     """The "WorldMirror Points" group (module docstring), created on first use."""
     group = bpy.data.node_groups.get(POINTS_GROUP)
@@ -154,7 +165,8 @@ def points_group():
     group_out = b.node("NodeGroupOutput", 500, 0)
     to_points = b.node("GeometryNodeMeshToPoints", 100, 0, mode="VERTICES")
     b.link(group_in, "Geometry", to_points, "Mesh")
-    b.link(_selection(b, group_in, "wm_confidence", "Confidence Threshold"), "Boolean", to_points, "Selection")
+    b.link(_selection(b, group_in, _float_attribute(b, "wm_confidence"), "Confidence Threshold"), "Boolean",
+           to_points, "Selection")
     b.link(group_in, "Point Radius", to_points, "Radius")
     material = b.node("GeometryNodeSetMaterial", 300, 0)
     b.link(to_points, "Points", material, "Geometry")
@@ -192,11 +204,46 @@ def gaussians_group():
     b.link(group_in, "Scale Factor", scaled, "Scale")
     instance = b.node("GeometryNodeInstanceOnPoints", 400, 0)
     b.link(group_in, "Geometry", instance, "Points")
-    b.link(_selection(b, group_in, "wm_opacity", "Opacity Threshold"), "Boolean", instance, "Selection")
+    b.link(_selection(b, group_in, _float_attribute(b, "wm_opacity"), "Opacity Threshold"), "Boolean",
+           instance, "Selection")
     b.link(material, "Geometry", instance, "Instance")
     b.link(rotation, "Attribute", instance, "Rotation")
     b.link(scaled, "Vector", instance, "Scale")
     b.link(instance, "Instances", group_out, "Geometry")
+    return group
+
+
+def splats_group():
+    """The "WorldMirror Splats" group (module docstring), created on first use."""
+    group = bpy.data.node_groups.get(SPLATS_GROUP)
+    if group is not None:
+        return group
+    group = _new_group(SPLATS_GROUP, [
+        ("Opacity Threshold", "NodeSocketFloat", 0.0, 0.0, 1.0,
+         "Splats whose opacity (alpha of radiance:base) is below this are hidden"),
+        ("Scale Factor", "NodeSocketFloat", 1.0, 0.0, 1e9, "Multiplies every splat's scale (sigma)"),
+        _DENSITY])
+    b = _Builder(group)
+    group_in = b.node("NodeGroupInput", -950, 0)
+    group_out = b.node("NodeGroupOutput", 700, 0)
+    radiance = b.node("GeometryNodeInputNamedAttribute", -950, 300, data_type="FLOAT_COLOR")  # FLOAT4 as RGBA
+    b.set(radiance, "Name", "radiance:base")
+    channels = b.node("FunctionNodeSeparateColor", -750, 300)
+    b.link(radiance, "Attribute", channels, "Color")
+    keep = b.node("GeometryNodeSeparateGeometry", 100, 0, domain="POINT")
+    b.link(group_in, "Geometry", keep, "Geometry")
+    b.link(_selection(b, group_in, _socket(channels.outputs, "Alpha"), "Opacity Threshold"), "Boolean",
+           keep, "Selection")
+    scale = b.node("GeometryNodeInputNamedAttribute", 100, -300, data_type="FLOAT_VECTOR")
+    b.set(scale, "Name", "scale")
+    scaled = b.node("ShaderNodeVectorMath", 300, -300, operation="SCALE")
+    b.link(scale, "Attribute", scaled, "Vector")
+    b.link(group_in, "Scale Factor", scaled, "Scale")
+    store = b.node("GeometryNodeStoreNamedAttribute", 500, 0, data_type="FLOAT_VECTOR", domain="POINT")
+    b.set(store, "Name", "scale")
+    b.link(keep, "Selection", store, "Geometry")
+    b.link(scaled, "Vector", store, "Value")
+    b.link(store, "Geometry", group_out, "Geometry")
     return group
 
 

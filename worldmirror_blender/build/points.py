@@ -4,7 +4,8 @@ builders share.
 Point attributes (POINT domain): ``wm_color`` FLOAT_COLOR (linear RGBA, alpha 1, converted from
 sRGB uint8), ``wm_confidence`` FLOAT, ``wm_normal`` FLOAT_VECTOR (world normals, result frame),
 ``wm_view`` INT (source view index). The "WorldMirror Points" modifier (``nodes.points_group``)
-turns the vertices into render points.
+turns the vertices into render points. Every built object is tagged with what it is,
+``obj[KIND]`` ("wm_kind": "points", "gaussians" or "depth"); callers find objects by that tag.
 
 Arrays are written with ``foreach_set`` from contiguous float32 / int32 buffers, positions
 through the ``position`` attribute; attributes are looked up by name after each creation (a
@@ -18,7 +19,8 @@ from .. import core
 from . import nodes
 
 _FOREACH_KEY = {"FLOAT": "value", "INT": "value", "QUATERNION": "value",
-                "FLOAT_VECTOR": "vector", "FLOAT2": "vector", "FLOAT_COLOR": "color"}
+                "FLOAT_VECTOR": "vector", "FLOAT2": "vector", "FLOAT4": "vector", "FLOAT_COLOR": "color"}
+KIND = "wm_kind"  # object custom property naming what a built object is: "points", "gaussians", "depth"
 
 
 def srgb_to_linear(c):
@@ -46,17 +48,19 @@ def new_mesh(name, positions):
     return mesh
 
 
-def add_attribute(mesh, name, data_type, domain, values):
-    """Create attribute ``name`` (FLOAT, INT, QUATERNION, FLOAT_VECTOR, FLOAT2 or FLOAT_COLOR) on
-    ``domain`` and fill it from ``values`` (one row per element)."""
-    mesh.attributes.new(name, data_type, domain)
+def add_attribute(geometry, name, data_type, domain, values):
+    """Create attribute ``name`` (FLOAT, INT, QUATERNION, FLOAT_VECTOR, FLOAT2, FLOAT4 or
+    FLOAT_COLOR) on ``domain`` of a mesh or point cloud and fill it from ``values`` (one row per
+    element)."""
+    geometry.attributes.new(name, data_type, domain)
     dtype = np.int32 if data_type == "INT" else np.float32
-    mesh.attributes[name].data.foreach_set(_FOREACH_KEY[data_type], np.ascontiguousarray(values, dtype).ravel())
+    geometry.attributes[name].data.foreach_set(_FOREACH_KEY[data_type], np.ascontiguousarray(values, dtype).ravel())
 
 
-def new_object(name, data, collection):
-    """A new object for ``data``, linked into ``collection``."""
+def new_object(name, data, collection, kind):
+    """A new object for ``data`` tagged ``obj[KIND] = kind``, linked into ``collection``."""
     obj = bpy.data.objects.new(name, data)
+    obj[KIND] = kind
     collection.objects.link(obj)
     return obj
 
@@ -102,7 +106,7 @@ def create_point_cloud(name, xyz, rgb_u8, confidence, normals, view_index, colle
     add_attribute(mesh, "wm_confidence", "FLOAT", "POINT", confidence)
     add_attribute(mesh, "wm_normal", "FLOAT_VECTOR", "POINT", normals)
     add_attribute(mesh, "wm_view", "INT", "POINT", view_index)
-    obj = new_object(name, mesh, collection)
+    obj = new_object(name, mesh, collection, "points")
     nodes.add_modifier(obj, nodes.points_group(), {
         "Confidence Threshold": float(confidence.min()) if n else 0.0,
         "Point Radius": 0.5 * estimate_point_spacing(xyz),

@@ -30,8 +30,8 @@ from .points import create_point_cloud
 
 OPENCV_TO_BLENDER_WORLD = np.array([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]])
 ROOT_TAG = "wm_reconstruction"
-_ID_COLLECTIONS = ("objects", "meshes", "cameras", "materials", "node_groups", "images", "movieclips", "actions",
-                   "collections")
+_ID_COLLECTIONS = ("objects", "meshes", "pointclouds", "cameras", "materials", "node_groups", "images", "movieclips",
+                   "actions", "collections")
 
 
 @dataclass
