@@ -33,9 +33,10 @@ def create_gaussians(name, means, scales, quats_wxyz, opacities, sh_dc, collecti
     """A Gaussians object (module docstring), native splats where Blender has them.
 
     means [N, 3]; scales [N, 3] linear sigma; quats_wxyz [N, 4] (normalised here); opacities [N]
-    in [0, 1] (clipped); sh_dc [N, 3] or [N, 1, 3]. Modifier defaults: Opacity Threshold 0,
-    Viewport Density 1 (native) or min(1, VIEWPORT_GAUSSIANS / N), Scale Factor 1 (native: the
-    splats as they are) or 2 (an ellipsoid spanning 2 sigma) and the Gaussian material.
+    in [0, 1] (clipped); sh_dc [N, 3] or [N, 1, 3]. Modifier defaults: Opacity Threshold 0;
+    native: Scale Factor 1 (the splats as they are), Viewport Density 1; instanced: Scale Factor
+    2 (an ellipsoid spanning 2 sigma), Viewport Density min(1, VIEWPORT_GAUSSIANS / N), the
+    Gaussian material.
     """
     check = core.exporters.checked_array
     means = check("means", means, (None, 3))
