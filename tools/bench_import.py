@@ -70,7 +70,8 @@ def timed_ply_import(ply_path):
     """Seconds for the add-on's PLY import and (native splats only) Blender's own, each read +
     build + first depsgraph evaluation in a fresh empty file."""
     times = {}
-    imports = {"gaussians.ply, add-on import (1 M)": lambda: import_gaussian_ply(ply_path, bpy.context.scene.collection)}
+    imports = {"gaussians.ply, add-on import (1 M)":
+               lambda: import_gaussian_ply(ply_path, bpy.context.scene.collection)}
     if compat.NATIVE_GAUSSIAN_SPLATS:
         imports["gaussians.ply, Blender's wm.ply_import (1 M)"] = lambda: bpy.ops.wm.ply_import(filepath=str(ply_path))
     for part, run in imports.items():

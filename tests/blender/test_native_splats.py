@@ -19,8 +19,9 @@ pytestmark = pytest.mark.skipif(not compat.NATIVE_GAUSSIAN_SPLATS, reason="this 
 ULP = 2.4e-7  # float32 rounding: two units in the last place, relative
 
 
-def attributes(obj):
-    return {a.name: (a.data_type, a.domain) for a in obj.data.attributes}
+def attributes(cloud):
+    """{name: (data type, domain)} of a point cloud's attributes."""
+    return {a.name: (a.data_type, a.domain) for a in cloud.attributes}
 
 
 def values(cloud, name):
@@ -59,11 +60,11 @@ def test_matches_blenders_own_ply_import(empty_scene, tmp_path):
     theirs = blender_import(tmp_path / "splats.ply")
     ours = import_gaussian_ply(tmp_path / "splats.ply", empty_scene.collection)
     assert (theirs.type, theirs.data.type) == (ours.type, ours.data.type) == ("POINTCLOUD", "GAUSSIAN_SPLAT")
-    assert attributes(ours) == attributes(theirs) == {
+    assert attributes(ours.data) == attributes(theirs.data) == {
         "position": ("FLOAT_VECTOR", "POINT"), "radiance:base": ("FLOAT4", "POINT"),
         "scale": ("FLOAT_VECTOR", "POINT"), "rotation": ("QUATERNION", "POINT")}
     differences = {}
-    for name in attributes(theirs):
+    for name in attributes(theirs.data):
         a, b = values(theirs.data, name), values(ours.data, name)
         differences[name] = float(np.abs(a - b).max())
         np.testing.assert_allclose(b, a, rtol=ULP, atol=1e-37, err_msg=name)
@@ -116,8 +117,7 @@ def test_modifier_controls_keep_native_splats(empty_scene):
     obj = create_gaussians("Splats", means, scales, quats, opacities, sh_dc, empty_scene.collection)
     md = obj.modifiers[0]
     cloud, keep = evaluated(obj)  # the defaults change nothing
-    assert cloud.type == "GAUSSIAN_SPLAT" and attributes(obj) == {a.name: (a.data_type, a.domain)
-                                                                  for a in cloud.attributes}
+    assert cloud.type == "GAUSSIAN_SPLAT" and attributes(cloud) == attributes(obj.data)
     for name in ("position", "radiance:base", "scale", "rotation"):
         np.testing.assert_array_equal(values(cloud, name), values(obj.data, name))
     for threshold in (0.25, 0.5, 0.9):
@@ -137,7 +137,7 @@ def test_modifier_controls_keep_native_splats(empty_scene):
 def test_native_splats_survive_save_and_reopen(empty_scene, tmp_path):
     obj = create_gaussians("Splats", *random_gaussians(50, np.random.default_rng(4)), empty_scene.collection)
     nodes.set_modifier_input(obj.modifiers[0], "Scale Factor", 1.5)
-    before = {name: values(obj.data, name) for name in attributes(obj)}
+    before = {name: values(obj.data, name) for name in attributes(obj.data)}
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "splats.blend"))
     bpy.ops.wm.read_homefile(use_empty=True)
     bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "splats.blend"))
@@ -167,7 +167,8 @@ def test_export_native_splats_through_transforms(empty_scene, tmp_path):
     turn = np.array(Matrix.Rotation(-np.pi / 2, 3, "X"))
     rotations = [np.array([Quaternion(q).to_matrix() for q in qs]) for qs in (quats, values(back.data, "rotation"))]
     np.testing.assert_allclose(rotations[1], turn @ rotations[0], atol=1e-5)
-    np.testing.assert_allclose(values(back.data, "radiance:base"), np.column_stack([sh_dc, opacities]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(values(back.data, "radiance:base"), np.column_stack([sh_dc, opacities]),
+                               rtol=1e-5, atol=1e-6)
     # Blender's own import exports back unchanged (identity matrix).
     export_gaussian_ply(back, tmp_path / "again.ply")
     a, b = read_gaussians_ply(tmp_path / "world.ply"), read_gaussians_ply(tmp_path / "again.ply")
