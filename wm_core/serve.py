@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import _thread
 import gc
+import io
 import json
 import os
 import queue
@@ -27,7 +28,7 @@ import threading
 from . import cli  # a runtime without the CLI's packages fails here, at start, as the CLI does
 
 
-class _Tagged:
+class _Tagged(io.TextIOBase):
     """A text stream for ``sys.stdout`` during a request: JSON lines go to the protocol with the
     request id, other text to stderr. A vanished reader (broken pipe) is ignored: EOF ends us."""
 
@@ -48,8 +49,8 @@ class _Tagged:
                 print(line, file=sys.stderr, flush=True)
         return len(text)
 
-    def flush(self):
-        pass
+    def fileno(self) -> int:
+        return sys.__stdout__.fileno()  # redirected to stderr
 
 
 def send(protocol, message: dict) -> None:

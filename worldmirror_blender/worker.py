@@ -233,7 +233,8 @@ class ResidentRun(_Run):
     def cancel(self):
         """End the resident worker itself: a stuck run cannot be trusted (the next run starts a new one)."""
         self.cancelled = True
-        self.owner.kill()
+        if self.owner.process is self.process:
+            self.owner.kill()
 
 
 class ResidentWorker:
