@@ -1,7 +1,19 @@
-"""Fixtures for tests that run inside Blender (see run.py): a fresh empty scene per test."""
+"""Fixtures for tests that run inside Blender (see run.py): a fresh empty scene per test. Native
+Gaussian-splat tests exist only for Blenders that have native splats (5.3+): elsewhere their module
+is not collected, and the report header says which path this Blender tests."""
 
 import bpy
 import pytest
+
+from worldmirror_blender import compat
+
+collect_ignore = [] if compat.NATIVE_GAUSSIAN_SPLATS else ["test_native_splats.py"]
+
+
+def pytest_report_header(config):
+    splats = ("native Gaussian splats (test_native_splats.py)" if compat.NATIVE_GAUSSIAN_SPLATS
+              else "no native Gaussian splats: instanced ellipsoids only, test_native_splats.py not collected")
+    return f"Blender {bpy.app.version_string}: {splats}"
 
 
 @pytest.fixture

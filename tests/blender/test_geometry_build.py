@@ -1,9 +1,9 @@
 """Point clouds, Gaussians and depth meshes built in Blender: attributes, live modifier inputs,
 instances, materials, 3DGS PLY round trips and tiny Cycles renders.
 
-The Gaussian tests marked ``instanced`` cover the instanced-ellipsoid path (before Blender 5.3)
-and are skipped where Blender has native splats (test_native_splats.py covers those); the PLY
-round trips run on either representation."""
+The instanced-ellipsoid Gaussian tests ask for that path (``native=False``: the default before
+Blender 5.3, still built on request after), so they run on every version; test_native_splats.py
+covers native splats; the PLY round trips run on the default representation."""
 
 import bpy
 import numpy as np
@@ -18,8 +18,6 @@ from worldmirror_blender.build.gaussians import (SH_C0, create_gaussians, export
 from worldmirror_blender.build.points import create_point_cloud
 
 HAS_GEOMETRY_SET = hasattr(bpy.types.Object, "evaluated_geometry")  # 4.3+
-instanced = pytest.mark.skipif(compat.NATIVE_GAUSSIAN_SPLATS,
-                               reason="this Blender builds native splats (test_native_splats.py)")
 
 
 def srgb_to_linear_reference(c):
@@ -196,11 +194,11 @@ def test_point_material_reads_wm_color(empty_scene):
 
 # --- Gaussians --------------------------------------------------------------------------------
 
-@instanced
 def test_gaussian_attributes(empty_scene):
     rng = np.random.default_rng(3)
     means, scales, quats, opacities, sh_dc = random_gaussians(200, rng)
-    obj = create_gaussians("Splats", means, scales, 3.0 * quats, opacities, sh_dc[:, None, :], empty_scene.collection)
+    obj = create_gaussians("Splats", means, scales, 3.0 * quats, opacities, sh_dc[:, None, :], empty_scene.collection,
+                           native=False)
     mesh = obj.data
     kinds = {a.name: (a.domain, a.data_type) for a in mesh.attributes}
     assert kinds["wm_scale"] == ("POINT", "FLOAT_VECTOR")
@@ -227,13 +225,12 @@ def test_gaussian_attributes(empty_scene):
     assert nodes.get_modifier_input(md, "Material").name == nodes.GAUSSIAN_MATERIAL
 
 
-@instanced
 def test_gaussian_instances_rotate_and_scale(empty_scene):
     rng = np.random.default_rng(4)
     means, scales, quats, opacities, sh_dc = random_gaussians(6, rng)
     means = np.arange(18, dtype=float).reshape(6, 3)  # well apart, to pair instances with inputs
     opacities = np.array([0.05, 0.2, 0.4, 0.6, 0.8, 1.0])
-    obj = create_gaussians("Splats", means, scales, quats, opacities, sh_dc, empty_scene.collection)
+    obj = create_gaussians("Splats", means, scales, quats, opacities, sh_dc, empty_scene.collection, native=False)
     md = obj.modifiers[0]
     quats = quats / np.linalg.norm(quats, axis=1, keepdims=True)
     for factor in (2.0, 3.0):
@@ -252,12 +249,11 @@ def test_gaussian_instances_rotate_and_scale(empty_scene):
     assert len(instance_matrices(obj)) == 0  # viewport only; renders keep them (test_render_splats)
 
 
-@instanced
 def test_gaussian_instances_carry_colour_and_opacity(empty_scene):
     """Realizing the instances (a test-only modifier) shows each instance's wm_color / wm_opacity."""
     rng = np.random.default_rng(5)
     means, scales, quats, opacities, sh_dc = random_gaussians(50, rng)
-    obj = create_gaussians("Splats", means, scales, quats, opacities, sh_dc, empty_scene.collection)
+    obj = create_gaussians("Splats", means, scales, quats, opacities, sh_dc, empty_scene.collection, native=False)
     nodes.set_modifier_input(obj.modifiers[0], "Viewport Density", 1.0)
     realize = bpy.data.node_groups.new("realize", "GeometryNodeTree")
     realize.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
@@ -489,12 +485,11 @@ def test_render_points(empty_scene, tmp_path):
     np.testing.assert_allclose(pixel_at(frame, 0, 1.2), [0, 0, 0, 0], atol=0.02)  # background
 
 
-@instanced
 def test_render_splats_colour_and_opacity(empty_scene, tmp_path):
     srgb = np.array([[1.0, 0.5, 0.0], [1.0, 1.0, 1.0]])
     sh_dc = (srgb - 0.5) / SH_C0
     obj = create_gaussians("Two", [[-1.2, 0, 0], [1.2, 0, 0]], np.full((2, 3), 0.3), [[1, 0, 0, 0]] * 2,
-                           [1.0, 0.1], sh_dc, empty_scene.collection)
+                           [1.0, 0.1], sh_dc, empty_scene.collection, native=False)
     nodes.set_modifier_input(obj.modifiers[0], "Viewport Density", 0.0)  # renders ignore it
     frame = render(empty_scene, tmp_path)
     linear = srgb_to_linear_reference(srgb)
@@ -502,3 +497,14 @@ def test_render_splats_colour_and_opacity(empty_scene, tmp_path):
     # opacity 0.1 over the transparent film: seen once (the back faces are transparent)
     np.testing.assert_allclose(pixel_at(frame, 1.2, 0), [*(0.1 * linear[1]), 0.1], atol=0.02)
     np.testing.assert_allclose(pixel_at(frame, 0, 0), [0, 0, 0, 0], atol=0.02)
+
+
+def test_gaussians_default_to_native_splats_exactly_where_blender_has_them(empty_scene):
+    rng = np.random.default_rng(11)
+    obj = create_gaussians("Default", *random_gaussians(4, rng), empty_scene.collection)
+    native = obj.type == "POINTCLOUD" and obj.data.type == "GAUSSIAN_SPLAT"
+    assert native == compat.NATIVE_GAUSSIAN_SPLATS and obj["wm_kind"] == "gaussians"
+    assert create_gaussians("Instanced", *random_gaussians(4, rng), empty_scene.collection, native=False).type == "MESH"
+    if not compat.NATIVE_GAUSSIAN_SPLATS:
+        with pytest.raises(ValueError, match="no native Gaussian splats"):
+            create_gaussians("Native", *random_gaussians(4, rng), empty_scene.collection, native=True)

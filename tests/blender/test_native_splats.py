@@ -1,7 +1,8 @@
 """Native Gaussian splats (Blender 5.3+, compat.NATIVE_GAUSSIAN_SPLATS): our point clouds match what
 Blender's own PLY import makes of the same file, the "WorldMirror Splats" modifier's live
-controls, export through transforms, and a tiny Cycles render. Skipped, as a whole, on Blender
-versions without native splats (the instanced path is tested in test_geometry_build.py)."""
+controls, export through transforms, and a tiny Cycles render. Collected only where Blender has
+native splats (conftest.py; the report header says so); the instanced path and the choice between
+the two are tested in test_geometry_build.py on every version."""
 
 import bpy
 import numpy as np
@@ -13,8 +14,6 @@ from wm_core.exporters import read_gaussians_ply, write_gaussians_ply
 from worldmirror_blender import compat
 from worldmirror_blender.build import nodes
 from worldmirror_blender.build.gaussians import SH_C0, create_gaussians, export_gaussian_ply, import_gaussian_ply
-
-pytestmark = pytest.mark.skipif(not compat.NATIVE_GAUSSIAN_SPLATS, reason="this Blender has no native splats")
 
 ULP = 2.4e-7  # float32 rounding: two units in the last place, relative
 

@@ -29,8 +29,9 @@ SH_C0 = 0.28209479177387814
 VIEWPORT_GAUSSIANS = 250_000  # instanced path: the default Viewport Density shows about this many
 
 
-def create_gaussians(name, means, scales, quats_wxyz, opacities, sh_dc, collection):
-    """A Gaussians object (module docstring), native splats where Blender has them.
+def create_gaussians(name, means, scales, quats_wxyz, opacities, sh_dc, collection, native=None):
+    """A Gaussians object (module docstring): native splats where Blender has them (``native``
+    None), or the representation ``native`` asks for (instanced ellipsoids work on every version).
 
     means [N, 3]; scales [N, 3] linear sigma; quats_wxyz [N, 4] (normalised here); opacities [N]
     in [0, 1] (clipped); sh_dc [N, 3] or [N, 1, 3]. Modifier defaults: Opacity Threshold 0;
@@ -48,7 +49,10 @@ def create_gaussians(name, means, scales, quats_wxyz, opacities, sh_dc, collecti
     norm = np.linalg.norm(quats, axis=1, keepdims=True)
     if (norm == 0).any():
         raise ValueError("quats_wxyz: zero quaternion")
-    build = _native_splats if compat.NATIVE_GAUSSIAN_SPLATS else _instanced_splats
+    if native and not compat.NATIVE_GAUSSIAN_SPLATS:
+        raise ValueError("this Blender has no native Gaussian splats (5.3 and later do)")
+    native = compat.NATIVE_GAUSSIAN_SPLATS if native is None else native
+    build = _native_splats if native else _instanced_splats
     return build(name, means, scales, quats / norm, opacities, sh_dc, collection)
 
 
