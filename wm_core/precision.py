@@ -2,9 +2,9 @@
 
 Precisions: "fp32" (the reference path, equal to the official outputs) and "bf16" (the fast path,
 see ``WorldMirror.set_precision``); "auto" picks bf16 only where it is native: a CUDA device that
-supports it, or a CPU with AMX or AVX512-BF16 (elsewhere oneDNN emulates bf16 with fp32 units and
-it runs slower than fp32). An explicit "bf16" runs wherever torch can compute it (it still halves
-the weights' memory), with a one-line note when it is emulated. oneDNN's fused linear + GELU kernel
+supports it, or a CPU with AMX or AVX512-BF16 (elsewhere oneDNN emulates bf16 with fp32 units: the
+full model ran 3.5-4.6x slower than in fp32 on an AVX512 Xeon). An explicit "bf16" runs wherever
+torch can compute it (it still halves the weights' memory), with a one-line note when emulated. oneDNN's fused linear + GELU kernel
 (``layers.mlp.linear_gelu``) is used only where :func:`fused_linear_gelu_runs` saw it run on this
 process's CPU: on an AVX2-only CPU oneDNN cannot create its bf16 primitive and the plain ops run.
 Callers (reconstruct, the CLI, the bench, the worker's runtime report, tests) ask this module.
@@ -78,8 +78,8 @@ def emulation_note(device: torch.device) -> str | None:
     if bf16_is_native(device):
         return None
     what = "this CPU has no AMX or AVX512-BF16" if device.type == "cpu" else f"{device.type} has no native bf16"
-    return (f"bf16 is emulated here ({what}): slower than fp32, but it halves the weights' memory; "
-            "--dtype fp32 (or auto) is faster")
+    return (f"bf16 is emulated here ({what}): several times slower than fp32, but it halves the weights' "
+            "memory; --dtype fp32 (or auto) is faster")
 
 
 def precision_name(model) -> str:
