@@ -175,12 +175,12 @@ def test_bf16_falls_back_to_the_plain_ops_where_the_fused_kernel_cannot_run(tmp_
 
 
 def test_precision_choices_and_the_runtime_report():
-    assert precision.resolve("auto", CPU).name == ("bf16" if precision.bf16_is_native(CPU) else "fp32")
-    assert precision.resolve("fp32", CPU) == precision.Precision("fp32")
-    assert precision.resolve("bf16", CPU).dtype == torch.bfloat16
-    assert (precision.resolve("bf16", CPU).note is None) == precision.bf16_is_native(CPU)
+    assert precision.resolve("auto", CPU) == ("bf16" if precision.bf16_is_native(CPU) else "fp32")
+    assert precision.resolve("fp32", CPU) == "fp32"
+    assert precision.DTYPES[precision.resolve("bf16", CPU)] == torch.bfloat16
+    assert (precision.emulation_note(CPU) is None) == precision.bf16_is_native(CPU)
     with pytest.raises(precision.PrecisionError, match="choose from"):
         precision.resolve("fp16", CPU)
     report = precision.runtime_report()["cpu"]
-    assert report == {"auto": precision.resolve("auto", CPU).name, "bf16_native": precision.bf16_is_native(CPU),
+    assert report == {"auto": precision.resolve("auto", CPU), "bf16_native": precision.bf16_is_native(CPU),
                       "fused_linear_gelu": precision.fused_linear_gelu_runs()}

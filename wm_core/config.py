@@ -256,10 +256,10 @@ def validate_config(cfg: WorldMirrorConfig) -> None:
             raise ConfigError(f"camera head activation {act!r} is not one of 'linear', 'relu', 'exp'")
 
 
-def declared_target_size(model_dir=None) -> int:
-    """The input size a checkpoint folder's ``config.json`` declares (``pipeline.target_size``; the
-    bundled demo model's for None), read without torch; ConfigError if it cannot be read."""
-    file = Path(model_dir or DEFAULT_MODEL_DIR) / "config.json"
+def declared_target_size(model_dir) -> int:
+    """The input size a checkpoint folder's ``config.json`` declares (``pipeline.target_size``),
+    read without torch; ConfigError if it cannot be read."""
+    file = Path(model_dir) / "config.json"
     try:
         config = json.loads(file.read_text())
     except (OSError, ValueError) as e:

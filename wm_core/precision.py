@@ -4,16 +4,16 @@ Precisions: "fp32" (the reference path, equal to the official outputs) and "bf16
 see ``WorldMirror.set_precision``); "auto" picks bf16 only where it is native: a CUDA device that
 supports it, or a CPU with AMX or AVX512-BF16 (elsewhere oneDNN emulates bf16 with fp32 units: the
 full model ran 3.5-4.6x slower than in fp32 on an AVX512 Xeon). An explicit "bf16" runs wherever
-torch can compute it (it still halves the weights' memory), with a one-line note when emulated. oneDNN's fused linear + GELU kernel
-(``layers.mlp.linear_gelu``) is used only where :func:`fused_linear_gelu_runs` saw it run on this
-process's CPU: on an AVX2-only CPU oneDNN cannot create its bf16 primitive and the plain ops run.
+torch can compute it (it still halves the weights' memory), with a one-line note when emulated
+(:func:`emulation_note`). oneDNN's fused linear + GELU kernel (``layers.mlp.linear_gelu``) is used
+only where :func:`fused_linear_gelu_runs` saw it run on this process's CPU: on an AVX2-only CPU
+oneDNN cannot create its bf16 primitive and the plain ops run.
 Callers (reconstruct, the CLI, the bench, the worker's runtime report, tests) ask this module.
 """
 
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
 
 import torch
 
@@ -23,19 +23,6 @@ CHOICES = ("auto", *DTYPES)
 
 class PrecisionError(ValueError):
     """A precision name that is not one of :data:`CHOICES`."""
-
-
-@dataclass(frozen=True)
-class Precision:
-    """The precision a run will use: ``name`` ("fp32" | "bf16"), its torch ``dtype``, and ``note``:
-    one line for the user when bf16 is emulated on this device (else None)."""
-
-    name: str
-    note: str | None = None
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return DTYPES[self.name]
 
 
 def bf16_is_native(device: torch.device) -> bool:
@@ -64,13 +51,14 @@ def fused_linear_gelu_runs() -> bool:
     return bool(torch.allclose(out.float(), torch.full((2, 8), 16.0)))  # GELU(16) == 16 in bf16
 
 
-def resolve(requested: str, device: torch.device) -> Precision:
-    """The precision a run on ``device`` uses for ``requested`` ("auto", "fp32" or "bf16")."""
+def resolve(requested: str, device: torch.device) -> str:
+    """The precision ("fp32" | "bf16"; its torch dtype is ``DTYPES[name]``) a run on ``device`` uses
+    for ``requested`` ("auto", "fp32" or "bf16")."""
     if requested not in CHOICES:
         raise PrecisionError(f"precision {requested!r} is not available; choose from {list(CHOICES)}")
     if requested == "auto":
-        return Precision("bf16" if bf16_is_native(device) else "fp32")
-    return Precision(requested, emulation_note(device) if requested == "bf16" else None)
+        return "bf16" if bf16_is_native(device) else "fp32"
+    return requested
 
 
 def emulation_note(device: torch.device) -> str | None:
@@ -90,6 +78,9 @@ def precision_name(model) -> str:
 def runtime_report() -> dict:
     """What "auto" picks on each device here, and whether bf16 is native and the fused kernel runs
     (JSON-ready; the add-on's runtime check shows it and quotes the estimate for it)."""
-    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
-    return {d: {"auto": resolve("auto", torch.device(d)).name, "bf16_native": bf16_is_native(torch.device(d)),
-                **({"fused_linear_gelu": fused_linear_gelu_runs()} if d == "cpu" else {})} for d in devices}
+    report = {}
+    for name in ["cpu"] + (["cuda"] if torch.cuda.is_available() else []):
+        device = torch.device(name)
+        report[name] = {"auto": resolve("auto", device), "bf16_native": bf16_is_native(device)}
+    report["cpu"]["fused_linear_gelu"] = fused_linear_gelu_runs()
+    return report

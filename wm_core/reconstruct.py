@@ -21,7 +21,7 @@ from .geometry import K_from_model, K_to_model, Similarity, c2w_from_camera_para
 from .heads.gaussian_head import voxel_merge
 from .inputs import Priors, PriorError, load_priors, load_views
 from .memory import GIB, check_fits, head_chunk
-from .precision import PrecisionError, emulation_note, precision_name, resolve as resolve_precision
+from .precision import DTYPES, PrecisionError, emulation_note, precision_name, resolve as resolve_precision
 from .preprocess import inside_image, processed_size, resample_depth, resample_image, view_transform
 from .reconstruction import Reconstruction
 from .weights import load_pretrained
@@ -53,10 +53,10 @@ def get_model(model, device: torch.device, dtype: str):
     if isinstance(model, torch.nn.Module):
         return model.to(device)
     precision = resolve_precision(dtype, device)
-    key = (str(model), str(device), precision.name)
+    key = (str(model), str(device), precision)
     if key not in _MODEL_CACHE:
         _MODEL_CACHE.clear()  # keep one model resident
-        _MODEL_CACHE[key] = load_pretrained(model, device=device, dtype=precision.dtype)
+        _MODEL_CACHE[key] = load_pretrained(model, device=device, dtype=DTYPES[precision])
     return _MODEL_CACHE[key]
 
 

@@ -161,17 +161,17 @@ def model_input_size(prefs) -> int | None:
     worker uses; None where it cannot be known here (a hub id, an unreadable folder)."""
     if prefs.model_source == "HUB":
         return None
-    folder = Path(bpy.path.abspath(prefs.checkpoint_path)) if prefs.model_source == "CHECKPOINT" else None
-    config = (folder or config_module.DEFAULT_MODEL_DIR) / "config.json"
+    folder = (Path(bpy.path.abspath(prefs.checkpoint_path)) if prefs.model_source == "CHECKPOINT"
+              else config_module.DEFAULT_MODEL_DIR)
     try:
-        return _declared_size(str(folder or ""), config.stat().st_mtime_ns)
+        return _declared_size(folder, (folder / "config.json").stat().st_mtime_ns)
     except (OSError, config_module.ConfigError):
         return None
 
 
 @functools.lru_cache(maxsize=8)
-def _declared_size(folder: str, mtime_ns: int) -> int:  # the panel redraws often: read each config once
-    return config_module.declared_target_size(folder or None)
+def _declared_size(folder: Path, mtime_ns: int) -> int:  # the panel redraws often: read each config once
+    return config_module.declared_target_size(folder)
 
 
 def resolved_precision(prefs) -> tuple[str | None, bool]:
@@ -196,14 +196,14 @@ def estimate(num_views: int, prefs) -> str:
     run (:func:`resolved_precision`), from ``python -m wm_core bench`` on an AMX Xeon (518x378:
     bf16 3.8 / 6.6 / 14.8 / 36 s and 3.1 / 3.4 / 4.0 / 4.7 GiB for 1 / 2 / 4 / 8 views; fp32 14.0 /
     25.9 / 59.9 / 133 s and 6.0 / 6.1 / 6.7 / 8.1 GiB). Emulated bf16 (no AMX / AVX512-BF16) is about
-4x slower than fp32 (bench on an AVX512 Xeon: 1 / 2 views 50.9 / 122 s against 14.7 / 26.4 s)."""
+    4x slower than fp32 (bench on an AVX512 Xeon: 1 / 2 views 50.9 / 122 s against 14.7 / 26.4 s)."""
     fp32 = (14 * num_views ** 1.08, 5.6 + 0.3 * num_views)
     bf16 = (3.7 * num_views ** 1.1, 2.95 + 0.22 * num_views)
     precision, emulated = resolved_precision(prefs)
     if precision is None:
         return (f"~{bf16[0]:.0f}-{fp32[0]:.0f} s on a 2-core CPU (full model, Auto: bf16 or fp32, Test runtime "
                 f"tells), ~{bf16[1]:.1f}-{fp32[1]:.1f} GB RAM")
-    if emulated:  # measured on an AVX512 Xeon without BF16: 3.5x (1 view) to 4.6x (2 views) the fp32 time
+    if emulated:
         return f"~{4 * fp32[0]:.0f} s on a 2-core CPU (full model, bf16 emulated: ~4x fp32), ~{bf16[1]:.1f} GB RAM"
     seconds, memory = fp32 if precision == "fp32" else bf16
     return f"~{seconds:.0f} s on a 2-core CPU (full model, {precision}), ~{memory:.1f} GB RAM"
