@@ -119,7 +119,7 @@ def test_missing_checkpoint_path_is_named(tmp_path):
     missing = tmp_path / "nope" / "model.safetensors"
     with pytest.raises(wm_core.CheckpointError, match=f"{missing}: checkpoint file does not exist"):
         wm_core.load_weights(wm_core.build_model(fixture_config()), missing)
-    with pytest.raises(wm_core.CheckpointError, match="no such file or directory"):
+    with pytest.raises(wm_core.CheckpointError, match="no such folder"):
         wm_core.load_pretrained(tmp_path / "nope")
 
 

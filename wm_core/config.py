@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -156,6 +157,53 @@ _SECTIONS = {
 _OFFICIAL_KWARGS = {f.name for f in dataclasses.fields(WorldMirrorConfig)} - set(_SECTIONS)
 
 
+# Bounds of the whole-number fields (counts and sizes): values outside are refused, naming the key.
+_INT_BOUNDS = {
+    "depth": (1, 256), "num_heads": (1, 256), "num_register_tokens": (0, 64), "trunk_depth": (0, 64),
+    "num_iterations": (1, 64), "frames_chunk_size": (1, 1024), "sh_degree": (0, 4),
+    "img_size": (14, 8192), "patch_size": (1, 64), "embed_dim": (1, 16384), "gs_dim": (8, 16384),
+    "features": (8, 16384), "hidden_features": (1, 16384), "target_size": (14, 4088), "feature_dim": (8, 16384),
+}
+
+
+def _checked(name: str, declared: str, default, value, where: str):
+    """``value`` converted to the field's declared type, or ConfigError naming ``where.name``."""
+    key = f"{where}.{name}"
+
+    def fail(expected: str):
+        raise ConfigError(f"{key} must be {expected}, got {value!r} ({type(value).__name__})")
+
+    if declared.endswith("| None") and value is None:
+        return None
+    kind = declared.split("|")[0].strip()
+    if kind == "bool":
+        if not isinstance(value, bool):
+            fail("true or false (a JSON boolean, not a string)")
+        return value
+    if kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            fail("a whole number")
+        low, high = _INT_BOUNDS.get(name, (0, 1 << 31))
+        if not low <= value <= high:
+            fail(f"between {low} and {high}")
+        return value
+    if kind == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            fail("a finite number")
+        return float(value)
+    if kind == "str":
+        if not isinstance(value, str):
+            fail("a string")
+        return value
+    if kind == "tuple":
+        item = type(default[0]) if default else object  # lists hold what the default holds
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, item) and not isinstance(v, bool)
+                                                           for v in value):
+            fail(f"a list of {'whole numbers' if item is int else 'strings'}")
+        return tuple(value)
+    return value  # nested sections are checked by their own _section
+
+
 def _section(cls, values: Mapping[str, Any], where: str, defaults=None):
     if not isinstance(values, Mapping):
         raise ConfigError(f"{where} must be a mapping, got {type(values).__name__}")
@@ -164,7 +212,7 @@ def _section(cls, values: Mapping[str, Any], where: str, defaults=None):
     if unknown:
         raise ConfigError(f"unknown key(s) {unknown} in {where}; known keys: {sorted(known)}")
     base = defaults or cls()
-    converted = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    converted = {k: _checked(k, str(known[k].type), getattr(base, k), v, where) for k, v in values.items()}
     return dataclasses.replace(base, **converted)
 
 

@@ -8,6 +8,7 @@ mask window (SPEC ODDITY-A7); here the window is the same for normals and mask.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -26,10 +27,12 @@ class FilterOptions:
     min_depth: float = 0.0  # in model units (before any scale alignment)
 
     def __post_init__(self):
-        if not 0 <= self.confidence_percentile < 100:
+        if not 0 <= self.confidence_percentile < 100:  # False for NaN too
             raise ValueError(f"confidence percentile must be in [0, 100), got {self.confidence_percentile}")
-        if self.min_depth < 0 or self.depth_edge_threshold <= 0 or self.normal_edge_threshold_deg <= 0:
-            raise ValueError("min depth must be >= 0 and edge thresholds > 0")
+        for name, value, low in (("min depth", self.min_depth, 0.0), ("depth edge threshold", self.depth_edge_threshold,
+                                 None), ("normal edge threshold", self.normal_edge_threshold_deg, None)):
+            if not math.isfinite(value) or (value < low if low is not None else value <= 0):
+                raise ValueError(f"{name} must be a finite number {'>= 0' if low is not None else '> 0'}, got {value}")
 
 
 def depth_edges(depth: np.ndarray, valid: np.ndarray, threshold: float) -> np.ndarray:

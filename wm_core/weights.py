@@ -10,6 +10,9 @@ Checkpoint layouts accepted by :func:`load_weights` and :func:`load_pretrained`:
 from __future__ import annotations
 
 import json
+import math
+import os
+import re
 from pathlib import Path
 
 import torch
@@ -132,6 +135,12 @@ def load_weights(model: torch.nn.Module, path) -> torch.nn.Module:
     return model
 
 
+def stored_parameters(path) -> int:
+    """The number of values a checkpoint (file or folder) stores, from its headers (nothing is read)."""
+    handles, where = _tensor_index(Path(path))
+    return sum(math.prod(handles[f].get_slice(name).get_shape()) for name, f in where.items())
+
+
 def read_tensors(path, names) -> dict:
     """The named tensors of a checkpoint (file, folder or sharded folder) exactly as stored."""
     handles, where = _tensor_index(Path(path))
@@ -146,7 +155,7 @@ def verify_checkpoint(directory) -> int:
     and shape fits. Returns the number of parameters; raises CheckpointError otherwise."""
     directory = Path(directory)
     try:
-        model = build_model(_read_config(directory), device="meta")
+        model = build_model(read_config(directory), device="meta")
     except ConfigError as e:
         raise CheckpointError(f"{directory / 'config.json'}: {e}") from None
     _checked_handles(model, directory)
@@ -164,7 +173,9 @@ def save_pretrained(model: WorldMirror, directory, dtype=None) -> Path:
     return directory
 
 
-def _read_config(directory: Path) -> dict:
+def read_config(directory) -> dict:
+    """A checkpoint folder's ``config.json`` as a dict; CheckpointError naming the file otherwise."""
+    directory = Path(directory)
     file = directory / "config.json"
     if not file.is_file():
         raise CheckpointError(f"{directory}: no config.json; a model directory holds {' + '.join(CHECKPOINT_FILES)}")
@@ -174,7 +185,29 @@ def _read_config(directory: Path) -> dict:
         raise CheckpointError(f"{file}: not valid JSON ({e})") from None
 
 
-def _download(repo_id: str) -> Path:
+HUB_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*")
+
+
+def model_folder(name_or_path, offline: bool = False) -> Path:
+    """The local folder for ``--model``: an existing path as is, else a Hugging Face id, fetched only
+    when it is unmistakably one: ``owner/name`` with neither it nor ``owner`` existing here (so a
+    mistyped local path such as ``mymodels/worldmirror`` beside a ``mymodels`` folder is "no such
+    folder", and never reaches the network). ``offline`` (or ``HF_HUB_OFFLINE=1``) uses the local
+    Hugging Face cache only."""
+    text = str(name_or_path)
+    path = Path(text).expanduser()
+    if path.exists():
+        return path
+    owner = Path(text.split("/")[0]).expanduser()
+    if not HUB_ID.fullmatch(text) or owner.exists():
+        nearest = next((p for p in path.parents if p.is_dir()), Path("."))
+        near = f"; the nearest existing folder is {nearest}" if nearest != Path(".") else ""
+        raise CheckpointError(f"{text}: no such folder{near} (a model is a folder with {' + '.join(CHECKPOINT_FILES)}"
+                              ", or a Hugging Face id owner/name)")
+    return _download(text, offline or os.environ.get("HF_HUB_OFFLINE", "") not in ("", "0"))
+
+
+def _download(repo_id: str, offline: bool) -> Path:
     instructions = (
         f"put {' and '.join(CHECKPOINT_FILES)} from https://huggingface.co/{repo_id} into one directory "
         "and pass that directory's path"
@@ -182,37 +215,37 @@ def _download(repo_id: str) -> Path:
     try:
         from huggingface_hub import snapshot_download
     except ImportError:
-        raise CheckpointError(f"{repo_id!r} is not a local path and huggingface_hub is not installed; "
+        raise CheckpointError(f"{repo_id!r} is no local folder and huggingface_hub is not installed; "
                               f"{instructions}") from None
     try:
-        return Path(snapshot_download(repo_id, allow_patterns=["config.json", "*.safetensors", "*.safetensors.index.json"]))
+        return Path(snapshot_download(repo_id, local_files_only=offline,
+                                      allow_patterns=["config.json", "*.safetensors", "*.safetensors.index.json"]))
     except Exception as e:  # offline, unknown repo, gated, ...: the hub raises many types
+        if offline:
+            raise CheckpointError(f"{repo_id!r} is no local folder and not in the local Hugging Face cache, and "
+                                  f"downloads are off (--offline / HF_HUB_OFFLINE); {instructions}") from None
         raise CheckpointError(f"could not download {repo_id!r} ({type(e).__name__}: {e}); {instructions}") from None
 
 
-def load_pretrained(name_or_path=None, device="cpu", dtype=torch.float32) -> WorldMirror:
-    """Build and load a model from a HuggingFace-layout directory (``config.json`` + weights) or a hub id;
-    ``None`` loads the bundled default model (a small demo model: see ``DEFAULT_MODEL_NOTE``).
+def load_pretrained(name_or_path=None, device="cpu", dtype=torch.float32, offline: bool = False) -> WorldMirror:
+    """Build and load a model from a HuggingFace-layout directory (``config.json`` + weights) or a hub id
+    (:func:`model_folder`; ``offline``: the local cache only); ``None`` loads the bundled default model
+    (a small demo model: see ``DEFAULT_MODEL_NOTE``).
 
     ``config.json`` may hold the official flat constructor kwargs or the fixture form
-    (``worldmirror``/``overrides``). A hub id is fetched with ``huggingface_hub`` only when it is
-    installed and online; otherwise the error says which files to put where.
+    (``worldmirror``/``overrides``).
     """
     if name_or_path is None:
         if not (DEFAULT_MODEL_DIR / "model.safetensors").is_file():
             raise CheckpointError(f"{DEFAULT_MODEL_DIR}: the bundled default model is missing; recreate it with "
                                   "tools/train_default.sh or pass a checkpoint folder")
         name_or_path = DEFAULT_MODEL_DIR
-    path = Path(name_or_path).expanduser()
-    if not path.exists():
-        if str(name_or_path).count("/") != 1 or str(name_or_path).startswith((".", "/", "~")):
-            raise CheckpointError(f"{name_or_path}: no such file or directory")
-        path = _download(str(name_or_path))
+    path = model_folder(name_or_path, offline)
     if path.is_file():
         raise CheckpointError(f"{path}: load_pretrained needs a directory with {' + '.join(CHECKPOINT_FILES)}; "
                               "to load a bare .safetensors file use build_model + load_weights")
     try:
-        model = build_model(_read_config(path), device="meta", dtype=dtype)
+        model = build_model(read_config(path), device="meta", dtype=dtype)
     except ConfigError as e:
         raise CheckpointError(f"{path / 'config.json'}: {e}") from None
     load_weights(model, path)
