@@ -16,24 +16,19 @@ Folder layout (``formats`` picks the optional parts; ``result.npz``/``result.jso
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from .exporters import write_cameras_json, write_colmap, write_gaussians_ply, write_points_ply
+from .formats import colmap_image_names, output_stems
 from .imageio import write_depth_png16, write_normals_png
 from .reconstruction import Reconstruction
 
 FORMATS = ("points", "gaussians", "cameras", "colmap", "colmap-text", "depth", "normals")
 DEFAULT_FORMATS = tuple(f for f in FORMATS if f != "colmap-text")  # COLMAP text only when asked
 COLMAP_POINTS = 300_000  # default point budget of the COLMAP model (what 3DGS trainers start from)
-
-
-def _stems(names: list) -> list:
-    stems = [Path(n).stem for n in names]
-    return stems if len(set(stems)) == len(stems) else [n.replace(".", "_") for n in names]
 
 
 def write_outputs(recon: Reconstruction, directory: Path, formats=DEFAULT_FORMATS, original_images=None,
@@ -62,13 +57,13 @@ def write_outputs(recon: Reconstruction, directory: Path, formats=DEFAULT_FORMAT
     if "cameras" in formats:
         write_cameras_json(directory / "cameras.json", recon.names, sizes, recon.K, recon.c2w, recon.frame)
         files["cameras"] = "cameras.json"
-    stems = _stems(recon.names)
+    stems = output_stems(recon.names)
     if "colmap" in formats or "colmap-text" in formats:
         if original_images is None:
             raise ValueError("the COLMAP export needs the original images")
         image_dir = directory / "colmap" / "images"
         image_dir.mkdir(parents=True, exist_ok=True)
-        colmap_names = [re.sub(r"\s", "_", s) + ".png" for s in stems]  # COLMAP's text format splits on spaces
+        colmap_names = colmap_image_names(recon.names)
         for name, image in zip(colmap_names, original_images):
             bgr = np.round(np.clip(image, 0, 1)[..., ::-1] * 255).astype(np.uint8)
             if not cv2.imwrite(str(image_dir / name), bgr):
