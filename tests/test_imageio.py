@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from PIL import Image, ImageOps
 
-from wm_core import imageio  # enables OpenCV's EXR codec (before the first EXR use, which is all it needs)
+from wm_core import formats, imageio  # enables OpenCV's EXR codec (before the first EXR use, which is all it needs)
 from wm_core.imageio import InputFileError
 
 RNG = np.random.default_rng(0)
@@ -280,7 +280,34 @@ def test_not_an_image(tmp_path):
         imageio.read_image(tmp_path / "x.gif")
 
 
-# ---------------------------------------------------------------- list_image_files
+# ---------------------------------------------------------------- image_size
+
+@pytest.mark.parametrize("orientation", [1, 3, 6, 8])
+def test_image_size_as_displayed(tmp_path, orientation):
+    Image.fromarray(_rgb8(6, 10)).save(tmp_path / "o.jpg", exif=_exif(orientation))
+    Image.fromarray(_rgb8(6, 10)).save(tmp_path / "o.tif", tiffinfo={274: orientation})
+    expected = (10, 6) if orientation < 5 else (6, 10)
+    for name in ("o.jpg", "o.tif"):
+        assert imageio.image_size(tmp_path / name) == expected
+        assert imageio.read_image(tmp_path / name).shape[1::-1] == expected
+    assert cv2.imwrite(str(tmp_path / "x.exr"), np.zeros((7, 9, 3), np.float32))
+    assert imageio.image_size(tmp_path / "x.exr") == (9, 7)
+
+
+def test_image_size_does_not_decode(tmp_path):
+    path = _write_1bit_png(tmp_path / "big.png", 12000, 12000)  # 144M pixels: under the limit
+    tracemalloc.start()
+    try:
+        size = imageio.image_size(path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert size == (12000, 12000) and peak < 50e6  # decoded it would be 144 MB as 8-bit, 1.7 GB as float RGB
+    with pytest.raises(InputFileError, match=r"huge\.png.*20000x20000"):
+        imageio.image_size(_write_1bit_png(tmp_path / "huge.png", 20000, 20000))
+
+
+# ---------------------------------------------------------------- list_folder (the rule itself: tests/test_inputs_hostile.py)
 
 def test_natural_key():
     names = ["frame10.png", "frame2.png", "Frame3.png", "frame02.png", "frame1.png", "a.png"]
@@ -288,28 +315,34 @@ def test_natural_key():
         "a.png", "frame1.png", "frame02.png", "frame2.png", "Frame3.png", "frame10.png"]
 
 
-def test_list_image_files(tmp_path):
+def test_list_folder_of_images(tmp_path):
     for name in ("frame10.PNG", "frame2.jpg", "frame1.exr", "img.TIF", ".hidden.txt", "Thumbs.db"):
         (tmp_path / name).write_bytes(b"x")
     (tmp_path / "sub").mkdir()
     (tmp_path / "sub" / "notes.txt").write_text("ignored")
-    assert [p.name for p in imageio.list_image_files(tmp_path)] == ["frame1.exr", "frame2.jpg", "frame10.PNG",
-                                                                    "img.TIF"]
+    listed = formats.list_folder(tmp_path, imageio.IMAGE_SUFFIXES, "image")
+    assert [p.name for p in listed] == ["frame1.exr", "frame2.jpg", "frame10.PNG", "img.TIF"]
     (tmp_path / "notes.txt").write_text("x")
     with pytest.raises(InputFileError) as err:
-        imageio.list_image_files(tmp_path)
+        formats.list_folder(tmp_path, imageio.IMAGE_SUFFIXES, "image")
     assert str(tmp_path / "notes.txt") in str(err.value) and ".png" in str(err.value)
+    assert "move or remove this file" in str(err.value)
 
 
-def test_list_image_files_empty(tmp_path):
+def test_list_folder_empty(tmp_path):
     (tmp_path / ".DS_Store").write_bytes(b"x")
     with pytest.raises(InputFileError, match=f"^no images in {tmp_path}"):
-        imageio.list_image_files(tmp_path)
+        formats.list_folder(tmp_path, imageio.IMAGE_SUFFIXES, "image")
     with pytest.raises(InputFileError, match="not a folder"):
-        imageio.list_image_files(tmp_path / "missing")
+        formats.list_folder(tmp_path / "missing", imageio.IMAGE_SUFFIXES, "image")
 
 
-# ---------------------------------------------------------------- read_video_frames
+def test_input_file_error_is_one_type():
+    """The add-on catches formats.InputFileError; imageio (and inputs) raise that very class."""
+    assert imageio.InputFileError is formats.InputFileError
+
+
+# ---------------------------------------------------------------- video: video_info, select_video_frames, read_video_frames
 
 def _write_video(path, n, fps=30.0, fourcc="MJPG"):
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, (32, 24))
@@ -320,32 +353,53 @@ def _write_video(path, n, fps=30.0, fourcc="MJPG"):
     return path
 
 
+def _read(path, fps=None, max_frames=None, frames=None):
+    """[(index, RGB)] as the engine picks and decodes them: video_info -> select_video_frames -> read_video_frames."""
+    count, source_fps, _, _ = imageio.video_info(path)
+    indices = imageio.select_video_frames(count, source_fps, fps, max_frames, frames)
+    return list(zip(indices, imageio.read_video_frames(path, indices)))
+
+
 def _indices(frames):
-    """Frame index from each frame's name, checked against the index encoded in its green level."""
-    out = []
-    for name, rgb in frames:
+    """Frame indices, each checked against the index encoded in its frame's green level."""
+    for index, rgb in frames:
         assert rgb.dtype == np.float32 and rgb.shape == (24, 32, 3)
         assert abs(rgb[..., 0].mean() - 200 / 255) < 0.03 and rgb[..., 2].mean() < 0.03  # RGB order
-        index = int(name[len("frame_"):-len(".png")])
-        assert name == f"frame_{index:06d}.png" and round(rgb[..., 1].mean() * 255 / 8) == index
-        out.append(index)
-    return out
+        assert round(rgb[..., 1].mean() * 255 / 8) == index
+    return [index for index, _ in frames]
 
 
 def test_video_all_frames_and_sampling(tmp_path):
     path = _write_video(tmp_path / "v.avi", 30)
-    assert _indices(imageio.read_video_frames(path)) == list(range(30))
-    assert _indices(imageio.read_video_frames(path, fps=10)) == list(range(0, 30, 3))
-    assert _indices(imageio.read_video_frames(path, fps=7)) == list(range(0, 30, 4))  # round(30 / 7) = 4
-    assert _indices(imageio.read_video_frames(path, fps=60)) == list(range(30))
-    assert _indices(imageio.read_video_frames(path, max_frames=4)) == [0, 10, 19, 29]
-    assert _indices(imageio.read_video_frames(path, fps=10, max_frames=4)) == [0, 9, 18, 27]
-    assert _indices(imageio.read_video_frames(path, max_frames=100)) == list(range(30))
+    assert imageio.video_info(path) == (30, 30.0, 32, 24)
+    assert _indices(_read(path)) == list(range(30))
+    assert _indices(_read(path, fps=10)) == list(range(0, 30, 3))
+    assert _indices(_read(path, fps=7)) == list(range(0, 30, 4))  # round(30 / 7) = 4
+    assert _indices(_read(path, fps=60)) == list(range(30))
+    assert _indices(_read(path, max_frames=4)) == [0, 10, 19, 29]
+    assert _indices(_read(path, fps=10, max_frames=4)) == [0, 9, 18, 27]
+    assert _indices(_read(path, max_frames=100)) == list(range(30))
+    assert _indices(_read(path, frames=range(5, 40, 10))) == [5, 15, 25]  # past the end: left out
+
+
+def test_select_video_frames():
+    assert imageio.select_video_frames(1000, 25.0) == list(range(1000))
+    assert imageio.select_video_frames(10, 0.0, max_frames=3) == [0, 4, 9]  # no frame rate needed
+    assert imageio.select_video_frames(10, 30.0, frames=range(8, 20), max_frames=5) == [8, 9]
+    assert imageio.select_video_frames(10, 30.0, frames=range(10, 20)) == []
+    assert imageio.select_video_frames(0, 30.0) == []
+    for bad, what in ((dict(fps=0), "fps must be positive"), (dict(max_frames=0), "max_frames"),
+                      (dict(frames=range(0)), "frames must be"), (dict(frames=range(3), fps=1), "without fps")):
+        with pytest.raises(ValueError, match=what):
+            imageio.select_video_frames(10, 30.0, **bad)
+    with pytest.raises(ValueError, match="frame rate is unknown"):
+        imageio.select_video_frames(10, 0.0, fps=5)
 
 
 def test_video_unknown_frame_count(tmp_path, monkeypatch):
+    """A container without a frame count: video_info counts with grab() and never retrieves a frame."""
     path = _write_video(tmp_path / "v.avi", 30)
-    real = cv2.VideoCapture
+    real, calls = cv2.VideoCapture, {"grab": 0, "retrieve": 0}
 
     class NoCount:
         def __init__(self, *args):
@@ -355,10 +409,13 @@ def test_video_unknown_frame_count(tmp_path, monkeypatch):
             return 0.0 if prop == cv2.CAP_PROP_FRAME_COUNT else self.cap.get(prop)
 
         def __getattr__(self, name):
+            if name in calls:
+                calls[name] += 1
             return getattr(self.cap, name)
 
     monkeypatch.setattr(imageio.cv2, "VideoCapture", NoCount)
-    assert _indices(imageio.read_video_frames(path, fps=10, max_frames=4)) == [0, 9, 18, 27]
+    assert imageio.video_info(path)[0] == 30 and calls == {"grab": 31, "retrieve": 0}
+    assert _indices(_read(path, fps=10, max_frames=4)) == [0, 9, 18, 27]
 
 
 def test_video_known_count_retrieves_only_the_picked_frames(tmp_path, monkeypatch):
@@ -375,38 +432,80 @@ def test_video_known_count_retrieves_only_the_picked_frames(tmp_path, monkeypatc
             return getattr(self.cap, name)
 
     monkeypatch.setattr(imageio.cv2, "VideoCapture", Counting)
-    assert _indices(imageio.read_video_frames(path, max_frames=3)) == [0, 14, 29]
+    assert imageio.video_info(path)[0] == 30 and calls == {"grab": 0, "retrieve": 0}
+    assert _indices(_read(path, max_frames=3)) == [0, 14, 29]
     assert calls == {"grab": 30, "retrieve": 3}
     calls.update(grab=0, retrieve=0)
-    assert _indices(imageio.read_video_frames(path, max_frames=1)) == [0]
+    assert _indices(_read(path, max_frames=1)) == [0]
     assert calls == {"grab": 1, "retrieve": 1}  # stops decoding after the last picked frame
 
 
 @pytest.mark.parametrize("name,fourcc", [("v.mp4", "mp4v"), ("v.MOV", "mp4v"), ("v.mkv", "FFV1")])
 def test_video_containers(tmp_path, name, fourcc):
-    frames = imageio.read_video_frames(_write_video(tmp_path / name, 12, fourcc=fourcc), max_frames=3)
-    assert [n for n, _ in frames] == ["frame_000000.png", "frame_000006.png", "frame_000011.png"]
+    assert _indices(_read(_write_video(tmp_path / name, 12, fourcc=fourcc), max_frames=3)) == [0, 6, 11]
 
 
 def test_video_gif(tmp_path):
     colours = [(255, 0, 0), (0, 255, 0), (0, 0, 255)]
     images = [Image.new("RGB", (8, 6), c) for c in colours]
     images[0].save(tmp_path / "a.gif", save_all=True, append_images=images[1:], duration=100)
-    frames = imageio.read_video_frames(tmp_path / "a.gif")
-    assert [n for n, _ in frames] == [f"frame_{i:06d}.png" for i in range(3)]
+    frames = _read(tmp_path / "a.gif")
+    assert [i for i, _ in frames] == [0, 1, 2]
     for (_, rgb), colour in zip(frames, colours):
         np.testing.assert_allclose(rgb.mean(axis=(0, 1)), np.array(colour) / 255, atol=0.03)
 
 
+def _rotate_mp4(path, degrees):
+    """Set the clockwise display rotation of an mp4's video track (its tkhd matrix, version 0 box)."""
+    data = bytearray(path.read_bytes())
+    matrix = data.index(b"tkhd") + 4 + 24 + 16  # version/flags, times, track id, duration; reserved, layer...
+    cos, sin = {90: (0, 1), 180: (-1, 0), 270: (0, -1)}[degrees]
+    struct.pack_into(">9i", data, matrix, cos << 16, sin << 16, 0, -sin << 16, cos << 16, 0, 0, 0, 1 << 30)
+    path.write_bytes(bytes(data))
+    return path
+
+
+@pytest.mark.parametrize("degrees", [90, 180, 270])
+def test_video_rotation_metadata(tmp_path, degrees):
+    """Frames come as displayed whatever OpenCV's own default (it differs between builds), sized as video_info says."""
+    writer = cv2.VideoWriter(str(tmp_path / "r.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (64, 48))
+    marked = np.zeros((48, 64, 3), np.uint8)
+    marked[:16, :16] = 255  # white top-left block
+    for _ in range(3):
+        writer.write(marked)
+    writer.release()
+    path = _rotate_mp4(tmp_path / "r.mp4", degrees)
+    count, _, width, height = imageio.video_info(path)
+    assert count == 3 and (width, height) == ((48, 64) if degrees != 180 else (64, 48))
+    (frame,) = imageio.read_video_frames(path, [1])
+    assert frame.shape == (height, width, 3)
+    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+    assert cap.get(cv2.CAP_PROP_ORIENTATION_META) == degrees
+    cap.set(cv2.CAP_PROP_ORIENTATION_AUTO, 1)  # OpenCV's own rotation, for comparison
+    cap.grab()
+    ok, bgr = cap.read()
+    cap.release()
+    np.testing.assert_allclose(frame, bgr[..., ::-1] / 255, atol=1e-6)
+    corner = {90: (0, -1), 180: (-1, -1), 270: (-1, 0)}[degrees]  # where the top-left block is displayed
+    assert frame[corner].mean() > 0.9 and frame[0, 0].mean() < 0.1
+
+
 def test_video_refusals(tmp_path):
     (tmp_path / "bad.mp4").write_bytes(b"definitely not a video " * 50)
+    for path, what in ((tmp_path / "bad.mp4", "not a readable video"), (tmp_path / "missing.mp4", "no such file"),
+                       (tmp_path / "clip.txt", "unsupported video file type")):
+        for read in (imageio.video_info, lambda p: imageio.read_video_frames(p, [0])):
+            with pytest.raises(InputFileError, match=str(path).replace(".", r"\.") + ".*" + what):
+                read(path)
     empty = _write_video(tmp_path / "empty.avi", 0)
-    for path, what in ((tmp_path / "bad.mp4", "not a readable video"), (empty, "no decodable video frame"),
-                       (tmp_path / "missing.mp4", "no such file"), (tmp_path / "clip.txt", "unsupported")):
-        with pytest.raises(InputFileError, match=str(path).replace(".", r"\.") + ".*" + what):
-            imageio.read_video_frames(path)
-    with pytest.raises(ValueError, match="fps"):
-        imageio.read_video_frames(empty, fps=0)
+    assert imageio.video_info(empty)[0] == 0
+    short = _write_video(tmp_path / "short.avi", 5)
+    for path, index, what in ((empty, 0, "0 decodable frames; expected a video with a decodable frame"),
+                              (short, 7, "5 decodable frames; expected frames 0..4")):
+        with pytest.raises(InputFileError, match=str(path).replace(".", r"\.") + f": frame {index} is past.*{what}"):
+            imageio.read_video_frames(path, [0, index] if index else [0])
+    with pytest.raises(ValueError, match="ascending"):
+        imageio.read_video_frames(short, [3, 1])
 
 
 # ---------------------------------------------------------------- read_depth
@@ -427,10 +526,11 @@ def test_depth_npy(tmp_path):
 
 
 def test_depth_png16_and_exr(tmp_path):
-    cv2.imwrite(str(tmp_path / "d.png"), np.array([[0, 1234], [65535, 7]], np.uint16))
-    np.testing.assert_allclose(imageio.read_depth(tmp_path / "d.png"), [[0, 1.234], [65.535, 0.007]], rtol=1e-6)
-    np.testing.assert_allclose(imageio.read_depth(tmp_path / "d.png", 0.0001), [[0, 0.1234], [6.5535, 0.0007]],
-                               rtol=1e-6)
+    cv2.imwrite(str(tmp_path / "d.png"), np.array([[0, 1234], [65534, 7], [65535, 1]], np.uint16))
+    np.testing.assert_allclose(imageio.read_depth(tmp_path / "d.png"), [[0, 1.234], [65.534, 0.007], [0, 0.001]],
+                               rtol=1e-6)  # 65535: saturated, "no return" -> invalid
+    np.testing.assert_allclose(imageio.read_depth(tmp_path / "d.png", 0.0001),
+                               [[0, 0.1234], [6.5534, 0.0007], [0, 0.0001]], rtol=1e-6)
     d = np.array([[0.0, 1.5, 1e3]], np.float32)
     cv2.imwrite(str(tmp_path / "one.exr"), d)
     cv2.imwrite(str(tmp_path / "rgb.exr"), np.dstack([d * 0 + 9, d * 0 + 9, d]))  # R (last in BGR) holds depth
@@ -466,9 +566,9 @@ def test_write_depth_png16_round_trip(tmp_path):
     depth[RNG.random((20, 30)) < 0.2] = 0
     depth[0, 0], depth[0, 1] = 8.0, 1e-6  # the maximum, and a tiny depth that must stay valid
     scale = imageio.write_depth_png16(tmp_path / "d.png", depth.astype(np.float32))
-    assert scale == pytest.approx(8.0 / 65535)
+    assert scale == pytest.approx(8.0 / 65534)
     raw = cv2.imread(str(tmp_path / "d.png"), cv2.IMREAD_UNCHANGED)
-    assert raw.dtype == np.uint16 and raw.shape == (20, 30) and raw.max() == 65535 and raw[0, 1] == 1
+    assert raw.dtype == np.uint16 and raw.shape == (20, 30) and raw.max() == 65534 and raw[0, 1] == 1  # 65535 unused
     back = imageio.read_depth(tmp_path / "d.png", depth_scale=scale)
     np.testing.assert_array_equal(back > 0, depth > 0)
     big = depth >= scale / 2

@@ -2,6 +2,7 @@
 
 Conventions: images come back as float32 RGB [H, W, 3] in [0, 1], display-referred sRGB, sized as
 displayed (EXIF orientation applied). Depth maps are float32 [h, w] in metres, 0 = invalid.
+Only regular files are opened (os.stat first: a FIFO is never waited on, a device never read).
 Problems with a file raise :class:`InputFileError` naming the file, what is wrong and what was
 expected. Never imports torch or bpy (the Blender add-on uses this module).
 """
@@ -22,18 +23,16 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from PIL import Image, TiffImagePlugin  # noqa: E402
 
-from .formats import DEPTH_SUFFIXES, IMAGE_SUFFIXES, VIDEO_SUFFIXES, natural_key  # noqa: F401 (re-exported)
+from .formats import (DEPTH_SUFFIXES, IMAGE_SUFFIXES, VIDEO_SUFFIXES, InputFileError,  # noqa: F401 (re-exported)
+                      natural_key, regular_file_size)
 
 MAX_IMAGE_PIXELS = 150_000_000
 MAX_IMAGE_SIDE = 32768
+MAX_FILE_BYTES = 1 << 30  # images and depth maps are read whole; videos are streamed
 
 _EXR_MAGIC = b"\x76\x2f\x31\x01"
 _TIFF_MAGICS = (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+")
 _PILLOW_FORMATS = ("PNG", "JPEG", "MPO", "WEBP", "BMP")
-
-
-class InputFileError(ValueError):
-    """An input file is missing, unreadable, damaged, too large or not in an accepted format."""
 
 
 def _check_suffix(path: Path, suffixes: tuple[str, ...], kind: str) -> None:
@@ -42,9 +41,20 @@ def _check_suffix(path: Path, suffixes: tuple[str, ...], kind: str) -> None:
                              f"expected one of {', '.join(suffixes)} (any case)")
 
 
-def _read_bytes(path: Path) -> bytes:
+def _check_file_bytes(path: Path, size: int, kind: str) -> None:
+    if size > MAX_FILE_BYTES:
+        raise InputFileError(f"{path}: {kind} file of {size:,} bytes, over the limit of {MAX_FILE_BYTES:,} bytes "
+                             f"({MAX_FILE_BYTES / 2**30:g} GiB); expected a smaller file")
+
+
+def _read_bytes(path: Path, kind: str) -> bytes:
+    """The bytes of a regular file (checked before opening: never a FIFO or a device) of at most
+    MAX_FILE_BYTES; as many as os.stat gave, even if the file grew since."""
+    size = regular_file_size(path, kind)
+    _check_file_bytes(path, size, kind)
     try:
-        return path.read_bytes()
+        with open(path, "rb") as f:
+            return f.read(size)
     except OSError as e:
         raise InputFileError(f"{path}: cannot read the file ({e.strerror or e}); expected a readable file") from e
 
@@ -213,6 +223,24 @@ _ORIENT = {  # EXIF orientation -> stored array to displayed array
     7: lambda a: a.swapaxes(0, 1)[::-1, ::-1],
     8: lambda a: np.rot90(a, 1),
 }
+_TRANSPOSING = (5, 6, 7, 8)
+
+
+def _image_header(path: Path) -> tuple[bytes, int, int, object, bool]:
+    """(file bytes, then what _inspect finds): every refusal that needs no decoding."""
+    _check_suffix(path, IMAGE_SUFFIXES, "image")
+    data = _read_bytes(path, "image")
+    return (data, *_inspect(path, data))
+
+
+def image_size(path) -> tuple[int, int]:
+    """(width, height) of an image file as displayed (EXIF orientation applied), from its header.
+
+    The file is read (as read_image would) but no pixel is decoded; what read_image refuses before
+    decoding is refused here too.
+    """
+    _, width, height, orientation, _ = _image_header(Path(path))
+    return (height, width) if orientation in _TRANSPOSING else (width, height)
 
 
 def read_image(path) -> np.ndarray:
@@ -223,36 +251,14 @@ def read_image(path) -> np.ndarray:
     and clipped (note: cv2.imwrite stores float RGB TIFF as lossy LogLuv by default). EXR is
     linear scene-referred: non-finite values -> 0, alpha (premultiplied) over white, then clipped to
     [0, 1] and encoded with the sRGB transfer function (IEC 61966-2-1 piecewise curve).
-    Files over MAX_IMAGE_PIXELS pixels or MAX_IMAGE_SIDE per side are refused before decoding.
+    Refused before decoding: anything but a regular file (checked before opening it), files over
+    MAX_FILE_BYTES, images over MAX_IMAGE_PIXELS pixels or MAX_IMAGE_SIDE per side.
     """
     path = Path(path)
-    _check_suffix(path, IMAGE_SUFFIXES, "image")
-    data = _read_bytes(path)
-    width, height, orientation, premultiplied = _inspect(path, data)
+    data, width, height, orientation, premultiplied = _image_header(path)
     rgb = _to_rgb(path, _decode(path, data, width, height), data[:4] == _EXR_MAGIC, premultiplied)
     rgb = _ORIENT.get(orientation, lambda a: a)(rgb)
     return np.ascontiguousarray(rgb, dtype=np.float32)
-
-
-def list_image_files(folder) -> list[Path]:
-    """Images of a folder in natural order (ties: plain name); subfolders, dot-files, Thumbs.db skipped.
-
-    Any other file without an IMAGE_SUFFIXES suffix (any case) is an error, and so is no image at all.
-    """
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise InputFileError(f"{folder}: not a folder; expected a folder of images")
-    images = []
-    for p in sorted(folder.iterdir(), key=lambda p: (natural_key(p.name), p.name)):
-        if p.name.startswith(".") or p.name.lower() == "thumbs.db" or p.is_dir():
-            continue
-        if p.suffix.lower() not in IMAGE_SUFFIXES:
-            raise InputFileError(f"{p}: not a supported image in folder {folder}; expected only images "
-                                 f"({', '.join(IMAGE_SUFFIXES)}, any case): move or remove this file")
-        images.append(p)
-    if not images:
-        raise InputFileError(f"no images in {folder}; expected files ending in {', '.join(IMAGE_SUFFIXES)}")
-    return images
 
 
 def _spread(items: list, n: int) -> list:
@@ -262,58 +268,106 @@ def _spread(items: list, n: int) -> list:
     return [items[i] for i in np.round(np.linspace(0, len(items) - 1, n)).astype(int)]
 
 
-def read_video_frames(path, fps: float | None = None, max_frames: int | None = None,
-                      frames: range | None = None) -> list[tuple[str, np.ndarray]]:
-    """Decode a video -> [("frame_000123.png", RGB float32 [H, W, 3] in [0, 1]), ...].
+_ROTATE = {90: lambda a: np.rot90(a, -1), 180: lambda a: a[::-1, ::-1], 270: lambda a: np.rot90(a, 1)}
 
-    The number is the 0-based index of the frame in the video. ``frames``: exactly these indices
-    (a range: start, stop, step — e.g. a Blender strip's frame range), instead of fps; fps: keep
-    every max(1, round(source_fps / fps))-th frame; max_frames: then at most that many, evenly
-    spread over the whole video (from the container's frame count; when it is unknown, all frames
-    are decoded first). Rotation metadata is applied by OpenCV's FFmpeg backend.
+
+def _open_video(path: Path) -> tuple[cv2.VideoCapture, int]:
+    """(opened capture of a regular video file, clockwise rotation from its metadata: 0, 90, 180 or 270).
+
+    OpenCV's own rotation is switched off (its default differs between builds): frames are rotated here.
+    """
+    _check_suffix(path, VIDEO_SUFFIXES, "video")
+    regular_file_size(path, "video")
+    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+    if not cap.isOpened():
+        cap.release()
+        raise InputFileError(f"{path}: not a readable video; expected one of {', '.join(VIDEO_SUFFIXES)}")
+    cap.set(cv2.CAP_PROP_ORIENTATION_AUTO, 0)
+    rotation = round(cap.get(cv2.CAP_PROP_ORIENTATION_META)) % 360
+    return cap, rotation if rotation in _ROTATE else 0
+
+
+def video_info(path) -> tuple[int, float, int, int]:
+    """(frame_count, fps, width, height) of a video, from its container; no frame is retrieved.
+
+    width, height: of the frames as read_video_frames returns them (rotation metadata applied, so
+    swapped for 90 and 270 degrees); fps: 0 when the container does not say. When the container
+    does not give the frame count, the frames are counted with grab() (FFmpeg demuxes and decodes
+    each one internally, but none is converted or copied out: memory stays at one frame).
+    Frames over MAX_IMAGE_PIXELS pixels or MAX_IMAGE_SIDE per side are refused.
+    """
+    path = Path(path)
+    cap, rotation = _open_video(path)
+    try:
+        count, fps = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), cap.get(cv2.CAP_PROP_FPS)
+        width, height = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        if count <= 0:
+            count = 0
+            while cap.grab():
+                count += 1
+    finally:
+        cap.release()
+    _check_size(path, width, height)
+    if rotation in (90, 270):
+        width, height = height, width
+    return count, fps if fps > 0 else 0.0, width, height
+
+
+def select_video_frames(count: int, source_fps: float, fps: float | None = None, max_frames: int | None = None,
+                        frames: range | None = None) -> list[int]:
+    """The 0-based indices of the frames to read from a video of ``count`` frames at ``source_fps``.
+
+    ``frames``: exactly these indices (a range: start, stop, step — e.g. a Blender strip's frame
+    range), those past the end left out, instead of fps; ``fps``: every max(1, round(source_fps /
+    fps))-th frame; ``max_frames``: then at most that many, evenly spread (first and last included).
+    The one selection rule of planning and decoding; ValueError for invalid arguments.
     """
     if frames is not None and (fps is not None or len(frames) == 0 or frames.start < 0 or frames.step < 1):
         raise ValueError(f"frames must be a non-empty range of indices >= 0 with step >= 1, without fps; got {frames}")
-    path = Path(path)
-    _check_suffix(path, VIDEO_SUFFIXES, "video")
     if fps is not None and not fps > 0:
         raise ValueError(f"fps must be positive, got {fps}")
     if max_frames is not None and max_frames < 1:
         raise ValueError(f"max_frames must be at least 1, got {max_frames}")
-    if not path.is_file():
-        raise InputFileError(f"{path}: no such file; expected a video file")
-    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+    if fps is not None and not source_fps > 0:
+        raise ValueError(f"the video's frame rate is unknown, so it cannot be sampled at {fps} fps; "
+                         f"expected a frame rate in the file, or no fps")
+    if frames is not None:
+        candidates = range(frames.start, min(frames.stop, count), frames.step)
+    else:
+        candidates = range(0, count, 1 if fps is None else max(1, round(source_fps / fps)))
+    return _spread(list(candidates), max_frames) if max_frames else list(candidates)
+
+
+def read_video_frames(path, indices: list[int]) -> list[np.ndarray]:
+    """Decode the frames at these 0-based ``indices`` (ascending, as select_video_frames gives them)
+    -> float32 RGB [H, W, 3] in [0, 1] each, rotation metadata applied (as video_info sizes them).
+
+    Frames are grabbed up to the last index and only the listed ones retrieved; a listed frame that
+    cannot be decoded, or lies past the video's end, is an InputFileError.
+    """
+    path = Path(path)
+    indices = list(indices)
+    if not indices or indices != sorted(set(indices)) or indices[0] < 0:
+        raise ValueError(f"indices must be ascending, distinct and >= 0, got {indices[:10]}")
+    wanted = set(indices)
+    cap, rotation = _open_video(path)
+    rotate = _ROTATE.get(rotation, lambda a: a)
+    decoded, index = [], 0
     try:
-        if not cap.isOpened():
-            raise InputFileError(f"{path}: not a readable video; expected one of {', '.join(VIDEO_SUFFIXES)}")
-        step = 1
-        if fps is not None:
-            source_fps = cap.get(cv2.CAP_PROP_FPS)
-            if not source_fps > 0:
-                raise InputFileError(f"{path}: the video's frame rate is unknown, so it cannot be sampled "
-                                     f"at {fps} fps; expected a frame rate in the file, or pass fps=None")
-            step = max(1, round(source_fps / fps))
-        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-        candidates = frames if frames is not None else range(0, count if count > 0 else 0, step)
-        wanted = frames  # a range: membership is O(1)
-        if max_frames and len(candidates):
-            wanted = set(_spread(candidates, max_frames))
-        last = max(wanted) if wanted else math.inf
-        decoded, index = [], 0
-        while index <= last and cap.grab():
-            if (wanted is None and index % step == 0) or (wanted is not None and index in wanted):
+        while index <= indices[-1] and cap.grab():
+            if index in wanted:
                 ok, bgr = cap.retrieve()
-                if ok:
-                    decoded.append((index, bgr))
+                if not ok:
+                    raise InputFileError(f"{path}: frame {index} cannot be decoded; expected a complete video")
+                decoded.append(np.ascontiguousarray(rotate(bgr[..., ::-1]), dtype=np.float32) / 255)
             index += 1
     finally:
         cap.release()
-    if not decoded:
-        raise InputFileError(f"{path}: no decodable video frame; expected a video with at least one frame"
-                             + (f" in frames {frames.start}..{frames.stop - 1}" if frames is not None else ""))
-    if max_frames:
-        decoded = _spread(decoded, max_frames)
-    return [(f"frame_{i:06d}.png", bgr[..., ::-1].astype(np.float32) / 255) for i, bgr in decoded]
+    if len(decoded) < len(indices):
+        readable = f"frames 0..{index - 1}" if index else "a video with a decodable frame"
+        raise InputFileError(f"{path}: frame {indices[len(decoded)]} is past the end of the video, which has "
+                             f"{index} decodable frames; expected {readable}")
+    return decoded
 
 
 def _validate_depth(path: Path, depth: np.ndarray) -> np.ndarray:
@@ -332,14 +386,17 @@ def read_depth(path, depth_scale: float = 0.001) -> np.ndarray:
     """Read a depth map -> float32 [h, w] in metres, 0 = invalid.
 
     .npy: float arrays as is, integer arrays times depth_scale; 2-D, or 3-D with one channel.
-    .png: single-channel 16-bit, times depth_scale (metres per unit; 0.001 = millimetres); 8-bit refused.
+    .png: single-channel 16-bit, times depth_scale (metres per unit; 0.001 = millimetres); 65535
+    (saturated: the sensors' usual "no return") is taken as 0 = invalid; 8-bit refused.
     .exr: float, the only channel or the R channel. NaN/Inf or negative values are errors.
+    Anything but a regular file, or a file over MAX_FILE_BYTES, is refused before it is opened.
     """
     path = Path(path)
     _check_suffix(path, DEPTH_SUFFIXES, "depth")
     if not (depth_scale > 0 and math.isfinite(depth_scale)):
         raise ValueError(f"depth_scale must be a positive number of metres per unit, got {depth_scale}")
     if path.suffix.lower() == ".npy":
+        _check_file_bytes(path, regular_file_size(path, "depth map"), "depth map")
         try:
             arr = np.load(path, mmap_mode="r", allow_pickle=False)
         except (OSError, ValueError, EOFError) as e:
@@ -352,7 +409,7 @@ def read_depth(path, depth_scale: float = 0.001) -> np.ndarray:
         _check_size(path, arr.shape[1], arr.shape[0])
         depth = np.array(arr, np.float64) * depth_scale if arr.dtype.kind in "iu" else np.array(arr)
         return _validate_depth(path, depth)
-    data = _read_bytes(path)
+    data = _read_bytes(path, "depth map")
     width, height, _, _ = _inspect(path, data)
     img = _decode(path, data, width, height)
     if img.dtype.kind == "f" and img.ndim == 3:
@@ -363,7 +420,7 @@ def read_depth(path, depth_scale: float = 0.001) -> np.ndarray:
     if img.ndim != 2 or img.dtype.kind not in "fu":
         raise InputFileError(f"{path}: {img.dtype} image with shape {img.shape}; expected a single-channel "
                              f"16-bit PNG or a float EXR")
-    return _validate_depth(path, img * depth_scale if img.dtype == np.uint16 else img)
+    return _validate_depth(path, np.where(img == 65535, 0, img) * depth_scale if img.dtype == np.uint16 else img)
 
 
 def _write_png(path, array: np.ndarray) -> None:
@@ -376,8 +433,9 @@ def _write_png(path, array: np.ndarray) -> None:
 def write_depth_png16(path, depth) -> float:
     """Write depth (metres, 0 = invalid, [H, W]) as a 16-bit PNG; returns the scale in metres per unit.
 
-    scale = max depth / 65535, so read_depth(path, depth_scale=scale) gives the depth back to within
-    scale / 2; positive depths below that are stored as 1 unit so that they stay valid.
+    scale = max depth / 65534, so read_depth(path, depth_scale=scale) gives the depth back to within
+    scale / 2; positive depths below that are stored as 1 unit so that they stay valid, and 65535
+    (which read_depth takes as "no return") is never written.
     """
     depth = np.asarray(depth, dtype=np.float64)
     if depth.ndim == 3 and depth.shape[2] == 1:
@@ -385,8 +443,8 @@ def write_depth_png16(path, depth) -> float:
     if depth.ndim != 2 or not np.isfinite(depth).all() or (depth < 0).any():
         raise ValueError(f"depth must be a finite, non-negative [H, W] array, got shape {depth.shape}")
     peak = float(depth.max(initial=0.0))
-    scale = peak / 65535 if peak > 0 else 0.001
-    units = np.where(depth > 0, np.clip(np.rint(depth / scale), 1, 65535), 0).astype(np.uint16)
+    scale = peak / 65534 if peak > 0 else 0.001
+    units = np.where(depth > 0, np.clip(np.rint(depth / scale), 1, 65534), 0).astype(np.uint16)
     _write_png(path, units)
     return scale
 
