@@ -13,6 +13,7 @@ import torch
 import golden
 import wm_core
 from wm_core import precision
+from wm_core.config import parse_config
 from wm_core.memory import MemoryBudgetError, activation_bytes, check_fits, head_chunk
 from wm_core.reconstruct import ReconstructionError, reconstruct
 
@@ -82,26 +83,36 @@ def test_geometry_only_skips_the_gaussians(tiny_model_dir, tmp_path):
 
 
 def test_memory_estimate_is_linear_in_views_and_heads_chunk_to_a_budget():
-    model = wm_core.build_model({}, device="meta", dtype=torch.bfloat16)  # the full-size architecture
-    a, b, c = (activation_bytes(model, n, 378, 518, gaussians=False, chunk=4) for n in (8, 16, 24))
+    cfg = parse_config({})  # the full-size architecture: no weights needed
+    a, b, c = (activation_bytes(cfg, "bf16", n, 378, 518, gaussians=False, chunk=4) for n in (8, 16, 24))
     assert a < b < c and (c - b) == (b - a)  # the same cost per view, whatever the count
-    assert head_chunk(model, 378, 518, 64, budget=2**30) < head_chunk(model, 378, 518, 64, budget=2**33)
-    assert head_chunk(model, 378, 518, 64, budget=1) == 1 and head_chunk(model, 378, 518, 2, budget=2**40) == 2
-    fp32 = wm_core.build_model({}, device="meta")
-    assert activation_bytes(fp32, 16, 378, 518) > activation_bytes(model, 16, 378, 518)
+    assert head_chunk("bf16", 378, 518, 64, budget=2**30) < head_chunk("bf16", 378, 518, 64, budget=2**33)
+    assert head_chunk("bf16", 378, 518, 64, budget=1) == 1 and head_chunk("bf16", 378, 518, 2, budget=2**40) == 2
+    assert activation_bytes(cfg, "fp32", 16, 378, 518) > activation_bytes(cfg, "bf16", 16, 378, 518)
 
 
 def test_memory_guard_names_the_largest_view_count_that_fits(tiny_model_dir):
     model = wm_core.load_pretrained(tiny_model_dir)
-    per_three = activation_bytes(model, 3, 84, 112)
-    check_fits(model, 3, 84, 112, torch.device("cpu"), limit=2 * per_three)  # fits: no error
+    cfg = model.config
+    per_three = activation_bytes(cfg, "fp32", 3, 84, 112)
+    check_fits(cfg, "fp32", 3, 84, 112, torch.device("cpu"), limit=2 * per_three)  # fits: no error
     with pytest.raises(MemoryBudgetError) as e:
-        check_fits(model, 3, 84, 112, torch.device("cpu"), limit=int(activation_bytes(model, 2, 84, 112) / 0.9) + 1)
+        check_fits(cfg, "fp32", 3, 84, 112, torch.device("cpu"),
+                   limit=int(activation_bytes(cfg, "fp32", 2, 84, 112) / 0.9) + 1)
     assert "3 views at 112x84 in fp32" in str(e.value) and "at most 2 views fit" in str(e.value)
     assert "--dtype bf16" in str(e.value)
     with pytest.raises(MemoryBudgetError, match="at most"):  # reconstruct checks before the forward pass
         reconstruct(IMAGES, model=model, target_size=112,
-                    memory_limit_gib=(activation_bytes(model, 2, 84, 112) / 0.9 + 1) / 2**30)
+                    memory_limit_gib=(activation_bytes(cfg, "fp32", 2, 84, 112) / 0.9 + 1) / 2**30)
+
+
+def test_memory_guard_before_loading_counts_the_weights_and_the_decoded_images():
+    cfg = parse_config({})
+    need = activation_bytes(cfg, "fp32", 4, 378, 518)
+    check_fits(cfg, "fp32", 4, 378, 518, torch.device("cpu"), limit=int(2 * need))
+    with pytest.raises(MemoryBudgetError, match=r"with 1\.0 GiB of weights and decoded images"):
+        check_fits(cfg, "fp32", 4, 378, 518, torch.device("cpu"), limit=int(need / 0.9) + 2**28, weights=2**29,
+                   images=2**29)
 
 
 def test_bench_compares_both_precisions_in_one_run(tmp_path, capsys):

@@ -29,7 +29,7 @@ import sys
 import time
 from pathlib import Path
 
-from .precision import DTYPES, bf16_is_native, fused_linear_gelu_runs
+from .precision import DTYPES, bf16_is_native, fused_linear_gelu_runs, precision_name
 
 PRECISIONS = tuple(DTYPES)
 
@@ -107,7 +107,7 @@ def measure(model: str, precision: str, views: int, height: int, width: int, rep
         for i in range(repeats + 1):  # the first forward warms up kernels and allocators
             sync()
             start = time.perf_counter()
-            net({"img": img}, gaussians=gaussians, frames_chunk=head_chunk(net, height, width, views))
+            net({"img": img}, gaussians=gaussians, frames_chunk=head_chunk(precision_name(net), height, width, views))
             sync()
             if i or not repeats:
                 times.append(time.perf_counter() - start)

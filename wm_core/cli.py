@@ -1,22 +1,27 @@
 """``python -m wm_core reconstruct INPUT --out DIR ...``: a reconstruction folder from images.
 
-The output folder is either complete or absent: everything is written into a temporary sibling
-that is renamed at the end. Exit code 0 only on success; errors print one line naming the file or
-value (with ``--json-progress``, as a JSON object ``{"error": ..., "type": ...}``).
+The output folder follows ``outdir.OutputFolder``: complete or absent, replacing only a previous
+result, one run per folder. Every check that needs no decoded pixel runs first (options, output
+folder, inputs from their headers, priors, model configuration, memory). Exit code 0 only on
+success, 130 on Ctrl-C, 128 + N on SIGTERM / SIGHUP (cleaned up like Ctrl-C); errors print one line
+naming the file or value (with ``--json-progress``, as a JSON object ``{"error": ..., "type": ...}``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
+import math
+import signal
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 from .filtering import FilterOptions
 from .output import COLMAP_POINTS, DEFAULT_FORMATS, FORMATS
+from .outdir import OutputFolder
+
+MAX_VIEWS = 1024  # reconstruct.MAX_VIEWS (not imported here: --help must not load torch)
 
 EPILOG = """\
 priors: --cameras gives poses and/or intrinsics per image name (schema of the cameras.json this
@@ -49,18 +54,37 @@ def _count(text: str) -> int:
     return value
 
 
+def _number(low: float, low_included: bool = True, high: float = math.inf, whole: bool = False):
+    """An argparse type: a finite number (a whole one with ``whole``) in the given range."""
+    bound = f"{'>=' if low_included else '>'} {low:g}" + (f" and <= {high:g}" if high < math.inf else "")
+
+    def parse(text: str):
+        try:
+            value = int(text) if whole else float(text)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and (value >= low if low_included else value > low) and value <= high):
+            raise argparse.ArgumentTypeError(f"expected a {'whole' if whole else 'finite'} number {bound}, got {text!r}")
+        return value
+
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m wm_core reconstruct", description=__doc__.splitlines()[0],
                                 epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("input", type=Path, nargs="+", help="a folder of images, image files, or a video file")
     p.add_argument("--out", type=Path, required=True, help="output folder (refused if it exists, see --overwrite)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder (only on success)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace a previous result in --out (only on success; a folder holding anything else is refused)")
     p.add_argument("--model", default=None,
                    help="checkpoint folder (config.json + model.safetensors) or HuggingFace id, e.g. the official "
                         "tencent/HunyuanWorld-Mirror (default: the bundled small demo model)")
+    p.add_argument("--offline", action="store_true",
+                   help="never download: a Hugging Face id only from the local cache (as HF_HUB_OFFLINE=1)")
     p.add_argument("--cameras", type=Path, help="cameras.json with pose and K priors per image name")
     p.add_argument("--depth-dir", type=Path, help="folder of depth priors matched to images by file stem")
-    p.add_argument("--depth-scale", type=float, default=0.001,
+    p.add_argument("--depth-scale", type=_number(0, False), default=0.001,
                    help="metres per unit of integer depth files (default 0.001: millimetres)")
     p.add_argument("--no-poses", action="store_true", help="ignore pose priors from --cameras")
     p.add_argument("--no-intrinsics", action="store_true", help="ignore intrinsics priors from --cameras")
@@ -70,32 +94,33 @@ def build_parser() -> argparse.ArgumentParser:
                    help="K written when intrinsics are given: the given K (default) or the predicted one")
     p.add_argument("--mode", choices=["crop", "pad", "resize"], default="crop",
                    help="fit to the model size: centre crop (official default), white pad, or resize")
-    p.add_argument("--size", type=int, default=None,
+    p.add_argument("--size", type=_number(14, high=4088, whole=True), default=None,
                    help="model input size, a multiple of 14 (default: the size the model declares; 518 for the "
                         "official model, 154 for the bundled demo model)")
-    p.add_argument("--fps", type=float, help="video input: frames per second to sample")
-    p.add_argument("--max-frames", type=int, help="video input: at most this many frames, evenly spread")
+    p.add_argument("--fps", type=_number(0, False), help="video input: frames per second to sample")
+    p.add_argument("--max-frames", type=_number(1, whole=True), help="video input: at most this many frames, evenly spread")
     p.add_argument("--frames", type=_frame_range, metavar="START:STOP[:STEP]",
                    help="video input: exactly these 0-based frame indices (STOP excluded), instead of --fps")
-    p.add_argument("--max-views", type=int, default=64, help="refuse more views than this (default 64)")
+    p.add_argument("--max-views", type=_number(1, high=MAX_VIEWS, whole=True), default=64,
+                   help=f"refuse more views than this (default 64, at most {MAX_VIEWS})")
     p.add_argument("--device", default="cpu", choices=["auto", "cpu", "cuda", "mps"], help="default cpu")
     p.add_argument("--no-gaussians", action="store_true", help="skip the Gaussian branch (less memory and time)")
-    p.add_argument("--memory-limit", type=float, metavar="GIB",
+    p.add_argument("--memory-limit", type=_number(0, False), metavar="GIB",
                    help="refuse runs estimated to need more than this (default: the free memory)")
     p.add_argument("--dtype", default="auto", choices=["auto", "fp32", "bf16"],
                    help="precision: bf16 (fast where native; sensitive layers in fp32), fp32 (the reference path), "
                         "or auto (default: bf16 where the CPU has AMX/AVX512-BF16 or the GPU supports bf16, else "
                         "fp32; elsewhere bf16 is emulated, slower than fp32 but half the weight memory)")
     d = FilterOptions()
-    p.add_argument("--conf-percentile", type=float, default=d.confidence_percentile,
+    p.add_argument("--conf-percentile", type=_number(0, high=99.999), default=d.confidence_percentile,
                    help=f"drop the lowest N %% point confidences per view (default {d.confidence_percentile})")
     p.add_argument("--no-edge-filter", action="store_true", help="keep depth/normal edge pixels")
-    p.add_argument("--depth-edge", type=float, default=d.depth_edge_threshold,
+    p.add_argument("--depth-edge", type=_number(0, False), default=d.depth_edge_threshold,
                    help=f"relative 3x3 depth range of an edge (default {d.depth_edge_threshold})")
-    p.add_argument("--normal-edge", type=float, default=d.normal_edge_threshold_deg,
+    p.add_argument("--normal-edge", type=_number(0, False), default=d.normal_edge_threshold_deg,
                    help=f"normal angle of an edge in degrees (default {d.normal_edge_threshold_deg})")
-    p.add_argument("--min-depth", type=float, default=d.min_depth, help="drop pixels nearer than this (model units)")
-    p.add_argument("--voxel-size", type=float, default=0.002,
+    p.add_argument("--min-depth", type=_number(0), default=d.min_depth, help="drop pixels nearer than this (model units)")
+    p.add_argument("--voxel-size", type=_number(0), default=0.002,
                    help="Gaussian merge voxel in model units (default 0.002, official; 0 = one per pixel)")
     p.add_argument("--formats", nargs="*", choices=FORMATS, default=list(DEFAULT_FORMATS), metavar="FORMAT",
                    help=f"files to write besides result.npz/json: {' '.join(FORMATS)} (default: all but "
@@ -141,88 +166,88 @@ class Progress:
 
     def fail(self, error: BaseException):
         if self.as_json:
-            print(json.dumps({"error": str(error), "type": type(error).__name__}), flush=True)
+            print(json.dumps({"error": str(error) or type(error).__name__, "type": type(error).__name__}), flush=True)
         else:
             print(file=sys.stderr)
-            print(f"error: {error}", file=sys.stderr)
+            print(f"error: {str(error) or type(error).__name__}", file=sys.stderr)
 
 
-def _prepare_out(out: Path, overwrite: bool, inputs: list) -> Path:
-    """A fresh temporary sibling of ``out`` to write into (checks that ``out`` can be created and
-    that replacing it deletes none of ``inputs``)."""
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out}: output folder exists; pass --overwrite to replace it")
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"{out}: exists and is not a folder")
-    if out.exists():
-        target = out.resolve()
-        for path in inputs:
-            if path is not None and (path.resolve() == target or target in path.resolve().parents):
-                raise FileExistsError(f"{out}: --overwrite would delete the input {path}; choose another --out")
-    parent = out.resolve().parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-        return Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=parent))
-    except OSError as e:
-        raise PermissionError(f"{out}: cannot write the output folder here ({e.strerror or e})") from None
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised where the run is so that it cleans up as on Ctrl-C."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
 
 
-def _publish(tmp: Path, out: Path) -> None:
-    """Move the finished folder into place; an existing one is replaced only now."""
-    old = None
-    if out.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.resolve().parent))
-        out.rename(old / "previous")
-    try:
-        tmp.rename(out)
-    except OSError:
-        if old is not None:
-            (old / "previous").rename(out)  # put the previous result back
-        raise
-    if old is not None:
-        shutil.rmtree(old)
+def _raise_terminated(signum, frame):
+    raise Terminated(signum)
+
+
+def _catch_termination() -> dict:
+    """Turn SIGTERM / SIGHUP into :class:`Terminated` (main thread only); returns the old handlers."""
+    old = {}
+    for name in ("SIGTERM", "SIGHUP"):
+        if hasattr(signal, name):
+            try:
+                old[name] = signal.signal(getattr(signal, name), _raise_terminated)
+            except ValueError:  # not the main thread: leave the handlers alone
+                pass
+    return old
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     progress = Progress(args.json_progress)
-    tmp = None
+    handlers = _catch_termination()
     try:
-        from .inputs import load_views
+        from .inputs import load_priors, load_views, plan_views
         from .output import write_outputs
-        from .reconstruct import reconstruct
+        from .reconstruct import preflight, reconstruct
         from .weights import DEFAULT_MODEL_NOTE
 
         filters = FilterOptions(args.conf_percentile, not args.no_edge_filter, args.depth_edge, args.normal_edge,
                                 args.min_depth)
-        tmp = _prepare_out(args.out, args.overwrite, [*args.input, args.cameras, args.depth_dir])
-        if args.model is None:
-            print(f"note: {DEFAULT_MODEL_NOTE}", file=sys.stderr)
-        source = args.input[0] if len(args.input) == 1 else args.input
-        views = load_views(source, fps=args.fps, max_frames=args.max_frames, frames=args.frames)
-        recon = reconstruct(
-            views, model=args.model, cameras=args.cameras, depth=args.depth_dir,
-            depth_scale=args.depth_scale, use_poses=not args.no_poses, use_intrinsics=not args.no_intrinsics,
-            mode=args.mode, target_size=args.size, fps=args.fps, max_frames=args.max_frames,
-            max_views=args.max_views, device=args.device, dtype=args.dtype, filters=filters,
-            voxel_size=args.voxel_size, pose_output=args.pose_output, intrinsics_output=args.intrinsics_output,
-            gaussians=not args.no_gaussians, memory_limit_gib=args.memory_limit, progress=progress)
-        for note in recon.info["notes"]:
-            progress.note(note)
-        progress("writing", 0.0)
-        write_outputs(recon, tmp, args.formats, original_images=views.images, colmap_points=args.colmap_points)
-        progress("writing", 1.0)
-        _publish(tmp, args.out)
-        tmp = None
+        model_path = Path(args.model) if args.model is not None and Path(args.model).exists() else None
+        protect = [*args.input, args.cameras, args.depth_dir, model_path]
+        with OutputFolder(args.out, args.overwrite, protect, note=progress.note) as out:
+            if args.model is None:
+                print(f"note: {DEFAULT_MODEL_NOTE}", file=sys.stderr)
+            source = args.input[0] if len(args.input) == 1 else args.input
+            plan = plan_views(source, fps=args.fps, max_frames=args.max_frames, frames=args.frames)
+            checks = dict(model=args.model, mode=args.mode, max_views=args.max_views, device=args.device,
+                          dtype=args.dtype, gaussians=not args.no_gaussians, memory_limit_gib=args.memory_limit,
+                          offline=args.offline)
+            size = preflight(plan, target_size=args.size, **checks)
+            priors = load_priors(plan, cameras=args.cameras, depth=args.depth_dir, depth_scale=args.depth_scale)
+            views = load_views(plan)
+            recon = reconstruct(
+                views, poses=priors.c2w, intrinsics=priors.K, depth=priors.depth,
+                use_poses=not args.no_poses, use_intrinsics=not args.no_intrinsics, target_size=size,
+                filters=filters, voxel_size=args.voxel_size, pose_output=args.pose_output,
+                intrinsics_output=args.intrinsics_output, progress=progress, **checks)
+            for note in recon.info["notes"]:
+                progress.note(note)
+            progress("writing", 0.0)
+            write_outputs(recon, out.tmp, args.formats, original_images=views.images,
+                          colmap_points=args.colmap_points)
+            progress("writing", 1.0)
+            out.publish()
         progress.done({"out": str(args.out), "num_views": len(recon.names), "num_points": int(recon.mask.sum()),
                        "num_gaussians": int(len(recon.gaussian_means)), "frame": recon.frame})
         return 0
+    except Terminated as e:
+        progress.fail(RuntimeError(f"stopped by {e}; nothing was written"))
+        return 128 + e.signum
     except KeyboardInterrupt:
-        progress.fail(RuntimeError("interrupted"))
+        progress.fail(RuntimeError("interrupted; nothing was written"))
         return 130
+    except MemoryError:
+        progress.fail(MemoryError("out of memory; try fewer views, a smaller --size or --dtype bf16"))
+        return 1
     except Exception as e:  # every failure ends as one clear line and a non-zero exit
         progress.fail(e)
         return 1
     finally:
-        if tmp is not None:
-            shutil.rmtree(tmp, ignore_errors=True)
+        for name, handler in handlers.items():
+            signal.signal(getattr(signal, name), handler)

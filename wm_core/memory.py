@@ -15,8 +15,6 @@ import os
 import sys
 from pathlib import Path
 
-from .precision import precision_name
-
 GIB = 2**30
 # Bytes per (token x channel) per view held during the aggregator (kept levels + working set), by
 # storage precision; bytes per pixel per view of image, dense outputs and per-pixel Gaussians; bytes
@@ -65,46 +63,51 @@ def available_bytes(device) -> int | None:
         return None
 
 
-def head_chunk(model, height: int, width: int, views: int, budget: int = HEAD_BUDGET) -> int:
+def head_chunk(precision: str, height: int, width: int, views: int, budget: int = HEAD_BUDGET) -> int:
     """Views the dense heads process at once: as many as fit in ``budget`` bytes (at least 1)."""
-    per_view = HEAD_PIXEL_BYTES[precision_name(model)] * height * width
+    per_view = HEAD_PIXEL_BYTES[precision] * height * width
     return max(1, min(views, budget // per_view))
 
 
-def activation_bytes(model, views: int, height: int, width: int, gaussians: bool = True,
+def activation_bytes(config, precision: str, views: int, height: int, width: int, gaussians: bool = True,
                      chunk: int | None = None) -> int:
-    """Estimated peak bytes of a forward pass beyond the weights (see the module docstring)."""
-    cfg = model.config
-    p = cfg.patch_size
-    tokens = (height // p) * (width // p) + model.visual_geometry_transformer.patch_start_idx
-    precision = precision_name(model)
-    chunk = chunk or head_chunk(model, height, width, views)
-    per_view = (TOKEN_BYTES[precision] * tokens * cfg.embed_dim
-                + PIXEL_BYTES["gaussians" if gaussians and cfg.enable_gs else "geometry"] * height * width)
+    """Estimated peak bytes of a forward pass beyond the weights (see the module docstring), from the
+    model's configuration (``config.WorldMirrorConfig``) alone: no weights need to be loaded."""
+    p = config.patch_size
+    tokens = (height // p) * (width // p) + config.patch_start_idx
+    chunk = chunk or head_chunk(precision, height, width, views)
+    per_view = (TOKEN_BYTES[precision] * tokens * config.embed_dim
+                + PIXEL_BYTES["gaussians" if gaussians and config.enable_gs else "geometry"] * height * width)
     return FIXED_BYTES + views * per_view + min(chunk, views) * HEAD_PIXEL_BYTES[precision] * height * width
 
 
-def check_fits(model, views: int, height: int, width: int, device, gaussians: bool = True,
-               limit: int | None = None) -> None:
+def check_fits(config, precision: str, views: int, height: int, width: int, device, gaussians: bool = True,
+               limit: int | None = None, weights: int = 0, images: int = 0) -> None:
     """Raise :class:`MemoryBudgetError` before a forward that would not fit in ``limit`` bytes (default:
-    the free memory of ``device``), naming the need, what is free and the largest view count that fits."""
+    the free memory of ``device``), naming the need, what is free and the largest view count that fits.
+    Checked before loading anything, ``weights`` and ``images`` (the decoded inputs of all ``views``)
+    are the bytes still to be allocated besides the activations."""
     free = limit if limit is not None else available_bytes(device)
     if free is None:
         return
-    need = activation_bytes(model, views, height, width, gaussians)
+
+    def need_for(n: int) -> float:
+        return activation_bytes(config, precision, n, height, width, gaussians) + weights + images * n / views
+
+    need = need_for(views)
     budget = SAFETY * free
     if need <= budget:
         return
-    fit = max((n for n in range(1, views) if activation_bytes(model, n, height, width, gaussians) <= budget),
-              default=0)
-    precision = precision_name(model)
+    fit = max((n for n in range(1, views) if need_for(n) <= budget), default=0)
     hints = ["fewer views", "a smaller --size"]
     if precision == "fp32":
         hints.insert(0, "--dtype bf16")
     if gaussians:
         hints.append("no Gaussians (--no-gaussians)")
+    resident = weights + images
+    loading = f" (with {resident / GIB:.1f} GiB of weights and decoded images)" if resident else " beyond the weights"
     raise MemoryBudgetError(
-        f"{views} views at {width}x{height} in {precision} need about {need / GIB:.1f} GiB beyond the weights, "
+        f"{views} views at {width}x{height} in {precision} need about {need / GIB:.1f} GiB{loading}, "
         f"but {free / GIB:.1f} GiB {'is the limit' if limit is not None else f'are free on {device}'}; "
         + (f"at most {fit} view{'s' if fit != 1 else ''} fit" if fit else "not even one view fits")
         + f" (try {', '.join(hints)})")

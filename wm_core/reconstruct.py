@@ -19,14 +19,16 @@ import torch
 from .filtering import FilterOptions, keep_mask
 from .geometry import K_from_model, K_to_model, Similarity, c2w_from_camera_params, fit_similarity
 from .heads.gaussian_head import voxel_merge
-from .inputs import Priors, PriorError, load_priors, load_views
+from .config import DEFAULT_MODEL_DIR, ConfigError, parse_config
+from .inputs import PriorError, ViewPlan, Views, load_priors, load_views, plan_views
 from .memory import GIB, check_fits, head_chunk
 from .precision import DTYPES, PrecisionError, emulation_note, precision_name, resolve as resolve_precision
 from .preprocess import inside_image, processed_size, resample_depth, resample_image, view_transform
 from .reconstruction import Reconstruction
-from .weights import load_pretrained
+from .weights import CheckpointError, load_pretrained, model_folder, read_config, stored_parameters
 
 DEFAULT_MAX_VIEWS = 64
+MAX_VIEWS = 1024  # whatever --max-views says: the global attention is quadratic in the view count
 _MODEL_CACHE: dict = {}
 
 
@@ -47,17 +49,67 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
-def get_model(model, device: torch.device, dtype: str):
+def _cache_key(model, device: torch.device, precision: str) -> tuple:
+    return (str(model), str(device), precision)
+
+
+def get_model(model, device: torch.device, dtype: str, offline: bool = False):
     """A loaded WorldMirror: ``model`` itself, or one loaded once per (path, device, precision) and
-    kept; ``dtype`` is "auto", "fp32" or "bf16" (``precision.resolve``)."""
+    kept; ``dtype`` is "auto", "fp32" or "bf16" (``precision.resolve``); ``offline``: a hub id only
+    from the local cache."""
     if isinstance(model, torch.nn.Module):
         return model.to(device)
     precision = resolve_precision(dtype, device)
-    key = (str(model), str(device), precision)
+    key = _cache_key(model, device, precision)
     if key not in _MODEL_CACHE:
         _MODEL_CACHE.clear()  # keep one model resident
-        _MODEL_CACHE[key] = load_pretrained(model, device=device, dtype=DTYPES[precision])
+        _MODEL_CACHE[key] = load_pretrained(model, device=device, dtype=DTYPES[precision], offline=offline)
     return _MODEL_CACHE[key]
+
+
+def _device_and_precision(device: str, dtype: str) -> tuple[torch.device, str]:
+    torch_device = resolve_device(device)
+    try:
+        return torch_device, resolve_precision(dtype, torch_device)
+    except PrecisionError as e:
+        raise ReconstructionError(str(e)) from None
+
+
+def preflight(views, *, model=None, target_size: int | None = None, mode: str = "crop",
+              max_views: int = DEFAULT_MAX_VIEWS, device: str = "cpu", dtype: str = "fp32", gaussians: bool = True,
+              memory_limit_gib: float | None = None, offline: bool = False) -> int:
+    """Every check that needs no decoded pixel and no loaded weight, before either: the view count, the
+    model folder and its configuration, the input size, and the memory the whole run needs (weights,
+    decoded images and activations) against what is free. ``views``: a :class:`ViewPlan` (headers
+    only) or decoded :class:`Views`. Returns the input size the run will use."""
+    if not 1 <= max_views <= MAX_VIEWS:
+        raise ReconstructionError(f"max_views must be between 1 and {MAX_VIEWS}, got {max_views}")
+    S = len(views.names)
+    if S > max_views:
+        raise ReconstructionError(f"{S} views exceed the maximum of {max_views}; raise --max-views (memory grows "
+                                  "with the number of views) or subsample the input (a video: --max-frames, --fps)")
+    torch_device, precision = _device_and_precision(device, dtype)
+    weights = 0
+    if isinstance(model, torch.nn.Module):
+        config, precision = model.config, precision_name(model)
+    else:
+        folder = DEFAULT_MODEL_DIR if model is None else model_folder(model, offline)
+        try:
+            config = parse_config(read_config(folder))
+        except ConfigError as e:
+            raise CheckpointError(f"{Path(folder) / 'config.json'}: {e}") from None
+        if _cache_key(model, torch_device, precision) not in _MODEL_CACHE:
+            weights = stored_parameters(folder) * DTYPES[precision].itemsize
+    size = config.pipeline.target_size if target_size is None else target_size
+    if isinstance(size, bool) or not isinstance(size, int) or not config.patch_size <= size <= 4088 \
+            or size % config.patch_size:
+        raise ReconstructionError(f"input size {size!r} must be a multiple of {config.patch_size} between "
+                                  f"{config.patch_size} and 4088 (the model was trained at {config.img_size})")
+    W, H = processed_size(views.sizes, mode, size)
+    images = views.decoded_bytes if isinstance(views, ViewPlan) else 0
+    limit = None if memory_limit_gib is None else int(memory_limit_gib * GIB)
+    check_fits(config, precision, S, H, W, torch_device, gaussians, limit=limit, weights=weights, images=images)
+    return size
 
 
 def _anchor_first_camera(pred_c2w: np.ndarray, scale: float) -> Similarity:
@@ -79,11 +131,14 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
                 max_frames: int | None = None, max_views: int = DEFAULT_MAX_VIEWS, device: str = "cpu",
                 dtype: str = "fp32", filters: FilterOptions = FilterOptions(), voxel_size: float = 0.002,
                 pose_output: str = "aligned", intrinsics_output: str = "prior", gaussians: bool = True,
-                memory_limit_gib: float | None = None, progress=None) -> Reconstruction:
+                memory_limit_gib: float | None = None, offline: bool = False, progress=None) -> Reconstruction:
     """Reconstruct a scene (see the module docstring).
 
-    ``inputs``: folder, image paths, a video, or arrays. ``model``: a loaded WorldMirror, a checkpoint
-    folder or hub id, or None for the bundled small demo model (``weights.DEFAULT_MODEL_NOTE``). Priors: ``cameras`` (cameras.json),
+    ``inputs``: folder, image paths, a video, arrays, or what ``inputs.plan_views`` / ``load_views``
+    made of them. Every check of :func:`preflight` runs before any pixel is decoded or weight loaded.
+    ``model``: a loaded WorldMirror, a checkpoint folder or hub id (``weights.model_folder``;
+    ``offline``: the local cache only), or None for the bundled small demo model
+    (``weights.DEFAULT_MODEL_NOTE``). Priors: ``cameras`` (cameras.json),
     ``poses`` [S,4,4] camera-to-world OpenCV, ``intrinsics`` [S,3,3] original pixels, ``depth``
     (folder matched by stem, or arrays); ``use_*`` switch given priors off. ``pose_output``:
     "aligned" (predicted cameras mapped into the prior frame) or "prior" (the prior poses
@@ -101,30 +156,25 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     if pose_output not in ("aligned", "prior") or intrinsics_output not in ("prior", "predicted"):
         raise ReconstructionError(f"pose_output must be aligned|prior and intrinsics_output prior|predicted, "
                                   f"got {pose_output!r}, {intrinsics_output!r}")
-    torch_device = resolve_device(device)
-    try:
-        resolve_precision(dtype, torch_device)  # refuse an unknown precision before any work
-    except PrecisionError as e:
-        raise ReconstructionError(str(e)) from None
+    _device_and_precision(device, dtype)  # unknown options first, before the inputs
     report = progress or (lambda stage, fraction: None)
     report("loading", 0.0)
-    views = load_views(inputs, fps=fps, max_frames=max_frames)
-    S = len(views.names)
-    if S > max_views:
-        raise ReconstructionError(f"{S} views exceed the maximum of {max_views}; raise --max-views (memory grows "
-                                  "with the number of views) or subsample the input")
-    priors = load_priors(views, poses=poses if use_poses else None, intrinsics=intrinsics if use_intrinsics else None,
+    plan = inputs if isinstance(inputs, (Views, ViewPlan)) else plan_views(inputs, fps=fps, max_frames=max_frames)
+    checks = dict(model=model, mode=mode, max_views=max_views, device=device, dtype=dtype, gaussians=gaussians,
+                  memory_limit_gib=memory_limit_gib, offline=offline)
+    target_size = preflight(plan, target_size=target_size, **checks)
+    priors = load_priors(plan, poses=poses if use_poses else None, intrinsics=intrinsics if use_intrinsics else None,
                          depth=depth if use_depth else None, cameras=cameras, depth_scale=depth_scale)
     if not use_poses:
         priors.c2w = None
     if not use_intrinsics:
         priors.K = None
+    views = load_views(plan)
     report("loading", 0.3)
-    net = get_model(model, torch_device, dtype)
+    torch_device = resolve_device(device)
+    net = get_model(model, torch_device, dtype, offline)
     dtype = precision_name(net)  # what really runs (a given model keeps its own precision)
     notes = [note] if dtype == "bf16" and (note := emulation_note(torch_device)) else []
-    if target_size is None:
-        target_size = net.config.pipeline.target_size
     size = processed_size(views.sizes, mode, target_size)
     tfs = [view_transform(w, h, size, mode, target_size) for w, h in views.sizes]
     images = np.stack([resample_image(im, tf) for im, tf in zip(views.images, tfs)])
@@ -144,10 +194,10 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
         model_views["depthmap"] = torch.from_numpy(prior_depth)[None]
     H, W = images.shape[1:3]
     limit = None if memory_limit_gib is None else int(memory_limit_gib * GIB)
-    check_fits(net, len(images), H, W, torch_device, gaussians, limit=limit)
+    check_fits(net.config, dtype, len(images), H, W, torch_device, gaussians, limit=limit)
     with torch.no_grad():
         out = net(model_views, cond_flags=flags, merge_gaussians=False, progress=report, gaussians=gaussians,
-                  frames_chunk=head_chunk(net, H, W, len(images)))
+                  frames_chunk=head_chunk(dtype, H, W, len(images)))
     pred = {k: v[0].float().cpu().numpy() for k, v in out.items() if k != "splats"}
     pred_c2w = c2w_from_camera_params(pred["camera_params"])
     depth_pred = pred["depth"][..., 0]
