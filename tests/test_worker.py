@@ -157,6 +157,16 @@ def test_eof_ends_it_even_mid_run(resident, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["exists"]  # no partial output left
 
 
+def test_sigterm_mid_run_cleans_up_and_ends_it(resident, tmp_path):
+    run = resident.submit(PYTHON, args(tmp_path / "a"))
+    wait_for(lambda: any(e.get("stage") == "encoding" for e in run.poll()), TIMEOUT_S)
+    run.process.send_signal(signal.SIGTERM)  # a job scheduler, docker stop, a session logout
+    assert run.process.wait(timeout=60) == 128 + signal.SIGTERM
+    finish(run)
+    assert "stopped by SIGTERM" in (run.error or "") and not resident.alive
+    assert list(tmp_path.iterdir()) == [], "the run left its partial output or lock"
+
+
 def test_idle_timeout_ends_it(resident, tmp_path):
     run = resident.submit(PYTHON, quick(tmp_path), idle_timeout=1)
     finish(run)

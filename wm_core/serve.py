@@ -8,8 +8,8 @@ Protocol, one JSON object per line. Requests on stdin:
 ``{"quit": true}`` ends the process. Replies on stdout: every line the CLI prints, with ``"id"``
 added, then ``{"id": ID, "exit": CODE, "model_loads": N, "model_cached": BOOL}`` (CODE as the CLI's
 exit code; N models loaded by this process so far; whether this request found its model loaded).
-The process exits on stdin EOF (a run in progress is interrupted and cleans up), after the idle
-timeout without a request, and on ``quit``. Anything else written to stdout (libraries, C code)
+The process exits on stdin EOF (a run in progress is interrupted and cleans up), on SIGTERM or SIGHUP
+(likewise), after the idle timeout without a request, and on ``quit``. Anything else written to stdout (libraries, C code)
 goes to stderr, so stdout carries the protocol only.
 """
 
@@ -22,10 +22,15 @@ import io
 import json
 import os
 import queue
+import signal
 import sys
 import threading
 
 from . import cli  # a runtime without the CLI's packages fails here, at start, as the CLI does
+
+# The CLI's exit codes for SIGTERM / SIGHUP, which end this process too (between requests the
+# default handlers end it at once: there is nothing to clean up then).
+STOPPED_BY_SIGNAL = {128 + getattr(signal, name) for name in ("SIGTERM", "SIGHUP") if hasattr(signal, name)}
 
 
 class _Tagged(io.TextIOBase):
@@ -133,5 +138,7 @@ def main(argv=None) -> int:
                             "model_cached": code == 0 and not loaded})
             if closed.is_set():  # nobody reads the next replies
                 return 0
+            if code in STOPPED_BY_SIGNAL:  # SIGTERM / SIGHUP mid-run: the run cleaned up, now end
+                return code
     except KeyboardInterrupt:  # EOF between the end of a run and the loop
         return 0
