@@ -681,6 +681,24 @@ def _(tmp, model):
     return Setup([tmp / "images", *FAST], ["no model.safetensors"], model=folder)
 
 
+@case("config_fifo", "bug", "a FIFO named config.json in the model folder (would block for ever)")
+def _(tmp, model):
+    write_images(tmp / "images")
+    folder = _model_with(tmp, model)
+    (folder / "config.json").unlink()
+    os.mkfifo(folder / "config.json")
+    return Setup([tmp / "images"], [str(folder / "config.json"), "regular file"], model=folder)
+
+
+@case("weights_dev_zero", "bug", "model.safetensors, a symlink to /dev/zero")
+def _(tmp, model):
+    write_images(tmp / "images")
+    folder = _model_with(tmp, model)
+    (folder / "model.safetensors").unlink()
+    (folder / "model.safetensors").symlink_to("/dev/zero")
+    return Setup([tmp / "images", *FAST], [str(folder / "model.safetensors"), "regular file"], model=folder)
+
+
 # Priors -----------------------------------------------------------------------------------------------------------------
 
 def _cameras_row(views, needles, before="held"):
@@ -742,6 +760,13 @@ def _(tmp, model):
     write_images(tmp / "images", 3)
     (tmp / "cameras.json").write_text("{nope")
     return Setup([tmp / "images", "--cameras", tmp / "cameras.json"], [str(tmp / "cameras.json")])
+
+
+@case("cameras_fifo", "bug", "--cameras naming a FIFO (would block for ever)")
+def _(tmp, model):
+    write_images(tmp / "images", 3)
+    os.mkfifo(tmp / "cameras.json")
+    return Setup([tmp / "images", "--cameras", tmp / "cameras.json"], [str(tmp / "cameras.json"), "regular file"])
 
 
 @case("cameras_missing_file", "held", "--cameras pointing nowhere")

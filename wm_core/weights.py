@@ -20,6 +20,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
 from .config import DEFAULT_MODEL_DIR, ConfigError, parse_config
+from .formats import InputFileError, regular_file_size
 from .models.worldmirror import WorldMirror
 
 OFFICIAL_HUB_ID = "tencent/HunyuanWorld-Mirror"
@@ -50,9 +51,10 @@ def build_model(config: dict | None = None, device=None, dtype=None) -> WorldMir
 def _safetensors_files(path: Path) -> list[Path]:
     if path.is_dir():
         index = path / "model.safetensors.index.json"
-        if (path / "model.safetensors").is_file():
+        if os.path.lexists(path / "model.safetensors"):
             return [path / "model.safetensors"]
-        if index.is_file():
+        if os.path.lexists(index):
+            _regular(index, "safetensors index")
             try:
                 shards = sorted(set(json.loads(index.read_text())["weight_map"].values()))
             except (ValueError, KeyError) as e:
@@ -67,9 +69,18 @@ def _safetensors_files(path: Path) -> list[Path]:
     return [path]
 
 
+def _regular(file: Path, kind: str) -> None:
+    """Refuse what is not a regular file before opening it (a FIFO would block, a device never end)."""
+    try:
+        regular_file_size(file, kind)
+    except InputFileError as e:
+        raise CheckpointError(str(e)) from None
+
+
 def _open(file: Path):
-    if not file.is_file():
+    if not file.exists():
         raise CheckpointError(f"{file}: checkpoint shard does not exist")
+    _regular(file, "safetensors")
     try:
         return safe_open(str(file), framework="pt", device="cpu")
     except (SafetensorError, OSError, ValueError) as e:
@@ -177,8 +188,9 @@ def read_config(directory) -> dict:
     """A checkpoint folder's ``config.json`` as a dict; CheckpointError naming the file otherwise."""
     directory = Path(directory)
     file = directory / "config.json"
-    if not file.is_file():
+    if not os.path.lexists(file):
         raise CheckpointError(f"{directory}: no config.json; a model directory holds {' + '.join(CHECKPOINT_FILES)}")
+    _regular(file, "config.json")
     try:
         return json.loads(file.read_text())
     except ValueError as e:

@@ -10,10 +10,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ..formats import InputFileError, regular_file_size
 from ..geometry import intrinsics_problem, pose_problem
 from . import atomic_open, checked_array
 
 SCHEMA = 1
+
+
+MAX_BYTES = 256 * 2**20  # a cameras.json of 100 000 views is about 60 MB
 
 
 class CamerasFileError(ValueError):
@@ -81,6 +85,12 @@ def read_cameras_json(path):
     """Read and check cameras.json -> {"frame": str, "views": {name: {"width", "height",
     "K" float64 [3,3], "c2w" float64 [4,4]}}}, views in file order. Raises CamerasFileError."""
     path = Path(path)
+    try:
+        size = regular_file_size(path, "cameras.json")  # never waits on a FIFO or reads a device
+    except InputFileError as e:
+        raise CamerasFileError(str(e)) from None
+    if size > MAX_BYTES:
+        raise CamerasFileError(f"{path}: {size:,} bytes, over the limit of {MAX_BYTES:,} for a cameras.json")
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except (UnicodeError, json.JSONDecodeError) as e:
