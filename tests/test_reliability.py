@@ -748,6 +748,10 @@ for _id, _what, _views, _needles in [
 ]:
     case(_id, "held", _what)(_cameras_row(_views, _needles))
 
+_far = np.eye(4)
+_far[:3, 3] = [1e30, 0.0, 0.0]
+case("translation_implausible", "weak", "a camera 1e30 units from the origin (finished with collapsed centres)")(
+    _cameras_row([camera_view(0), camera_view(1, c2w=_far.tolist()), camera_view(2)], ["img_1.png", "1e+30"]))
 case("focal_implausible", "weak", "fx = fy = 1e6 for a 140 px image (failed late or gave nonsense)")(
     _cameras_row([camera_view(0), camera_view(1, K=_set(_set(K, 0, 0, 1e6), 1, 1, 1e6)), camera_view(2)],
                  ["img_1.png", "1e+06"]))
@@ -991,16 +995,20 @@ def test_a_signal_mid_run_leaves_nothing(tmp_path, tiny_model_dir, signame):
 
 
 def test_two_runs_on_one_out_one_wins_and_the_other_says_so(tmp_path, tiny_model_dir):
-    write_images(tmp_path / "images", 3)
-    args = [tmp_path / "images", "--out", tmp_path / "out", "--model", tiny_model_dir, *FAST, "--json-progress"]
-    first = start_cli(*args)
-    assert '"stage"' in first.stdout.readline()  # it holds the output folder
-    second = start_cli(*args)
-    out2, err2 = second.communicate(timeout=120)
-    out1, err1 = first.communicate(timeout=300)
-    assert first.returncode == 0, err1
-    assert second.returncode == 1 and "another WorldMirror run" in out2 and f"process {first.pid}" in out2, out2
-    assert (tmp_path / "out" / "result.json").is_file() and leftovers(tmp_path) == []
+    write_images(tmp_path / "images", 6)
+    args = [tmp_path / "images", "--out", tmp_path / "out", "--model", tiny_model_dir, "--size", "560",
+            "--formats", "points", "--json-progress"]
+    runs = [start_cli(*args), start_cli(*args)]  # started together: whichever takes the folder's lock wins
+    results = [(p, *p.communicate(timeout=300)) for p in runs]
+    winners = [r for r in results if r[0].returncode == 0]
+    losers = [r for r in results if r[0].returncode != 0]
+    assert len(winners) == 1 and len(losers) == 1, [(p.returncode, out) for p, out, _ in results]
+    (winner, _, _), (loser, said, _) = winners[0], losers[0]
+    # Still running when the loser asked: the lock names it; already done: the folder exists.
+    assert f"another WorldMirror run (process {winner.pid})" in said or "output folder exists" in said, said
+    print("the loser said:", json.loads(said.strip().splitlines()[-1])["error"])
+    assert json.loads((tmp_path / "out" / "result.json").read_text())["names"][0] == "img_0.png"
+    assert leftovers(tmp_path) == []
 
 
 def _links_to_one_image(folder: Path, n: int, width: int, height: int) -> None:

@@ -26,6 +26,7 @@ from .imageio import (DEPTH_SUFFIXES, IMAGE_SUFFIXES, VIDEO_SUFFIXES, InputFileE
 MIN_IMAGE_SIDE = 32  # pixels; from fewer the model invents a whole surface (a 1x1 image gave 41k points)
 FOCAL_RANGE = (0.05, 100.0)  # plausible focal lengths, in multiples of the image's longer side
 FOCAL_RATIO_RANGE = (0.2, 5.0)  # plausible fx / fy
+MAX_TRANSLATION = 1e12  # scene units; beyond, float64 centres keep less than a millimetre in a metre
 
 
 class PriorError(ValueError):
@@ -181,11 +182,17 @@ def _check_count(what: str, value, count: int):
         raise PriorError(f"{len(value)} {what} given for {count} images; give one per image")
 
 
-def check_pose(c2w, name: str) -> np.ndarray:
+def check_pose(c2w, name: str, source: str = "array") -> np.ndarray:
+    """c2w as float64, refused unless a rigid pose (geometry.pose_problem) with a plausible translation."""
     problem = pose_problem(c2w)
     if problem:
-        raise PriorError(f"pose of {name}: {problem}")
-    return np.asarray(c2w, dtype=np.float64)
+        raise PriorError(f"pose of {name} ({source}): {problem}")
+    c2w = np.asarray(c2w, dtype=np.float64)
+    far = float(np.abs(c2w[:3, 3]).max())
+    if far > MAX_TRANSLATION:
+        raise PriorError(f"pose of {name} ({source}): translation {far:.3g} is implausible; expected at most {MAX_TRANSLATION:.0e} "
+                         "scene units (camera spreads lose their precision there): move the poses nearer the origin")
+    return c2w
 
 
 def check_intrinsics(K, name: str, image_size: tuple, source: str = "array") -> np.ndarray:
@@ -248,7 +255,7 @@ def load_priors(views: Views | ViewPlan, poses=None, intrinsics=None, depth=None
     one array per view."""
     S = len(views.names)
     out = Priors()
-    k_source = "array"
+    k_source = pose_source = "array"
     if cameras is not None:
         table = read_cameras_json(cameras)["views"]
         unknown = sorted(set(table) - set(views.names))
@@ -266,12 +273,13 @@ def load_priors(views: Views | ViewPlan, poses=None, intrinsics=None, depth=None
                 raise PriorError(f"{cameras}: {name} is {entry['width']}x{entry['height']} in the file but the image "
                                  f"is {w}x{h} (another aspect ratio)")
             Ks.append(np.diag([sx, sy, 1.0]) @ entry["K"])  # K given for another resolution of the image
-        poses = [table[n]["c2w"] for n in views.names] if poses is None else poses
+        if poses is None:
+            poses, pose_source = [table[n]["c2w"] for n in views.names], str(cameras)
         if intrinsics is None:
             intrinsics, k_source = Ks, str(cameras)
     if poses is not None:
         _check_count("poses", poses, S)
-        out.c2w = np.stack([check_pose(p, n) for p, n in zip(poses, views.names)])
+        out.c2w = np.stack([check_pose(p, n, pose_source) for p, n in zip(poses, views.names)])
     if intrinsics is not None:
         _check_count("intrinsics", intrinsics, S)
         out.K = np.stack([check_intrinsics(k, n, size, k_source)
