@@ -9,8 +9,6 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,7 +28,6 @@ class Run:
     code: int
     stdout: str
     stderr: str
-    peak_rss_mb: float
 
     @property
     def output(self) -> str:
@@ -38,24 +35,14 @@ class Run:
 
 
 def run_cli(*args, model) -> Run:
-    """``python -m wm_core reconstruct ARGS --model MODEL`` from the repo root; exit code, output, peak RSS."""
+    """``python -m wm_core reconstruct ARGS --model MODEL`` from the repo root; exit code and output."""
     cmd = [sys.executable, "-m", "wm_core", "reconstruct", *map(str, args), "--model", str(model)]
-    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
-        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=err, stdin=subprocess.DEVNULL)
-        deadline = time.monotonic() + TIMEOUT_S
-        while True:  # os.wait4 rather than Popen.wait: it also gives this child's own peak memory
-            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-            if pid:
-                proc.returncode = os.waitstatus_to_exitcode(status)
-                break
-            if time.monotonic() > deadline:
-                proc.kill()
-                proc.wait()
-                pytest.fail(f"{cmd} ran over {TIMEOUT_S} s")
-            time.sleep(0.02)
-        out.seek(0)
-        err.seek(0)
-        return Run(proc.returncode, out.read().decode(), err.read().decode(), usage.ru_maxrss / 1024)
+    try:
+        proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, stdin=subprocess.DEVNULL,
+                              timeout=TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"{cmd} ran over {TIMEOUT_S} s")
+    return Run(proc.returncode, proc.stdout, proc.stderr)
 
 
 def write_images(folder: Path, n: int, seed: int = 0) -> list:

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from peak_memory import run_measured
 from wm_core import formats, imageio, inputs
 from wm_core.formats import InputFileError
 from wm_core.inputs import PriorError, ViewPlan, load_priors, load_views, plan_views
@@ -177,13 +178,10 @@ def test_images_under_the_minimum_side_are_refused_before_decoding(tmp_path, mon
 # ---------------------------------------------------------------- plan_views: headers only
 
 def _peak_rss_gb(code):
-    """Peak resident memory of a fresh Python running ``code`` (its own rusage, from wait4), and its stdout."""
-    proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    out, err = proc.stdout.read().decode(), proc.stderr.read().decode()
-    _, status, usage = os.wait4(proc.pid, 0)
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    assert proc.returncode == 0, err
-    return usage.ru_maxrss / 2**20, out.split()  # ru_maxrss is in KiB on Linux
+    """Peak resident memory of a fresh Python running ``code`` (tests/peak_memory.py), and its stdout."""
+    run = run_measured("-c", code)
+    assert run.code == 0, run.stderr
+    return run.peak_mb / 1024, run.stdout.split()
 
 
 @pytest.fixture(scope="module")

@@ -35,6 +35,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from peak_memory import run_measured
 from wm_core import cli
 from wm_core.reconstruction import RESULT_SCHEMA
 
@@ -940,20 +941,6 @@ def start_cli(*args, env=None, cwd=ROOT) -> subprocess.Popen:
                             env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})})
 
 
-def wait_rss(proc: subprocess.Popen, timeout: float = 300) -> tuple[int, float]:
-    """(exit code, peak RSS in MB of the child) via wait4."""
-    deadline = time.monotonic() + timeout
-    while True:
-        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-        if pid:
-            proc.returncode = os.waitstatus_to_exitcode(status)
-            return proc.returncode, usage.ru_maxrss / 1024
-        if time.monotonic() > deadline:
-            proc.kill()
-            pytest.fail(f"{proc.args} ran over {timeout} s")
-        time.sleep(0.02)
-
-
 PROCESS_CASES = [
     Case("sigterm_while_running", "bug", "SIGTERM during a run (timeouts, docker stop, schedulers)", None),
     Case("sighup_while_running", "bug", "SIGHUP during a run (terminal closed)", None),
@@ -1023,9 +1010,9 @@ def _links_to_one_image(folder: Path, n: int, width: int, height: int) -> None:
 def test_refused_70_4k_jpegs_stay_under_half_a_gigabyte(tmp_path, tiny_model_dir):
     _links_to_one_image(tmp_path / "images", 70, 3840, 2160)
     before = tree_state(tmp_path)
-    proc = start_cli(tmp_path / "images", "--out", tmp_path / "out", "--model", tiny_model_dir)
-    code, rss = wait_rss(proc)
-    err = proc.stderr.read()
+    run = run_measured("-m", "wm_core", "reconstruct", tmp_path / "images", "--out", tmp_path / "out", "--model",
+                       tiny_model_dir)
+    code, rss, err = run.code, run.peak_mb, run.stderr
     print(f"refused 70 x 4K JPEGs: peak RSS {rss:.0f} MB")
     assert code == 1 and "70 views exceed the maximum of 64" in err, err
     assert rss < 512, f"peak RSS {rss:.0f} MB: the images were decoded before the refusal"
@@ -1040,9 +1027,8 @@ def test_refused_1000_frame_video_stays_under_half_a_gigabyte(tmp_path, tiny_mod
         writer.write(np.roll(frame, i, axis=1))
     writer.release()
     before = tree_state(tmp_path)
-    proc = start_cli(video, "--out", tmp_path / "out", "--model", tiny_model_dir)
-    code, rss = wait_rss(proc)
-    err = proc.stderr.read()
+    run = run_measured("-m", "wm_core", "reconstruct", video, "--out", tmp_path / "out", "--model", tiny_model_dir)
+    code, rss, err = run.code, run.peak_mb, run.stderr
     print(f"refused 1000-frame video: peak RSS {rss:.0f} MB")
     assert code == 1 and "1000 views exceed the maximum of 64" in err and "--max-frames" in err, err
     assert rss < 512, f"peak RSS {rss:.0f} MB: the frames were decoded before the refusal"
