@@ -57,8 +57,11 @@ def user_cameras(scene):
 def test_extension_is_installed_from_the_zip(addon):
     assert addon.__name__ == MODULE
     assert Path(addon.__file__).parent != REPO  # the installed copy, not the checkout
-    assert (Path(addon.__file__).parent / "wm_core" / "reconstruction.py").is_file()
-    assert not (Path(addon.__file__).parent / "tests").exists()
+    installed = Path(addon.__file__).parent
+    assert (installed / "wm_core" / "reconstruction.py").is_file()
+    assert (installed / "worldmirror_blender" / "build" / "scene.py").is_file()  # the add-on's build package
+    for development_only in ("tests", "tools", "build", "dist", "data", "runs"):
+        assert not (installed / development_only).exists(), development_only
 
 
 def test_reconstruct_without_priors_builds_every_output(scene):

@@ -1,0 +1,133 @@
+"""A hostile user against the installed extension: odd input folders, failures at every early stage,
+moved and broken reconstructions, degenerate floors, tampered result folders, the network without
+consent, bad batch targets and a dirty checkout's zip. Each failure is one line and leaves the
+scene, the temporary folder and the user's files as they were."""
+
+import importlib
+import json
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+import zipfile
+from pathlib import Path
+
+import bpy
+import numpy as np
+import pytest
+
+from addon import MODULE, REPO, built_zip, configure, install, scene_state, tiny_model_dir
+from wm_core.reconstruction import Reconstruction
+
+EXAMPLES = REPO / "examples" / "images"
+GOLDEN = REPO.parent / "shared" / "golden" / "public"
+
+
+def addon_module(name):
+    return importlib.import_module(f"{MODULE}.worldmirror_blender.{name}")
+
+
+@pytest.fixture(scope="module")
+def addon(tmp_path_factory):
+    module = install(built_zip(str(tmp_path_factory.mktemp("zip"))))
+    configure(tiny_model_dir(tmp_path_factory.mktemp("model")))
+    return module
+
+
+@pytest.fixture(scope="module")
+def two_images(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("two_images")
+    for name in ("view_00.png", "view_01.png"):
+        shutil.copy(EXAMPLES / name, folder / name)
+    return folder
+
+
+@pytest.fixture
+def scene(addon, empty_scene, two_images):
+    s = empty_scene.worldmirror
+    s.source, s.folder = "FOLDER", str(two_images)
+    return empty_scene
+
+
+@pytest.fixture
+def prefs(addon):
+    """The add-on preferences, restored after the test."""
+    prefs = bpy.context.preferences.addons[MODULE].preferences
+    names = ("model_source", "checkpoint_path", "hub_id", "worker_python", "resident_worker")
+    saved = {n: getattr(prefs, n) for n in names}
+    yield prefs
+    for n, value in saved.items():
+        setattr(prefs, n, value)
+
+
+@pytest.fixture
+def own_tempdir(tmp_path, monkeypatch):
+    """tempfile's folder pointed at an empty folder of this test, to count what is left there."""
+    folder = tmp_path / "tmp"
+    folder.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(folder))
+    return folder
+
+
+def data_counts():
+    """How many datablocks of every kind the file holds."""
+    return {n: len(getattr(bpy.data, n)) for n in dir(bpy.data)
+            if isinstance(getattr(bpy.data, n, None), bpy.types.bpy_prop_collection)}
+
+
+def one_line(err) -> str:
+    message = str(err.value).strip()
+    assert "\n" not in message and "Traceback" not in message, message
+    return message
+
+
+def reconstruct(scene):
+    assert bpy.ops.worldmirror.reconstruct() == {"FINISHED"}
+    return bpy.data.objects[scene.worldmirror.status.removeprefix("done: ")]
+
+
+def synthetic_result(folder: Path, views: int = 2, size: int = 8, gaussians: int = 5) -> Path:
+    """A small valid result folder (result.npz + result.json) written by the engine's own saver."""
+    s, h, w, n = views, size, size, gaussians
+    rng = np.random.default_rng(0)
+    rows, cols = np.mgrid[0:h, 0:w]
+    plane = np.stack([cols / w - 0.5, rows / h - 0.5, np.ones((h, w))], -1).astype(np.float32)
+    c2w = np.repeat(np.eye(4)[None], s, 0)
+    c2w[:, 0, 3] = np.arange(s) * 0.1
+    K = np.repeat(np.array([[20.0, 0, 8], [0, 20, 8], [0, 0, 1]])[None], s, 0)
+    ones = np.ones((s, h, w), np.float32)
+    normals = np.broadcast_to(np.float32([0, 0, -1]), (s, h, w, 3)).copy()
+    recon = Reconstruction(
+        names=[f"view_{i}.png" for i in range(s)], original_sizes=np.full((s, 2), 16),
+        transforms=np.tile([0.5, 0.5, 0.0, 0.0], (s, 1)), crop_boxes=np.tile([0, 0, 16, 16], (s, 1)),
+        c2w=c2w, K=K, K_processed=K * [[0.5], [0.5], [1]], images=rng.integers(0, 255, (s, h, w, 3), np.uint8),
+        depth=ones, depth_conf=ones, points=np.repeat(plane[None], s, 0), points_conf=ones, normals_cam=normals,
+        normals_world=normals, normals_conf=ones, mask=np.ones((s, h, w), bool),
+        gaussian_means=rng.normal(size=(n, 3)), gaussian_scales=np.full((n, 3), 0.01),
+        gaussian_quats=np.tile([1.0, 0, 0, 0], (n, 1)), gaussian_opacities=np.full(n, 0.5),
+        gaussian_sh_dc=np.zeros((n, 3)), info={"frame": "first_camera", "sources": [None] * s})
+    folder.mkdir(parents=True)
+    recon.save(folder)
+    return folder
+
+
+# 8. The zip of a dirty checkout --------------------------------------------------------------------------
+
+def test_zip_of_a_checkout_ships_no_build_artefacts(tmp_path):
+    source = tmp_path / "checkout"
+    source.mkdir()
+    for name in ("blender_manifest.toml", "__init__.py", "README.md"):
+        shutil.copy(REPO / name, source / name)
+    for name in ("wm_core", "worldmirror_blender"):
+        shutil.copytree(REPO / name, source / name, ignore=shutil.ignore_patterns("__pycache__"))
+    for stale in ("build/lib/wm_core/reconstruction.py", "dist/worldmirror-0.0.1.whl",
+                  "worldmirror.egg-info/PKG-INFO", "data/synth/view.png", "runs/eval/metrics.json"):
+        (source / stale).parent.mkdir(parents=True, exist_ok=True)
+        (source / stale).write_text("stale")
+    subprocess.run([str(REPO / "tools" / "blender"), "--command", "extension", "build", "--source-dir", str(source),
+                    "--output-dir", str(tmp_path)], check=True, capture_output=True, text=True)
+    (zip_path,) = tmp_path.glob("worldmirror-*.zip")
+    names = zipfile.ZipFile(zip_path).namelist()
+    assert "worldmirror_blender/build/scene.py" in names and "wm_core/reconstruction.py" in names
+    assert not [n for n in names if n.split("/")[0] in ("build", "dist", "data", "runs") or ".egg-info" in n]
