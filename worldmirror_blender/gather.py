@@ -13,9 +13,6 @@ from .build.cameras import animated_camera_priors, camera_priors
 from .core import config as config_module
 from .core import exporters, formats
 
-IMAGE_SUFFIXES = formats.IMAGE_SUFFIXES
-natural_key = formats.natural_key
-
 
 class GatherError(ValueError):
     """Nothing usable to reconstruct, with the reason for the user."""
@@ -39,10 +36,18 @@ def _frame_filter(settings, frames):
     return [f for f in frames if settings.frame_start <= f <= settings.frame_end][::settings.frame_step]
 
 
-def _sequence_job(directory: Path, files: list, first_frame: int, settings, clip_path=None) -> Job:
+def _image_files(folder: Path) -> list[Path]:
+    """The images of ``folder`` by the engine's own listing rule (formats.list_folder)."""
+    try:
+        return formats.list_folder(folder, formats.IMAGE_SUFFIXES, "image")
+    except formats.InputFileError as e:
+        raise GatherError(str(e)) from None
+
+
+def _sequence_job(files: list[Path], first_frame: int, settings, clip_path=None) -> Job:
     frames = _frame_filter(settings, range(first_frame, first_frame + len(files)))
     picked = [files[f - first_frame] for f in frames]
-    return Job([str(directory / f) for f in picked], [Path(f).name for f in picked], frames, clip_path=clip_path)
+    return Job([str(f) for f in picked], [f.name for f in picked], frames, clip_path=clip_path)
 
 
 def _video_job(path: str, first_frame: int, duration: int, settings) -> Job:
@@ -60,10 +65,7 @@ def gather_job(context) -> Job:
         folder = Path(bpy.path.abspath(s.folder))
         if not s.folder or not folder.is_dir():
             raise GatherError(f"choose an image folder (now {s.folder or 'empty'})")
-        files = sorted((p.name for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=natural_key)
-        if not files:
-            raise GatherError(f"no images in {folder}")
-        job = _sequence_job(folder, files, context.scene.frame_start, s)  # image i <-> scene frame start + i
+        job = _sequence_job(_image_files(folder), context.scene.frame_start, s)  # image i <-> scene frame start + i
     elif s.source == "VIDEO":
         path = bpy.path.abspath(s.video)
         if not s.video or not Path(path).is_file():
@@ -77,8 +79,7 @@ def gather_job(context) -> Job:
             raise GatherError("choose a Movie Clip")
         path = Path(bpy.path.abspath(clip.filepath))
         if clip.source == "SEQUENCE":
-            files = sorted((p.name for p in path.parent.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=natural_key)
-            job = _sequence_job(path.parent, files, clip.frame_start, s, clip_path=str(path))
+            job = _sequence_job(_image_files(path.parent), clip.frame_start, s, clip_path=str(path))
         else:
             job = _video_job(str(path), clip.frame_start, clip.frame_duration, s)
     else:
@@ -131,7 +132,7 @@ def write_camera_priors(context, job: Job, path: Path) -> bool:
         return False
     if s.camera_priors == "SELECTED":
         cams = job.camera_objects or sorted((o for o in context.selected_objects if o.type == "CAMERA"),
-                                            key=lambda o: natural_key(o.name))
+                                            key=lambda o: formats.natural_key(o.name))
         if len(cams) != len(job.names):
             raise GatherError(f"{len(cams)} cameras for {len(job.names)} images; give one camera per image")
         c2w, K, (w, h) = camera_priors(cams, context.scene)

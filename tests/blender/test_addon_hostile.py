@@ -112,6 +112,51 @@ def synthetic_result(folder: Path, views: int = 2, size: int = 8, gaussians: int
     return folder
 
 
+# 1. Folder listing: the engine's one rule ------------------------------------------------------------
+
+def test_folder_listing_follows_the_engine_rule(scene, tmp_path):
+    """macOS ._ files, Thumbs.db and a subfolder named like an image are skipped, as the CLI does."""
+    gather = addon_module("gather")
+    folder = tmp_path / "shots"
+    folder.mkdir()
+    for name in ("view_00.png", "view_01.png"):
+        shutil.copy(EXAMPLES / name, folder / name)
+    (folder / "._view_00.png").write_bytes(b"\x00\x05\x16\x07 AppleDouble")
+    (folder / "Thumbs.db").write_bytes(b"thumbs")
+    (folder / "x.png").mkdir()
+    (folder / "x.png" / "inner.png").write_bytes(b"not looked at")
+    scene.worldmirror.folder = str(folder)
+    job = gather.gather_job(bpy.context)
+    assert job.names == ["view_00.png", "view_01.png"]
+    assert job.inputs == [str(folder / "view_00.png"), str(folder / "view_01.png")]
+    assert bpy.ops.worldmirror.reconstruct.poll()
+    os.mkfifo(folder / "pipe.png")
+    with pytest.raises(gather.GatherError, match="pipe.png: a named pipe"):
+        gather.gather_job(bpy.context)
+    assert not bpy.ops.worldmirror.reconstruct.poll()
+    (folder / "pipe.png").unlink()
+    (folder / "notes.txt").write_text("shot list")
+    with pytest.raises(gather.GatherError, match="notes.txt: not a supported image"):
+        gather.gather_job(bpy.context)
+
+
+def test_movie_clip_sequence_follows_the_engine_rule(scene, tmp_path):
+    gather = addon_module("gather")
+    folder = tmp_path / "sequence"
+    folder.mkdir()
+    for i, name in enumerate(("view_00.png", "view_01.png", "view_02.png"), 1):
+        shutil.copy(EXAMPLES / name, folder / f"frame_{i:04d}.png")
+    (folder / "._frame_0001.png").write_bytes(b"AppleDouble")
+    (folder / "frame_9999.png").mkdir()
+    clip = bpy.data.movieclips.load(str(folder / "frame_0001.png"))
+    assert clip.source == "SEQUENCE"
+    s = scene.worldmirror
+    s.source, s.clip = "CLIP", clip
+    job = gather.gather_job(bpy.context)
+    assert job.names == ["frame_0001.png", "frame_0002.png", "frame_0003.png"]
+    assert job.scene_frames == [clip.frame_start, clip.frame_start + 1, clip.frame_start + 2]
+
+
 # 8. The zip of a dirty checkout --------------------------------------------------------------------------
 
 def test_zip_of_a_checkout_ships_no_build_artefacts(tmp_path):
