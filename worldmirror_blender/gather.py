@@ -120,8 +120,8 @@ def _all_strips(editor):
     return editor.strips_all if hasattr(editor, "strips_all") else editor.sequences_all
 
 
-def write_camera_priors(context, job: Job, path: Path) -> bool:
-    """cameras.json for the job from the chosen scene cameras; False when no camera priors are asked for.
+def camera_priors_of(context, job: Job) -> tuple | None:
+    """(c2w [S,4,4], K [S,3,3], (W, H)) of the chosen scene cameras; None when no camera priors are asked for.
 
     SELECTED: one camera per image, ``job.camera_objects`` in order if given, else the selected
     cameras in natural name order. SCENE_CAMERA: ``job.camera_objects[0]`` or the scene camera,
@@ -129,20 +129,23 @@ def write_camera_priors(context, job: Job, path: Path) -> bool:
     """
     s = context.scene.worldmirror
     if s.camera_priors == "NONE" or not (s.use_poses or s.use_lenses):
-        return False
+        return None
     if s.camera_priors == "SELECTED":
         cams = job.camera_objects or sorted((o for o in context.selected_objects if o.type == "CAMERA"),
                                             key=lambda o: formats.natural_key(o.name))
         if len(cams) != len(job.names):
             raise GatherError(f"{len(cams)} cameras for {len(job.names)} images; give one camera per image")
-        c2w, K, (w, h) = camera_priors(cams, context.scene)
-    else:
-        cam = job.camera_objects[0] if job.camera_objects else context.scene.camera
-        if cam is None:
-            raise GatherError("the scene has no camera to take priors from")
-        c2w, K, (w, h) = animated_camera_priors(cam, context.scene, job.scene_frames)
-    exporters.write_cameras_json(path, job.names, [(w, h)] * len(job.names), K, c2w, "blender_world")
-    return True
+        return camera_priors(cams, context.scene)
+    cam = job.camera_objects[0] if job.camera_objects else context.scene.camera
+    if cam is None:
+        raise GatherError("the scene has no camera to take priors from")
+    return animated_camera_priors(cam, context.scene, job.scene_frames)
+
+
+def write_camera_priors(path: Path, job: Job, priors: tuple) -> None:
+    """cameras.json for the job from :func:`camera_priors_of`."""
+    c2w, K, size = priors
+    exporters.write_cameras_json(path, job.names, [size] * len(job.names), K, c2w, "blender_world")
 
 
 def prior_arguments(settings, cameras_json: Path | None) -> list:

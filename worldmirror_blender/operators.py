@@ -64,20 +64,28 @@ class _Run:
         settings = context.scene.worldmirror
         prefs = preferences(context)
         self.job = job
+        priors = gather.camera_priors_of(context, job)
+        self.in_scene_frame = priors is not None and settings.use_poses
+        model = prefs.model_arguments()
+        interpreter = worker.resolve_python(python or prefs.worker_python)
+        key = worker.worker_key(model, prefs.device, prefs.precision) if prefs.resident_worker else None
+        # The work folder comes last, after everything that can fail without it, and goes on any failure.
         self.workdir = Path(tempfile.mkdtemp(prefix="worldmirror-"))
-        cameras_json = self.workdir / "cameras.json"
-        self.in_scene_frame = gather.write_camera_priors(context, job, cameras_json) and settings.use_poses
-        args = [*job.inputs, "--out", str(self.workdir / "result"), "--formats", *prefs.model_arguments(),
-                "--device", prefs.device, "--dtype", prefs.precision, "--max-views", str(settings.max_views),
-                *gather.prior_arguments(settings, cameras_json if cameras_json.exists() else None)]
-        if not settings.import_gaussians:  # nothing will show them: skip the Gaussian branch (time, memory)
-            args.append("--no-gaussians")
-        if job.video_frames is not None:
-            args += ["--frames", f"{job.video_frames.start}:{job.video_frames.stop}:{job.video_frames.step}"]
-        key = (worker.worker_key(prefs.model_arguments(), prefs.device, prefs.precision)
-               if prefs.resident_worker else None)
-        self.worker = worker.start_run(worker.resolve_python(python or prefs.worker_python), args, key,
-                                       60 * prefs.worker_idle_minutes)
+        try:
+            cameras_json = self.workdir / "cameras.json"
+            if priors is not None:
+                gather.write_camera_priors(cameras_json, job, priors)
+            args = [*job.inputs, "--out", str(self.workdir / "result"), "--formats", *model,
+                    "--device", prefs.device, "--dtype", prefs.precision, "--max-views", str(settings.max_views),
+                    *gather.prior_arguments(settings, cameras_json if priors is not None else None)]
+            if not settings.import_gaussians:  # nothing will show them: skip the Gaussian branch (time, memory)
+                args.append("--no-gaussians")
+            if job.video_frames is not None:
+                args += ["--frames", f"{job.video_frames.start}:{job.video_frames.stop}:{job.video_frames.step}"]
+            self.worker = worker.start_run(interpreter, args, key, 60 * prefs.worker_idle_minutes)
+        except BaseException:
+            self.cleanup()
+            raise
 
     def finish(self, context, name: str):
         """Import the result on the main thread; always removes the work folder."""
@@ -145,7 +153,7 @@ class WORLDMIRROR_OT_reconstruct(bpy.types.Operator):
             job = gather.gather_job(context)
             job.camera_objects = [_camera(name) for name in self.cameras.split(",") if name]
             run = _Run(context, job, self.python_exe)
-        except (gather.GatherError, worker.WorkerError, ValueError) as e:
+        except (gather.GatherError, worker.WorkerError, ValueError, OSError) as e:
             self.report({"ERROR"}, str(e))
             return None
         settings.status, settings.progress = "starting", 0.0

@@ -157,6 +157,35 @@ def test_movie_clip_sequence_follows_the_engine_rule(scene, tmp_path):
     assert job.scene_frames == [clip.frame_start, clip.frame_start + 1, clip.frame_start + 2]
 
 
+# 2. Early failures leave no temporary folder ----------------------------------------------------------
+
+@pytest.mark.parametrize("stage", ["camera priors", "checkpoint unset", "worker Python missing",
+                                   "worker does not start", "worker does not start (one process per run)"])
+def test_early_failures_leave_no_temporary_folder(scene, prefs, own_tempdir, tmp_path, stage):
+    expected = {"camera priors": "0 cameras for 2 images", "checkpoint unset": "no checkpoint folder",
+                "worker Python missing": "does not exist", "worker does not start": "could not start the worker",
+                "worker does not start (one process per run)": "could not start the worker"}[stage]
+    if stage == "camera priors":
+        scene.worldmirror.camera_priors = "SELECTED"  # and no camera selected
+    elif stage == "checkpoint unset":
+        prefs.checkpoint_path = ""
+    elif stage == "worker Python missing":
+        prefs.worker_python = str(tmp_path / "no-python")
+    else:
+        fake = tmp_path / "python"
+        fake.write_text("not a program\n")
+        fake.chmod(0o755)
+        prefs.worker_python = str(fake)
+        prefs.resident_worker = stage == "worker does not start"
+    before = scene_state()
+    with pytest.raises(RuntimeError) as err:
+        bpy.ops.worldmirror.reconstruct()
+    assert expected in one_line(err)
+    assert sorted(os.listdir(own_tempdir)) == []  # no worldmirror-* folder left
+    assert scene_state() == before
+    assert bpy.context.scene.name not in addon_module("operators")._RUNNING
+
+
 # 8. The zip of a dirty checkout --------------------------------------------------------------------------
 
 def test_zip_of_a_checkout_ships_no_build_artefacts(tmp_path):
