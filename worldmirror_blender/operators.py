@@ -32,24 +32,46 @@ def reconstruction_root(obj):
     return None
 
 
-def remove_reconstruction(root) -> None:
-    """Delete a reconstruction's collection, objects and their now unused data (no orphans left)."""
-    collection = next(c for c in bpy.data.collections if root.name in c.objects)
-    for child in list(collection.children_recursive) + [collection]:
-        for obj in list(child.objects):
-            data = obj.data
-            # Object and data (e.g. an animated lens) each hold an action before slotted actions (4.4+).
-            actions = {a for a in (_action(obj), _action(data)) if a is not None}
-            bpy.data.objects.remove(obj)
-            pools = {bpy.types.Mesh: bpy.data.meshes, bpy.types.Camera: bpy.data.cameras,
-                     bpy.types.PointCloud: bpy.data.pointclouds}
-            if data is not None and data.users == 0 and type(data) in pools:
-                pools[type(data)].remove(data)
-            for action in actions:
-                if action.users == 0:
-                    bpy.data.actions.remove(action)
-    for child in list(collection.children_recursive) + [collection]:
-        bpy.data.collections.remove(child)
+def reconstruction_parts(root) -> tuple[list, list]:
+    """(objects, collections) made for the reconstruction of ``root`` (tagged with its id by the
+    importer), wherever the user moved or renamed them."""
+    key = root.get(scene_build.RECONSTRUCTION_ID)
+    if key is None:  # imported before reconstructions carried an id: the root and what it parents
+        return [root, *root.children_recursive], []
+    return ([o for o in bpy.data.objects if o.get(scene_build.RECONSTRUCTION_ID) == key],
+            [c for c in bpy.data.collections if c.get(scene_build.RECONSTRUCTION_ID) == key])
+
+
+def remove_reconstruction(root, scene) -> None:
+    """Delete a reconstruction's objects, collections and their now unused data (no orphans left).
+    Objects the user put into its collections, and linked nowhere else, move to ``scene``'s collection."""
+    objects, collections = reconstruction_parts(root)
+    for obj in {o for c in collections for o in c.objects if o not in objects}:  # the user's, put there
+        if set(obj.users_collection) <= set(collections):
+            scene.collection.objects.link(obj)
+    for child in {c for parent in collections for c in parent.children if c not in collections}:
+        if not _linked_outside(child, collections):
+            scene.collection.children.link(child)
+    pools = {bpy.types.Mesh: bpy.data.meshes, bpy.types.Camera: bpy.data.cameras,
+             bpy.types.PointCloud: bpy.data.pointclouds}
+    for obj in objects:
+        data = obj.data
+        # Object and data (e.g. an animated lens) each hold an action before slotted actions (4.4+).
+        actions = {a for a in (_action(obj), _action(data)) if a is not None}
+        bpy.data.objects.remove(obj)
+        if data is not None and data.users == 0 and type(data) in pools:
+            pools[type(data)].remove(data)
+        for action in actions:
+            if action.users == 0:
+                bpy.data.actions.remove(action)
+    for collection in collections:
+        bpy.data.collections.remove(collection)
+
+
+def _linked_outside(collection, collections) -> bool:
+    """Whether ``collection`` is a child of a collection or scene other than ``collections``."""
+    return (any(collection.name in c.children for c in bpy.data.collections if c not in collections)
+            or any(collection.name in s.collection.children for s in bpy.data.scenes))
 
 
 def _action(block):
@@ -97,9 +119,16 @@ class _Run:
                 shot_camera=s.import_shot_camera, depth_meshes=s.import_depth_meshes, scale=s.scale,
                 in_scene_frame=self.in_scene_frame, frames=self.job.scene_frames, clip_path=self.job.clip_path)
             selected = reconstruction_root(context.active_object) if s.replace_selected else None
-            root = scene_build.import_reconstruction(context, Path(done["out"]), name, options)
-            if selected is not None:
-                remove_reconstruction(selected)
+            if selected is None:
+                return scene_build.import_reconstruction(context, Path(done["out"]), name, options)
+            replaced = selected.name
+            with scene_build.all_or_nothing():  # Replace: the new one stays only once the old one is gone
+                root = scene_build.import_reconstruction(context, Path(done["out"]), name, options)
+                try:
+                    remove_reconstruction(selected, context.scene)
+                except Exception as e:
+                    raise RuntimeError(f"could not replace {replaced} ({type(e).__name__}: {e}); it stays as it "
+                                       "was and the new reconstruction is not added") from e
             return root
         finally:
             self.cleanup()
@@ -178,8 +207,10 @@ class WORLDMIRROR_OT_reconstruct(bpy.types.Operator):
         try:
             root = run.finish(context, _unique_name("WorldMirror"))
         except (worker.WorkerError, ValueError, RuntimeError, OSError) as e:
-            settings.status = f"failed: {e}"
-            self.report({"ERROR"}, f"WorldMirror: {e}")
+            offline = isinstance(e, worker.WorkerError) and preferences(context).hub_offline
+            message = f"{e}; {HUB_OFFLINE_NOTE}" if offline else str(e)
+            settings.status = f"failed: {message}"
+            self.report({"ERROR"}, f"WorldMirror: {message}")
             return {"CANCELLED"}
         settings.status, settings.progress = f"done: {root.name}", 1.0
         self.report({"INFO"}, f"WorldMirror: imported {root.name}")
@@ -381,7 +412,13 @@ class WORLDMIRROR_OT_set_active_camera(bpy.types.Operator):
 
 
 def dominant_plane(points: np.ndarray, iterations: int = 200, seed: int = 0):
-    """RANSAC plane (unit normal n, offset d: n·x = d) through most points; the threshold is 1 % of the extent."""
+    """RANSAC plane (unit normal n, offset d: n·x = d) through most points; the threshold is 1 % of the
+    extent. ValueError when the points are not finite or span no plane (fewer than 3 distinct, or collinear)."""
+    if not np.isfinite(points).all():
+        raise ValueError(f"{int((~np.isfinite(points).all(1)).sum())} of the {len(points)} points are not finite")
+    spread = np.linalg.svd(points - points.mean(0), compute_uv=False) if len(points) >= 3 else np.zeros(2)
+    if spread[1] <= 1e-6 * spread[0] or spread[0] == 0:  # float32 positions: collinear within rounding
+        raise ValueError(f"the {len(points)} points span no plane (they are one point or lie on one line)")
     rng = np.random.default_rng(seed)
     threshold = 0.01 * np.linalg.norm(points.max(0) - points.min(0))
     best, best_count = None, -1
@@ -395,7 +432,7 @@ def dominant_plane(points: np.ndarray, iterations: int = 200, seed: int = 0):
         if count > best_count:
             best, best_count = (n, float(n @ a)), count
     if best is None:
-        raise ValueError("the points span no plane")
+        raise ValueError(f"no plane found through the {len(points)} points")
     return best
 
 

@@ -186,6 +186,54 @@ def test_early_failures_leave_no_temporary_folder(scene, prefs, own_tempdir, tmp
     assert bpy.context.scene.name not in addon_module("operators")._RUNNING
 
 
+# 3. Replace selected: found wherever the user moved it, all or nothing --------------------------------
+
+def test_replace_selected_finds_a_root_the_user_moved(scene):
+    first = reconstruct(scene)
+    counts = data_counts()
+    # The user moves the root into a collection of theirs, renames the reconstruction's collection
+    # and puts an object and a collection of their own into it.
+    props = bpy.data.collections.new("Props")
+    scene.collection.children.link(props)
+    (own,) = first.users_collection
+    own.name = "My scan"
+    own.objects.unlink(first)
+    props.objects.link(first)
+    lamp = bpy.data.objects.new("Lamp", bpy.data.lights.new("Lamp", "POINT"))
+    own.objects.link(lamp)
+    notes = bpy.data.collections.new("Notes")
+    own.children.link(notes)
+    bpy.context.view_layer.objects.active = first
+    scene.worldmirror.replace_selected = True
+    second = reconstruct(scene)
+    roots = [o for o in bpy.data.objects if "wm_reconstruction" in o]
+    assert roots == [second]
+    assert "My scan" not in bpy.data.collections and "Props" in bpy.data.collections
+    assert list(props.objects) == []
+    assert lamp.name in scene.collection.objects and notes.name in scene.collection.children  # kept, in the scene
+    after = data_counts()
+    assert {k: after[k] - counts[k] for k in after if after[k] != counts[k]} == {"collections": 2, "objects": 1,
+                                                                                "lights": 1}
+
+
+def test_replace_selected_is_all_or_nothing(scene, monkeypatch):
+    first = reconstruct(scene)
+    bpy.context.view_layer.objects.active = first
+    scene.worldmirror.replace_selected = True
+    before, counts = scene_state(), data_counts()
+    operators = addon_module("operators")
+
+    def removal_fails(root, target_scene):
+        raise RuntimeError(f"{root.name} is locked")
+
+    monkeypatch.setattr(operators, "remove_reconstruction", removal_fails)
+    with pytest.raises(RuntimeError) as err:
+        bpy.ops.worldmirror.reconstruct()
+    assert f"could not replace {first.name}" in one_line(err)
+    assert scene_state() == before and data_counts() == counts
+    assert [o for o in bpy.data.objects if "wm_reconstruction" in o] == [first]
+
+
 # 8. The zip of a dirty checkout --------------------------------------------------------------------------
 
 def test_zip_of_a_checkout_ships_no_build_artefacts(tmp_path):

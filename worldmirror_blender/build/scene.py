@@ -9,12 +9,16 @@ result's own frame; the root maps it into the scene:
   (c2w_cv = c2w_blender · diag(1, −1, −1, 1)), so the root is the identity;
 * otherwise (the first camera's OpenCV frame, or another prior world): the root turns OpenCV axes
   into Blender's (x, y, z) -> (x, z, −y): upright, Z up, looking along +Y, times a user scale.
+
+The root and every object and collection made for it carry the same ``RECONSTRUCTION_ID``, so a
+reconstruction's parts are found however the user renames or moves them.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +34,7 @@ from .points import create_point_cloud
 
 OPENCV_TO_BLENDER_WORLD = np.array([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]])
 ROOT_TAG = "wm_reconstruction"
+RECONSTRUCTION_ID = "wm_reconstruction_id"  # on the root and on every object and collection made for it
 _ID_COLLECTIONS = ("objects", "meshes", "pointclouds", "cameras", "materials", "node_groups", "images", "movieclips",
                    "actions", "collections")
 
@@ -62,12 +67,21 @@ def all_or_nothing():
 
 
 def _parent(obj, root):
-    """Parent a built object (already in its collection) to the root, keeping its matrix as local."""
+    """Parent a built object (already in its collection) to the root, keeping its matrix as local,
+    and give it the root's id."""
+    obj[RECONSTRUCTION_ID] = root[RECONSTRUCTION_ID]
     basis = obj.matrix_basis.copy()
     obj.parent = root
     obj.matrix_parent_inverse = Matrix.Identity(4)
     obj.matrix_basis = basis
     return obj
+
+
+def _new_collection(name: str, parent, key: str):
+    collection = bpy.data.collections.new(name)
+    collection[RECONSTRUCTION_ID] = key
+    parent.children.link(collection)
+    return collection
 
 
 def _source_image(path: str | None) -> str | None:
@@ -78,10 +92,11 @@ def import_reconstruction(context, result_dir: Path, name: str, options: ImportO
     """Build the reconstruction in ``result_dir`` (result.npz/json) into ``context.scene``; returns the root."""
     recon = reconstruction.Reconstruction.load(result_dir)
     sources = recon.info.get("sources") or [None] * len(recon.names)
+    key = uuid.uuid4().hex
     with all_or_nothing():
-        collection = bpy.data.collections.new(f"WorldMirror {name}")
-        context.scene.collection.children.link(collection)
+        collection = _new_collection(f"WorldMirror {name}", context.scene.collection, key)
         root = bpy.data.objects.new(name, None)
+        root[RECONSTRUCTION_ID] = key
         root.empty_display_type = "ARROWS"
         collection.objects.link(root)
         to_scene = np.eye(4) if (options.in_scene_frame and recon.frame == "prior") else OPENCV_TO_BLENDER_WORLD
@@ -98,8 +113,7 @@ def import_reconstruction(context, result_dir: Path, name: str, options: ImportO
             _parent(create_gaussians(f"{name} Gaussians", recon.gaussian_means, recon.gaussian_scales,
                                      recon.gaussian_quats, recon.gaussian_opacities, recon.gaussian_sh_dc, collection), root)
         if options.cameras:
-            cams = bpy.data.collections.new(f"{name} Cameras")
-            collection.children.link(cams)
+            cams = _new_collection(f"{name} Cameras", collection, key)
             for i, view in enumerate(recon.names):
                 w, h = (int(v) for v in recon.original_sizes[i])
                 cam = create_view_camera(f"{name} {view}", recon.K[i], recon.c2w[i], w, h, cams,
@@ -112,8 +126,7 @@ def import_reconstruction(context, result_dir: Path, name: str, options: ImportO
                                           clip_path=options.clip_path)
                 _parent(shot, root)
         if options.depth_meshes:
-            depth = bpy.data.collections.new(f"{name} Depth")
-            collection.children.link(depth)
+            depth = _new_collection(f"{name} Depth", collection, key)
             for i, view in enumerate(recon.names):
                 w, h = (int(v) for v in recon.original_sizes[i])
                 mesh = create_depth_mesh(f"{name} Depth {view}", recon.points[i], recon.mask[i], recon.depth[i],
