@@ -447,7 +447,7 @@ class WORLDMIRROR_OT_align_to_floor(_OnReconstruction, bpy.types.Operator):
     def execute(self, context):
         root = reconstruction_root(context.active_object)
         pts_obj = next((o for o in root.children_recursive if o.type == "MESH" and "wm_view" in o.data.attributes), None)
-        if pts_obj is None or len(pts_obj.data.vertices) < 3:
+        if pts_obj is None:
             self.report({"ERROR"}, "the reconstruction has no point cloud to find a floor in")
             return {"CANCELLED"}
         n = len(pts_obj.data.vertices)
@@ -456,7 +456,11 @@ class WORLDMIRROR_OT_align_to_floor(_OnReconstruction, bpy.types.Operator):
         xyz = xyz.reshape(-1, 3)[np.random.default_rng(0).choice(n, min(n, 20000), replace=False)]
         world = np.array(root.matrix_world) @ np.array(pts_obj.matrix_basis)
         pts = xyz @ world[:3, :3].T + world[:3, 3]
-        normal, offset = dominant_plane(pts)
+        try:
+            normal, offset = dominant_plane(pts)
+        except ValueError as e:
+            self.report({"ERROR"}, f"{pts_obj.name}: cannot find a floor: {e}")
+            return {"CANCELLED"}
         camera_side = np.mean([np.array(o.matrix_world)[:3, 3] for o in root.children_recursive if o.type == "CAMERA"]
                               or [pts.mean(0) + normal], axis=0)
         if normal @ camera_side - offset < 0:  # the cameras are above the floor
@@ -464,7 +468,7 @@ class WORLDMIRROR_OT_align_to_floor(_OnReconstruction, bpy.types.Operator):
         z = np.array([0.0, 0.0, 1.0])
         axis = np.cross(normal, z)
         angle = np.arctan2(np.linalg.norm(axis), normal @ z)
-        rot = Matrix.Rotation(angle, 4, axis / np.linalg.norm(axis)) if np.linalg.norm(axis) > 1e-9 else Matrix.Identity(4)
+        rot = Matrix.Rotation(angle, 4, axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 1e-9 else (1, 0, 0))
         lift = Matrix.Translation((0.0, 0.0, -offset))
         root.matrix_world = lift @ rot @ root.matrix_world
         self.report({"INFO"}, f"levelled {root.name} on its dominant plane")

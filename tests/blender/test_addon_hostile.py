@@ -234,6 +234,30 @@ def test_replace_selected_is_all_or_nothing(scene, monkeypatch):
     assert [o for o in bpy.data.objects if "wm_reconstruction" in o] == [first]
 
 
+# 4. Align to Floor on degenerate points -----------------------------------------------------------------
+
+@pytest.mark.parametrize("points", ["identical", "collinear", "two distinct", "NaN"])
+def test_align_to_floor_refuses_degenerate_points(addon, empty_scene, tmp_path, points):
+    assert bpy.ops.worldmirror.import_result(filepath=str(synthetic_result(tmp_path / "r") / "result.json")) \
+        == {"FINISHED"}
+    root = next(o for o in bpy.data.objects if "wm_reconstruction" in o)
+    cloud = next(o for o in root.children_recursive if o.get("wm_kind") == "points")
+    n = len(cloud.data.vertices)
+    scattered = np.random.default_rng(0).normal(size=(n, 3))
+    xyz = {"identical": np.ones((n, 3)), "collinear": np.outer(np.arange(n), [1.0, 2.0, 3.0]),
+           "two distinct": np.repeat([[0.0, 0, 0], [1, 1, 1]], [1, n - 1], 0),
+           "NaN": np.where(np.arange(n)[:, None] % 7 == 0, np.nan, scattered)}[points]
+    cloud.data.attributes["position"].data.foreach_set("vector", xyz.astype(np.float32).ravel())
+    cloud.data.update()
+    matrix = np.array(root.matrix_world)
+    bpy.context.view_layer.objects.active = cloud
+    with pytest.raises(RuntimeError) as err:
+        bpy.ops.worldmirror.align_to_floor()
+    message = one_line(err)
+    assert "cannot find a floor" in message and cloud.name in message
+    assert np.array_equal(np.array(root.matrix_world), matrix)
+
+
 # 8. The zip of a dirty checkout --------------------------------------------------------------------------
 
 def test_zip_of_a_checkout_ships_no_build_artefacts(tmp_path):
