@@ -258,6 +258,66 @@ def test_align_to_floor_refuses_degenerate_points(addon, empty_scene, tmp_path, 
     assert np.array_equal(np.array(root.matrix_world), matrix)
 
 
+# 5. Tampered result folders ---------------------------------------------------------------------------
+
+def _edit_json(folder, change):
+    meta = json.loads((folder / "result.json").read_text())
+    (folder / "result.json").write_text(json.dumps(change(meta)))
+
+
+def _edit_npz(folder, change):
+    with np.load(folder / "result.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    change(arrays)
+    np.savez(folder / "result.npz", **arrays)
+
+
+TAMPERINGS = {
+    "no result.npz": (lambda f: (f / "result.npz").unlink(), "result.npz"),
+    "result.npz not a zip": (lambda f: (f / "result.npz").write_bytes(b"PK but no zip"), "not a readable"),
+    "result.json not an object": (lambda f: (f / "result.json").write_text("[1, 2]"), "not a readable"),
+    "names missing": (lambda f: _edit_json(f, lambda m: {k: v for k, v in m.items() if k != "names"}), "names"),
+    "names not a list": (lambda f: _edit_json(f, lambda m: {**m, "names": 5}), "names must be"),
+    "names too short": (lambda f: _edit_json(f, lambda m: {**m, "names": m["names"][:1]}), "expected [1"),
+    "names too long": (lambda f: _edit_json(f, lambda m: {**m, "names": m["names"] * 2}), "expected [4"),
+    "sources of another length": (lambda f: _edit_json(f, lambda m: {**m, "sources": [None]}), "sources"),
+    "options not an object": (lambda f: _edit_json(f, lambda m: {**m, "options": "fast"}), "could not import"),
+    "array missing": (lambda f: _edit_npz(f, lambda a: a.pop("K")), "not a readable"),
+    "array unknown": (lambda f: _edit_npz(f, lambda a: a.update(extra=np.zeros(3))), "not a readable"),
+    "K of a wrong shape": (lambda f: _edit_npz(f, lambda a: a.update(K=a["K"][:, :2])), "K has shape [2, 2, 3]"),
+    "points of a wrong shape": (lambda f: _edit_npz(f, lambda a: a.update(points=a["points"][..., :2])), "points"),
+    "mask not bool": (lambda f: _edit_npz(f, lambda a: a.update(mask=a["mask"].astype(np.int64))), "mask must be"),
+    "images not uint8": (lambda f: _edit_npz(f, lambda a: a.update(images=a["images"] / 255.0)), "images must"),
+    "text array": (lambda f: _edit_npz(f, lambda a: a.update(depth=np.array(["a"] * 2))), "depth must be"),
+    "Gaussians of two lengths": (lambda f: _edit_npz(f, lambda a: a.update(gaussian_quats=a["gaussian_quats"][:2])),
+                                 "gaussian_quats has shape [2, 4], expected [5, 4]"),
+    "NaN camera": (lambda f: _edit_npz(f, lambda a: a["c2w"].__setitem__((1, 0, 0), np.nan)), "c2w has NaN"),
+    "NaN points": (lambda f: _edit_npz(f, lambda a: a["points"].__setitem__((0, 0, 0), np.nan)), "NaN"),
+}
+
+
+@pytest.mark.parametrize("tampering", list(TAMPERINGS))
+def test_tampered_result_is_refused_whole(addon, empty_scene, tmp_path, tampering):
+    folder = synthetic_result(tmp_path / "result")
+    change, expected = TAMPERINGS[tampering]
+    change(folder)
+    before, counts = scene_state(), data_counts()
+    with pytest.raises(RuntimeError) as err:
+        bpy.ops.worldmirror.import_result(filepath=str(folder / "result.json"))
+    message = one_line(err)
+    assert str(folder) in message and expected in message, message
+    assert scene_state() == before and data_counts() == counts
+
+
+def test_untampered_synthetic_result_imports(addon, empty_scene, tmp_path):
+    """The tampering tests start from a result that imports."""
+    assert bpy.ops.worldmirror.import_result(filepath=str(synthetic_result(tmp_path / "r") / "result.json")) \
+        == {"FINISHED"}
+    root = next(o for o in bpy.data.objects if "wm_reconstruction" in o)
+    kinds = sorted(o.get("wm_kind", o.type) for o in root.children_recursive)
+    assert kinds == ["CAMERA", "CAMERA", "depth", "depth", "gaussians", "points"]
+
+
 # 8. The zip of a dirty checkout --------------------------------------------------------------------------
 
 def test_zip_of_a_checkout_ships_no_build_artefacts(tmp_path):
