@@ -18,7 +18,7 @@ from .build.cameras import apply_camera_to_scene
 from .build.gaussians import export_gaussian_ply, import_gaussian_ply
 from .build.points import KIND
 from .core import exporters
-from .preferences import preferences
+from .preferences import HUB_OFFLINE_NOTE, preferences
 
 _RUNNING: dict = {}  # scene name -> the operator's run state (one reconstruction per scene at a time)
 

@@ -4,7 +4,7 @@ import bpy
 
 from . import compat, gather
 from .operators import _RUNNING, reconstruction_root
-from .preferences import preferences
+from .preferences import HUB_OFFLINE_NOTE, preferences
 
 
 class _Panel:
@@ -46,6 +46,8 @@ class WORLDMIRROR_PT_main(_Panel, bpy.types.Panel):
             layout.label(text=gather.estimate(len(job.names), prefs), icon="TIME")
         except gather.GatherError as e:
             layout.label(text=str(e), icon="INFO")
+        if preferences(context).hub_offline:
+            layout.label(text=HUB_OFFLINE_NOTE, icon="ERROR")
 
 
 class WORLDMIRROR_PT_priors(_Panel, bpy.types.Panel):

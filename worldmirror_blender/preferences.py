@@ -15,6 +15,8 @@ OFFICIAL_HUB_ID = "tencent/HunyuanWorld-Mirror"
 OFFICIAL_MODEL_NOTE = ("~5 GB (1.26 B parameters, safetensors). Licence: Tencent Hunyuan Community License; it "
                        "does not apply in the European Union, the United Kingdom and South Korea. Read it at "
                        f"https://huggingface.co/{OFFICIAL_HUB_ID} before downloading.")
+HUB_OFFLINE_NOTE = ("Online Access is off (Preferences > System > Network): a Hugging Face id can only be used "
+                    "from the local cache; turn it on or choose a checkpoint folder")
 
 
 def preferences(context=None) -> "WorldMirrorPreferences":
@@ -47,7 +49,8 @@ class WorldMirrorPreferences(bpy.types.AddonPreferences):
         name="Model", items=[("BUNDLED", "Bundled demo model", "A small demo model trained on synthetic scenes: it "
                               "shows the pipeline, not WorldMirror's quality; use the official checkpoint for real work"),
                              ("CHECKPOINT", "Checkpoint folder", "A folder with config.json + model.safetensors"),
-                             ("HUB", "Hugging Face id", "Downloaded by the worker (needs online access)")],
+                             ("HUB", "Hugging Face id", "Downloaded by the worker (with Online Access on; "
+                                                        "else only from the local Hugging Face cache)")],
         default="BUNDLED")
     checkpoint_path: bpy.props.StringProperty(name="Checkpoint folder", subtype="DIR_PATH")
     hub_id: bpy.props.StringProperty(name="Hub id", default=OFFICIAL_HUB_ID)
@@ -74,15 +77,20 @@ class WorldMirrorPreferences(bpy.types.AddonPreferences):
         description="End the resident worker (and free its memory) after this many minutes without a "
                     "Reconstruct; 0: keep it until Blender quits")
 
+    @property
+    def hub_offline(self) -> bool:
+        """A Hugging Face id while Blender's Online Access is off: the worker may use its local cache only."""
+        return self.model_source == "HUB" and not bpy.app.online_access
+
     def model_arguments(self) -> list:
-        """The worker's --model option (none: the bundled demo model)."""
+        """The worker's --model option (none: the bundled demo model), --offline for :attr:`hub_offline`."""
         if self.model_source == "BUNDLED":
             return []
         if self.model_source == "CHECKPOINT":
             if not self.checkpoint_path:
                 raise worker.WorkerError("no checkpoint folder is set in the WorldMirror preferences")
             return ["--model", bpy.path.abspath(self.checkpoint_path)]
-        return ["--model", self.hub_id]
+        return ["--model", self.hub_id, *(["--offline"] if self.hub_offline else [])]
 
     def draw(self, context):
         layout = self.layout
@@ -92,6 +100,8 @@ class WorldMirrorPreferences(bpy.types.AddonPreferences):
             col.label(text="A small demo model: use the official checkpoint for real footage", icon="INFO")
         else:
             col.prop(self, "checkpoint_path" if self.model_source == "CHECKPOINT" else "hub_id")
+        if self.hub_offline:
+            col.label(text=HUB_OFFLINE_NOTE, icon="ERROR")
         row = col.row()
         row.operator("worldmirror.get_model_weights", icon="IMPORT")
         col.separator()

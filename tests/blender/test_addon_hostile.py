@@ -318,6 +318,39 @@ def test_untampered_synthetic_result_imports(addon, empty_scene, tmp_path):
     assert kinds == ["CAMERA", "CAMERA", "depth", "depth", "gaussians", "points"]
 
 
+# 6. No network without consent --------------------------------------------------------------------------
+
+def _hub_cache(folder: Path, repo_id: str) -> Path:
+    """A local Hugging Face cache holding the golden tiny model as ``repo_id``."""
+    repo = folder / f"models--{repo_id.replace('/', '--')}"
+    snapshot = repo / "snapshots" / "0123456789abcdef"
+    snapshot.mkdir(parents=True)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text("0123456789abcdef")
+    (snapshot / "config.json").symlink_to(GOLDEN / "config.json")
+    (snapshot / "model.safetensors").symlink_to(GOLDEN / "weights.safetensors")
+    return folder
+
+
+def test_hub_id_uses_only_the_local_cache_while_online_access_is_off(scene, prefs, tmp_path, monkeypatch):
+    assert not bpy.app.online_access  # the bpy module runs offline, as Blender does by default
+    monkeypatch.setenv("HF_HUB_CACHE", str(_hub_cache(tmp_path / "hub", "wm-test/tiny")))
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    prefs.model_source, prefs.hub_id = "HUB", "wm-test/not-cached"
+    assert prefs.hub_offline and prefs.model_arguments() == ["--model", "wm-test/not-cached", "--offline"]
+    before = scene_state()
+    with pytest.raises(RuntimeError) as err:
+        bpy.ops.worldmirror.reconstruct()
+    message = one_line(err)
+    assert "local Hugging Face cache" in message, message
+    assert "Online Access is off (Preferences > System > Network): a Hugging Face id can only be used from the " \
+           "local cache; turn it on or choose a checkpoint folder" in message
+    assert scene_state() == before
+    prefs.hub_id = "wm-test/tiny"  # in the cache: it loads offline
+    root = reconstruct(scene)
+    assert json.loads(root["wm_reconstruction"])["model"]
+
+
 # 8. The zip of a dirty checkout --------------------------------------------------------------------------
 
 def test_zip_of_a_checkout_ships_no_build_artefacts(tmp_path):
