@@ -9,14 +9,22 @@
 frame per input frame (from the scene's start frame); --priors-from-cameras takes one camera per
 input image, in the images' natural sort order. With either, poses and lenses are used unless
 switched off. The add-on is enabled by this script. The worker Python comes from --python-exe,
-then the add-on preference, then $WORLDMIRROR_PYTHON. The opened .blend is never overwritten.
+then the add-on preference, then $WORLDMIRROR_PYTHON. --model is a Hugging Face id only when it
+is unmistakably one (``owner/name`` that is no local path); anything else is a local folder. --out
+and --export-dir are checked before the job (a new or empty export folder, outside the input), and
+appear only once everything is written. The opened .blend and the inputs are never written.
 Exit code 0 on success, 1 with one line on stderr otherwise.
 """
 
 import argparse
+import contextlib
 import importlib
 import importlib.util
+import os
+import shutil
 import sys
+import tempfile
+import uuid
 from pathlib import Path
 
 import addon_utils
@@ -38,7 +46,8 @@ def enable_addon():
         module = importlib.util.module_from_spec(spec)
         sys.modules[name] = module
         spec.loader.exec_module(module)
-    addon_utils.enable(name, default_set=True)
+    if name not in bpy.context.preferences.addons:  # enabling an enabled add-on registers it again
+        addon_utils.enable(name, default_set=True)
     if name not in bpy.context.preferences.addons:
         raise RuntimeError(f"could not enable the WorldMirror add-on ({name})")
     return importlib.import_module(f"{name}.worldmirror_blender")
@@ -60,20 +69,104 @@ def parse(argv):
     return p.parse_args(argv)
 
 
+def model_choice(text: str) -> tuple[str, str]:
+    """("HUB", id) when ``text`` is unmistakably a Hugging Face id (owner/name: one slash, no leading
+    ".", "/" or "~", no backslash, and neither it nor owner exists here), else ("CHECKPOINT", folder),
+    which must exist (so a mistyped local path never reaches the network)."""
+    path = Path(text).expanduser()
+    if (text.count("/") == 1 and not text.startswith((".", "/", "~")) and not text.endswith("/")
+            and "\\" not in text and not path.exists() and not Path(text.split("/")[0]).exists()):
+        return "HUB", text
+    if not path.is_dir():
+        raise ValueError(f"no such folder: {text}" if not path.exists() else f"not a folder: {text}")
+    return "CHECKPOINT", str(path.resolve())
+
+
+def check_targets(args) -> None:
+    """Refuse, before the job, an --out or --export-dir this run could not write or must not touch."""
+    opened = Path(bpy.data.filepath).resolve() if bpy.data.filepath else None
+    out = args.out.resolve()
+    if out.suffix.lower() != ".blend":
+        raise ValueError(f"--out {args.out}: expected a path ending in .blend")
+    if out.is_dir():
+        raise ValueError(f"--out {args.out} is a folder; expected the .blend file to write")
+    if out == opened:
+        raise ValueError(f"--out {args.out} is the opened file; choose another path (inputs stay untouched)")
+    _check_creatable(out.parent, "--out")
+    if args.export_dir is None:
+        return
+    export, source = args.export_dir.resolve(), args.input.resolve()
+    if export == source or source in export.parents:
+        raise ValueError(f"--export-dir {args.export_dir} is inside the input {args.input}; inputs stay untouched")
+    if export.exists() and (not export.is_dir() or any(export.iterdir())):
+        raise ValueError(f"--export-dir {args.export_dir} exists and is not an empty folder; choose a new one")
+    if export in out.parents:
+        raise ValueError(f"--out {args.out} is inside --export-dir {args.export_dir}; choose one outside it")
+    _check_creatable(export.parent, "--export-dir")
+
+
+def _check_creatable(folder: Path, option: str) -> None:
+    """``folder`` exists or can be made: its nearest existing ancestor is a folder this user can write."""
+    existing = next(p for p in (folder, *folder.parents) if p.exists())
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"{option}: cannot write into {folder} ({existing} is not a writable folder)")
+
+
+def _made_folder(folder: Path) -> list[Path]:
+    """Create ``folder`` with its parents; the folders made (to remove on failure)."""
+    missing = [p for p in (folder, *folder.parents) if not p.exists()]
+    folder.mkdir(parents=True, exist_ok=True)
+    return missing
+
+
+def save_outputs(addon, root, out: Path, export_dir: Path | None) -> None:
+    """Save the .blend (and the exports) all or nothing: each is written beside its target under a
+    temporary name (the .blend in the target's folder, so relative paths stay right) and moved into
+    place once everything is written; on failure what this run wrote is removed."""
+    made, written = [], []
+    staged_blend = out.with_name(f".{out.stem}-{uuid.uuid4().hex[:8]}.blend")
+    try:
+        made += _made_folder(out.parent)
+        if export_dir is not None:
+            made += _made_folder(export_dir.parent)
+            staged_export = Path(tempfile.mkdtemp(prefix=f".{export_dir.name}-", dir=export_dir.parent))
+            written.append(staged_export)
+            for fmt in ("PLY", "CAMERAS", "COLMAP"):
+                addon.operators.export_reconstruction(root, staged_export, fmt)
+        written.append(staged_blend)
+        bpy.ops.wm.save_as_mainfile(filepath=str(staged_blend), copy=True)
+        if export_dir is not None:
+            if export_dir.exists():
+                export_dir.rmdir()  # empty (checked before the job): the staged folder takes its place
+            staged_export.rename(export_dir)
+            written[0] = export_dir  # in place now: still this run's until the .blend is
+        os.replace(staged_blend, out)
+    except BaseException:
+        for path in written:
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
+        for folder in sorted(made, key=lambda p: len(p.parts), reverse=True):
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
+
+
 def main(argv) -> int:
     args = parse(argv)
-    opened = Path(bpy.data.filepath).resolve() if bpy.data.filepath else None
-    if opened is not None and args.out.resolve() == opened:
-        raise ValueError(f"--out {args.out} is the opened file; choose another path (inputs stay untouched)")
+    model = model_choice(args.model) if args.model else None
+    if not args.input.exists():
+        raise ValueError(f"--input {args.input}: no such file or folder")
+    check_targets(args)
     addon = enable_addon()
     from_module = addon.preferences.preferences()
-    if args.model:
-        is_folder = Path(args.model).exists()
-        from_module.model_source = "CHECKPOINT" if is_folder else "HUB"
-        if is_folder:
-            from_module.checkpoint_path = str(Path(args.model).resolve())
+    if model is not None:
+        from_module.model_source = model[0]
+        if model[0] == "CHECKPOINT":
+            from_module.checkpoint_path = model[1]
         else:
-            from_module.hub_id = args.model
+            from_module.hub_id = model[1]
     scene = bpy.context.scene
     s = scene.worldmirror
     s.source = "FOLDER" if args.input.is_dir() else "VIDEO"
@@ -88,11 +181,7 @@ def main(argv) -> int:
     if result != {"FINISHED"}:
         raise RuntimeError(f"reconstruction failed: {s.status}")
     root = bpy.data.objects[s.status.removeprefix("done: ")]
-    if args.export_dir:
-        for fmt in ("PLY", "CAMERAS", "COLMAP"):
-            addon.operators.export_reconstruction(root, args.export_dir, fmt)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    bpy.ops.wm.save_as_mainfile(filepath=str(args.out.resolve()), copy=True)
+    save_outputs(addon, root, args.out.resolve(), args.export_dir.resolve() if args.export_dir else None)
     print(f"WorldMirror: saved {root.name} into {args.out}", flush=True)
     return 0
 

@@ -351,6 +351,65 @@ def test_hub_id_uses_only_the_local_cache_while_online_access_is_off(scene, pref
     assert json.loads(root["wm_reconstruction"])["model"]
 
 
+# 7. Batch: --model, --out and --export-dir checked before the job; nothing half-written -----------------
+
+def test_batch_model_is_a_hub_id_only_when_unmistakably_one(addon, tmp_path, monkeypatch):
+    batch = addon_module("batch")
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mymodels").mkdir()
+    (tmp_path / "checkpoint").mkdir()
+    assert batch.model_choice("tencent/HunyuanWorld-Mirror") == ("HUB", "tencent/HunyuanWorld-Mirror")
+    assert batch.model_choice("checkpoint") == ("CHECKPOINT", str(tmp_path / "checkpoint"))
+    for text in ("mymodels/worldmirror", "./owner/name", "/owner/name", "~/owner/name", "owner\\x/name",
+                 "owner/name/", "owner/name/sub", "nothing-here"):
+        with pytest.raises(ValueError, match=f"^no such folder: {re.escape(text)}$"):
+            batch.model_choice(text)
+
+
+def _batch_argv(two_images, tmp_path, **overrides):
+    options = {"--input": str(two_images), "--out": str(tmp_path / "result.blend"),
+               "--model": bpy.context.preferences.addons[MODULE].preferences.checkpoint_path, **overrides}
+    return [x for k, v in options.items() if v is not None for x in (k, v)]
+
+
+@pytest.mark.parametrize("case", ["out is a folder", "out not .blend", "out under a file", "export not empty",
+                                  "export is the input", "export is a file", "model mistyped"])
+def test_batch_refuses_bad_targets_before_the_job(addon, empty_scene, two_images, tmp_path, own_tempdir, case):
+    batch = addon_module("batch")
+    (tmp_path / "folder.blend").mkdir()
+    (tmp_path / "a-file").write_text("x")
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "old.ply").write_text("x")
+    overrides, expected = {
+        "out is a folder": ({"--out": str(tmp_path / "folder.blend")}, "is a folder"),
+        "out not .blend": ({"--out": str(tmp_path / "result.txt")}, "ending in .blend"),
+        "out under a file": ({"--out": str(tmp_path / "a-file" / "r.blend")}, "cannot write into"),
+        "export not empty": ({"--export-dir": str(tmp_path / "full")}, "not an empty folder"),
+        "export is the input": ({"--export-dir": str(two_images)}, "inside the input"),
+        "export is a file": ({"--export-dir": str(tmp_path / "a-file")}, "not an empty folder"),
+        "model mistyped": ({"--model": str(tmp_path / "full" / "worldmirror")}, "no such folder: "),
+    }[case]
+    listing = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*"))
+    inputs = sorted(os.listdir(two_images))
+    with pytest.raises(ValueError, match=expected):
+        batch.main(_batch_argv(two_images, tmp_path, **overrides))
+    assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == listing
+    assert sorted(os.listdir(two_images)) == inputs
+    assert len(bpy.data.objects) == 0  # no job ran
+
+
+def test_batch_failure_after_exports_removes_them(addon, prefs, empty_scene, two_images, tmp_path):
+    """The COLMAP export needs the point cloud: with it off the third export fails after two were written."""
+    batch = addon_module("batch")
+    empty_scene.worldmirror.import_points = False
+    listing = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*"))
+    argv = _batch_argv(two_images, tmp_path, **{"--out": str(tmp_path / "new" / "result.blend"),
+                                                 "--export-dir": str(tmp_path / "exports" / "run1")})
+    with pytest.raises(ValueError, match="no point cloud to export"):
+        batch.main(argv)
+    assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == listing  # nothing this run wrote
+
+
 # 8. The zip of a dirty checkout --------------------------------------------------------------------------
 
 def test_zip_of_a_checkout_ships_no_build_artefacts(tmp_path):
