@@ -135,11 +135,17 @@ class Setup:
 
 @dataclass(frozen=True)
 class Case:
+    """A row: ``setup`` for the rows run by :func:`test_row`; for a row with a process of its own,
+    ``test`` names the test that runs it ("file.py::name[param]") and ``expect`` / ``code`` say what it asserts."""
+
     id: str
     before: str  # "bug" | "weak" | "held"
     what: str
-    setup: Callable  # (case folder, tiny model folder) -> Setup
+    setup: Callable | None = None  # (case folder, tiny model folder) -> Setup
     left: str = NOTHING
+    test: str = ""
+    expect: str = ""
+    code: int | None = None
 
 
 CASES: list[Case] = []
@@ -941,24 +947,40 @@ def start_cli(*args, env=None, cwd=ROOT) -> subprocess.Popen:
                             env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})})
 
 
+HERE = "test_reliability.py::"
 PROCESS_CASES = [
-    Case("sigterm_while_running", "bug", "SIGTERM during a run (timeouts, docker stop, schedulers)", None),
-    Case("sighup_while_running", "bug", "SIGHUP during a run (terminal closed)", None),
-    Case("sigint_while_running", "held", "Ctrl-C during a run", None),
-    Case("two_runs_one_out", "bug", "two runs started together on one --out (both exited 0)", None,
-         "one result, from the run that won"),
-    Case("refused_70_4k_jpegs", "bug", "70 4K JPEGs (7.3 GB before the 64-view refusal)", None,
-         NOTHING + "; peak RSS < 0.5 GB"),
-    Case("refused_1000_frame_video", "bug", "a 1000-frame video without --max-frames (4.8 GB)", None,
-         NOTHING + "; peak RSS < 0.5 GB"),
-    Case("mistyped_local_model_offline_unset", "bug", "--model mymodels/worldmirror beside a mymodels/ folder, "
-         "HF_HUB_OFFLINE unset", None, NOTHING + "; no connection to the hub"),
-    Case("unknown_hub_id_reaches_only_the_hub", "held", "--model someone/some-model (a real hub id form)", None,
-         NOTHING + "; the hub asked once (the control for the row above)"),
-    Case("hub_id_offline_flag", "weak", "--model someone/some-model --offline, not in the local cache", None,
-         NOTHING + "; no connection to the hub"),
-    Case("hub_id_hf_hub_offline", "weak", "--model someone/some-model with HF_HUB_OFFLINE=1", None,
-         NOTHING + "; no connection to the hub"),
+    Case("sigterm_while_running", "bug", "SIGTERM during a run (timeouts, docker stop, schedulers); 94 MB left",
+         test=HERE + "test_a_signal_mid_run_leaves_nothing[SIGTERM]", expect="stopped by SIGTERM; nothing was written",
+         code=143),
+    Case("sighup_while_running", "bug", "SIGHUP during a run (terminal closed)",
+         test=HERE + "test_a_signal_mid_run_leaves_nothing[SIGHUP]", expect="stopped by SIGHUP", code=129),
+    Case("sigint_while_running", "held", "Ctrl-C during a run", test=HERE + "test_a_signal_mid_run_leaves_nothing[SIGINT]",
+         expect="interrupted; nothing was written", code=130),
+    Case("sigterm_resident_worker", "bug", "SIGTERM to the add-on's resident worker mid-run",
+         test="test_worker.py::test_sigterm_mid_run_cleans_up_and_ends_it", expect="stopped by SIGTERM", code=143,
+         left=NOTHING + "; the worker ended"),
+    Case("two_runs_one_out", "bug", "two runs started together on one --out (both exited 0)",
+         test=HERE + "test_two_runs_on_one_out_one_wins_and_the_other_says_so",
+         expect="another WorldMirror run (process N) is writing this output folder", code=1,
+         left="one result, from the run that won"),
+    Case("refused_70_4k_jpegs", "bug", "70 4K JPEGs (7.3 GB before the 64-view refusal)",
+         test=HERE + "test_refused_70_4k_jpegs_stay_under_half_a_gigabyte", expect="70 views exceed the maximum of 64",
+         code=1, left=NOTHING + "; peak RSS < 0.5 GB"),
+    Case("refused_1000_frame_video", "bug", "a 1000-frame video without --max-frames (4.8 GB)",
+         test=HERE + "test_refused_1000_frame_video_stays_under_half_a_gigabyte",
+         expect="1000 views exceed the maximum of 64 ... --max-frames", code=1, left=NOTHING + "; peak RSS < 0.5 GB"),
+    Case("mistyped_local_model", "bug", "--model mymodels/worldmirror beside a mymodels/ folder, HF_HUB_OFFLINE unset",
+         test=HERE + "test_the_network_is_reached_only_for_an_unmistakable_hub_id[mistyped_local_path]",
+         expect="mymodels/worldmirror: no such folder", code=1, left=NOTHING + "; no connection to the hub"),
+    Case("hub_id_control", "held", "--model someone/some-model (a hub id: the control for the row above)",
+         test=HERE + "test_the_network_is_reached_only_for_an_unmistakable_hub_id[hub_id_control]",
+         expect="could not download 'someone/some-model'", code=1, left=NOTHING + "; the hub was asked"),
+    Case("hub_id_offline_flag", "weak", "--model someone/some-model --offline, not in the local cache",
+         test=HERE + "test_the_network_is_reached_only_for_an_unmistakable_hub_id[offline_flag]",
+         expect="not in the local Hugging Face cache ... --offline", code=1, left=NOTHING + "; no connection"),
+    Case("hub_id_hf_hub_offline", "weak", "--model someone/some-model with HF_HUB_OFFLINE=1",
+         test=HERE + "test_the_network_is_reached_only_for_an_unmistakable_hub_id[hf_hub_offline]",
+         expect="not in the local Hugging Face cache ... HF_HUB_OFFLINE", code=1, left=NOTHING + "; no connection"),
 ]
 
 
@@ -1101,3 +1123,7 @@ def test_the_case_table_has_every_row_once():
     ids = [c.id for c in CASES + PROCESS_CASES]
     assert len(ids) == len(set(ids)), "duplicate row ids"
     assert all(c.before in ("bug", "weak", "held") for c in CASES + PROCESS_CASES)
+    assert all(c.setup is not None for c in CASES)
+    for row in PROCESS_CASES:  # each names a test that exists, so the table lists nothing untested
+        file, _, name = row.test.partition("::")
+        assert f"def {name.split('[')[0]}(" in (Path(__file__).parent / file).read_text(), row.test
