@@ -71,9 +71,9 @@ def own_tempdir(tmp_path, monkeypatch):
 
 
 def data_counts():
-    """How many datablocks of every kind the file holds."""
+    """How many datablocks of every kind the file holds (5.3's all_ids, their sum, left out)."""
     return {n: len(getattr(bpy.data, n)) for n in dir(bpy.data)
-            if isinstance(getattr(bpy.data, n, None), bpy.types.bpy_prop_collection)}
+            if n != "all_ids" and isinstance(getattr(bpy.data, n, None), bpy.types.bpy_prop_collection)}
 
 
 def one_line(err) -> str:
