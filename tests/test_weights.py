@@ -178,3 +178,16 @@ def test_verify_checkpoint_reads_headers_only(tmp_path):
     (d / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(wm_core.CheckpointError, match="mis-shaped tensors"):
         wm_core.verify_checkpoint(d)
+
+
+def test_a_hub_id_is_only_an_unmistakable_one(tmp_path, monkeypatch):
+    from wm_core.config import hub_id
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mymodels").mkdir()
+    assert hub_id("tencent/HunyuanWorld-Mirror") == "tencent/HunyuanWorld-Mirror"
+    for local in ("mymodels/worldmirror", "./owner/name", "/owner/name", "~/owner/name", "owner\\x/name",
+                  "owner/name/", "owner/name/sub", "plain-name", ".hidden/name"):
+        assert hub_id(local) is None, local
+        with pytest.raises(wm_core.CheckpointError, match="no such folder"):
+            wm_core.load_pretrained(local)  # refused before any network

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +22,21 @@ from typing import Any, Mapping
 
 # The bundled small demo model (config.json + model.safetensors + MODEL_CARD.md).
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "assets" / "default_model"
+
+# A Hugging Face repository id: owner/name, each starting with a letter or digit.
+HUB_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*")
+
+
+def hub_id(text: str) -> str | None:
+    """``text`` when it is unmistakably a Hugging Face id, else None (it is a local path): of the form
+    ``owner/name`` (so no leading ".", "/" or "~", no backslash, no trailing "/") with neither it nor
+    ``owner`` existing here, so a mistyped local path such as ``mymodels/worldmirror`` beside a
+    ``mymodels`` folder never reaches the network. The one rule of the engine and the add-on."""
+    text = str(text)
+    if not HUB_ID.fullmatch(text) or Path(text).exists() or Path(text.split("/")[0]).exists():
+        return None
+    return text
+
 
 # Image-encoder variants: name -> (width, depth, heads); all use patch 14, 4 registers, MLP FFN.
 DINOV2_VARIANTS = {

@@ -12,14 +12,13 @@ from __future__ import annotations
 import json
 import math
 import os
-import re
 from pathlib import Path
 
 import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
-from .config import DEFAULT_MODEL_DIR, ConfigError, parse_config
+from .config import DEFAULT_MODEL_DIR, ConfigError, hub_id, parse_config
 from .formats import InputFileError, regular_file_size
 from .models.worldmirror import WorldMirror
 
@@ -197,26 +196,21 @@ def read_config(directory) -> dict:
         raise CheckpointError(f"{file}: not valid JSON ({e})") from None
 
 
-HUB_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*")
-
-
 def model_folder(name_or_path, offline: bool = False) -> Path:
     """The local folder for ``--model``: an existing path as is, else a Hugging Face id, fetched only
-    when it is unmistakably one: ``owner/name`` with neither it nor ``owner`` existing here (so a
-    mistyped local path such as ``mymodels/worldmirror`` beside a ``mymodels`` folder is "no such
-    folder", and never reaches the network). ``offline`` (or ``HF_HUB_OFFLINE=1``) uses the local
-    Hugging Face cache only."""
+    when it is unmistakably one (``config.hub_id``); anything else is "no such folder", before any
+    network. ``offline`` (or ``HF_HUB_OFFLINE=1``) uses the local Hugging Face cache only."""
     text = str(name_or_path)
     path = Path(text).expanduser()
     if path.exists():
         return path
-    owner = Path(text.split("/")[0]).expanduser()
-    if not HUB_ID.fullmatch(text) or owner.exists():
+    repo = hub_id(text)
+    if repo is None:
         nearest = next((p for p in path.parents if p.is_dir()), Path("."))
         near = f"; the nearest existing folder is {nearest}" if nearest != Path(".") else ""
         raise CheckpointError(f"{text}: no such folder{near} (a model is a folder with {' + '.join(CHECKPOINT_FILES)}"
                               ", or a Hugging Face id owner/name)")
-    return _download(text, offline or os.environ.get("HF_HUB_OFFLINE", "") not in ("", "0"))
+    return _download(repo, offline or os.environ.get("HF_HUB_OFFLINE", "") not in ("", "0"))
 
 
 def _download(repo_id: str, offline: bool) -> Path:

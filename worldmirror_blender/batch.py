@@ -69,19 +69,6 @@ def parse(argv):
     return p.parse_args(argv)
 
 
-def model_choice(text: str) -> tuple[str, str]:
-    """("HUB", id) when ``text`` is unmistakably a Hugging Face id (owner/name: one slash, no leading
-    ".", "/" or "~", no backslash, and neither it nor owner exists here), else ("CHECKPOINT", folder),
-    which must exist (so a mistyped local path never reaches the network)."""
-    path = Path(text).expanduser()
-    if (text.count("/") == 1 and not text.startswith((".", "/", "~")) and not text.endswith("/")
-            and "\\" not in text and not path.exists() and not Path(text.split("/")[0]).exists()):
-        return "HUB", text
-    if not path.is_dir():
-        raise ValueError(f"no such folder: {text}" if not path.exists() else f"not a folder: {text}")
-    return "CHECKPOINT", str(path.resolve())
-
-
 def check_targets(args) -> None:
     """Refuse, before the job, an --out or --export-dir this run could not write or must not touch."""
     opened = Path(bpy.data.filepath).resolve() if bpy.data.filepath else None
@@ -155,11 +142,11 @@ def save_outputs(addon, root, out: Path, export_dir: Path | None) -> None:
 
 def main(argv) -> int:
     args = parse(argv)
-    model = model_choice(args.model) if args.model else None
     if not args.input.exists():
         raise ValueError(f"--input {args.input}: no such file or folder")
     check_targets(args)
     addon = enable_addon()
+    model = addon.preferences.model_choice(args.model) if args.model else None
     from_module = addon.preferences.preferences()
     if model is not None:
         from_module.model_source = model[0]

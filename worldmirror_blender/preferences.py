@@ -9,6 +9,7 @@ from pathlib import Path
 import bpy
 
 from . import worker
+from .core import config
 
 ADDON_ID = __package__.rpartition(".")[0] or __package__  # the extension module (bl_ext.<repo>.worldmirror)
 OFFICIAL_HUB_ID = "tencent/HunyuanWorld-Mirror"
@@ -17,6 +18,18 @@ OFFICIAL_MODEL_NOTE = ("~5 GB (1.26 B parameters, safetensors). Licence: Tencent
                        f"https://huggingface.co/{OFFICIAL_HUB_ID} before downloading.")
 HUB_OFFLINE_NOTE = ("Online Access is off (Preferences > System > Network): a Hugging Face id can only be used "
                     "from the local cache; turn it on or choose a checkpoint folder")
+
+
+def model_choice(text: str) -> tuple[str, str]:
+    """The Model preference for a model given as text (batch ``--model``): ("HUB", id) when it is
+    unmistakably a Hugging Face id (the engine's rule, ``config.hub_id``), else ("CHECKPOINT",
+    folder), which must exist (so a mistyped local path never reaches the network)."""
+    if config.hub_id(text) is not None:
+        return "HUB", text
+    path = Path(text).expanduser()
+    if not path.is_dir():
+        raise ValueError(f"no such folder: {text}" if not path.exists() else f"not a folder: {text}")
+    return "CHECKPOINT", str(path.resolve())
 
 
 def preferences(context=None) -> "WorldMirrorPreferences":
