@@ -17,6 +17,7 @@ Conventions (also written into ``result.json``):
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -31,6 +32,21 @@ CONVENTIONS = {
     "gaussians": "scales linear; opacities in [0, 1]; rgb = 0.5 + 0.28209479177387814 * sh_dc",
     "dense": "[S, H, W] on the processed grid; normals_cam in each camera's frame, normals_world in the result frame",
 }
+
+
+# Array shapes of a result: S views, H x W processed pixels, N Gaussians (see Reconstruction).
+LAYOUT = {"original_sizes": ("S", 2), "transforms": ("S", 4), "crop_boxes": ("S", 4), "c2w": ("S", 4, 4),
+          "K": ("S", 3, 3), "K_processed": ("S", 3, 3), "images": ("S", "H", "W", 3), "depth": ("S", "H", "W"),
+          "depth_conf": ("S", "H", "W"), "points": ("S", "H", "W", 3), "points_conf": ("S", "H", "W"),
+          "normals_cam": ("S", "H", "W", 3), "normals_world": ("S", "H", "W", 3), "normals_conf": ("S", "H", "W"),
+          "mask": ("S", "H", "W"), "gaussian_means": ("N", 3), "gaussian_scales": ("N", 3),
+          "gaussian_quats": ("N", 4), "gaussian_opacities": ("N",), "gaussian_sh_dc": ("N", 3)}
+_DTYPES = {"mask": "bool", "images": "uint8"}  # the others: any number
+_FINITE = ("original_sizes", "transforms", "c2w", "K")  # cameras and texture mapping
+
+
+class ResultError(ValueError):
+    """A result folder that does not hold what :class:`Reconstruction` describes (names the file)."""
 
 
 @dataclass
@@ -107,16 +123,46 @@ class Reconstruction:
 
     @classmethod
     def load(cls, directory: Path) -> "Reconstruction":
-        """Read a result folder written by :meth:`save` (numpy only)."""
+        """Read a result folder written by :meth:`save` (numpy only), every array checked against
+        ``LAYOUT``; ResultError naming the file otherwise (a tampered or truncated folder)."""
         directory = Path(directory)
-        meta = json.loads((directory / "result.json").read_text())
-        if meta.get("schema") != RESULT_SCHEMA:
-            raise ValueError(f"{directory / 'result.json'}: result schema {meta.get('schema')!r}, expected {RESULT_SCHEMA}")
-        with np.load(directory / "result.npz") as data:
-            arrays = {k: data[k] for k in data.files}
-        info = {k: v for k, v in meta.items() if k not in ("schema", "conventions", "names", "processed_size",
-                                                          "num_gaussians", "num_points")}
-        return cls(names=meta["names"], info=info, **arrays)
+        try:
+            meta = json.loads((directory / "result.json").read_text())
+            if not isinstance(meta, dict) or meta.get("schema") != RESULT_SCHEMA:
+                raise ValueError(f"result schema {meta.get('schema') if isinstance(meta, dict) else meta!r}, "
+                                 f"expected {RESULT_SCHEMA}")
+            with np.load(directory / "result.npz", allow_pickle=False) as data:
+                arrays = {k: data[k] for k in data.files}
+            info = {k: v for k, v in meta.items() if k not in ("schema", "conventions", "names", "processed_size",
+                                                              "num_gaussians", "num_points")}
+            recon = cls(names=meta["names"], info=info, **arrays)
+        except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as e:
+            raise ResultError(f"{directory}: not a readable WorldMirror result ({type(e).__name__}: {e})") from e
+        recon._check(directory)
+        return recon
+
+    def _check(self, directory: Path) -> None:
+        names = self.names
+        if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+            raise ResultError(f"{directory / 'result.json'}: names must be a non-empty list of image names")
+        sizes = {"S": len(names)}
+        for name, shape in LAYOUT.items():
+            array = getattr(self, name)
+            dtype = _DTYPES.get(name)
+            if array.ndim != len(shape) or (array.dtype.name != dtype if dtype else array.dtype.kind not in "iuf"):
+                raise ResultError(f"{directory / 'result.npz'}: {name} must be a {dtype or 'numeric'} array of "
+                                  f"{len(shape)} dimensions, got {array.dtype} {list(array.shape)}")
+            for dim, size in zip(shape, array.shape):
+                if size != (sizes.setdefault(dim, size) if isinstance(dim, str) else dim):
+                    raise ResultError(f"{directory / 'result.npz'}: {name} has shape {list(array.shape)}, expected "
+                                      f"{[sizes.get(d, d) for d in shape]} ({len(names)} views in result.json)")
+        for name in _FINITE:
+            if not np.isfinite(getattr(self, name)).all():
+                raise ResultError(f"{directory / 'result.npz'}: {name} has NaN or Inf values")
+        sources = self.info.get("sources")
+        if sources is not None and (not isinstance(sources, list) or len(sources) != len(names)
+                                    or not all(x is None or isinstance(x, str) for x in sources)):
+            raise ResultError(f"{directory / 'result.json'}: sources must list one path (or null) per name")
 
 
 def _json_default(value):

@@ -12,8 +12,8 @@ result's own frame; the root maps it into the scene:
 
 The root and every object and collection made for it carry the same ``RECONSTRUCTION_ID``, so a
 reconstruction's parts are found however the user renames or moves them. A result folder that does
-not hold what ``reconstruction.Reconstruction`` describes raises ResultError naming the folder,
-before anything is built.
+not hold what ``reconstruction.Reconstruction`` describes raises ResultError naming the folder
+(``Reconstruction.load`` checks it) before anything is built.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ import contextlib
 import json
 import traceback
 import uuid
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,20 +40,6 @@ ROOT_TAG = "wm_reconstruction"
 RECONSTRUCTION_ID = "wm_reconstruction_id"  # on the root and on every object and collection made for it
 _ID_COLLECTIONS = ("objects", "meshes", "pointclouds", "cameras", "materials", "node_groups", "images", "movieclips",
                    "actions", "collections")
-
-
-# Array shapes of a result (reconstruction.Reconstruction): S views, H x W processed pixels, N Gaussians.
-_LAYOUT = {"original_sizes": ("S", 2), "transforms": ("S", 4), "crop_boxes": ("S", 4), "c2w": ("S", 4, 4),
-           "K": ("S", 3, 3), "K_processed": ("S", 3, 3), "images": ("S", "H", "W", 3), "depth": ("S", "H", "W"),
-           "depth_conf": ("S", "H", "W"), "points": ("S", "H", "W", 3), "points_conf": ("S", "H", "W"),
-           "normals_cam": ("S", "H", "W", 3), "normals_world": ("S", "H", "W", 3), "normals_conf": ("S", "H", "W"),
-           "mask": ("S", "H", "W"), "gaussian_means": ("N", 3), "gaussian_scales": ("N", 3),
-           "gaussian_quats": ("N", 4), "gaussian_opacities": ("N",), "gaussian_sh_dc": ("N", 3)}
-_PER_VIEW = ("original_sizes", "transforms", "c2w", "K")  # must be finite: cameras and texture mapping
-
-
-class ResultError(ValueError):
-    """A result folder that cannot be imported, with the reason (one line, naming the folder)."""
 
 
 @dataclass
@@ -106,46 +91,16 @@ def _source_image(path: str | None) -> str | None:
     return path if path and Path(path).is_file() and Path(path).suffix.lower() in formats.IMAGE_SUFFIXES else None
 
 
-def load_result(result_dir: Path):
-    """The reconstruction in ``result_dir``, every array checked against ``_LAYOUT``; ResultError otherwise."""
-    try:
-        recon = reconstruction.Reconstruction.load(result_dir)
-    except (OSError, ValueError, KeyError, TypeError, AttributeError, EOFError, zipfile.BadZipFile) as e:
-        raise ResultError(f"{result_dir}: not a readable WorldMirror result ({type(e).__name__}: {e})") from e
-    names = recon.names
-    if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
-        raise ResultError(f"{result_dir / 'result.json'}: names must be a non-empty list of image names")
-    sizes = {"S": len(names)}
-    for field, shape in _LAYOUT.items():
-        array = getattr(recon, field)
-        dtype = {"mask": "bool", "images": "uint8"}.get(field)
-        if array.ndim != len(shape) or (array.dtype.name != dtype if dtype else array.dtype.kind not in "iuf"):
-            raise ResultError(f"{result_dir / 'result.npz'}: {field} must be a {dtype or 'numeric'} array of "
-                              f"{len(shape)} dimensions, got {array.dtype} {list(array.shape)}")
-        for dim, size in zip(shape, array.shape):
-            if size != (sizes.setdefault(dim, size) if isinstance(dim, str) else dim):
-                raise ResultError(f"{result_dir / 'result.npz'}: {field} has shape {list(array.shape)}, expected "
-                                  f"{[sizes.get(d, d) for d in shape]} ({len(names)} views in result.json)")
-    for field in _PER_VIEW:
-        if not np.isfinite(getattr(recon, field)).all():
-            raise ResultError(f"{result_dir / 'result.npz'}: {field} has NaN or Inf values")
-    sources = recon.info.get("sources")
-    if sources is not None and (not isinstance(sources, list) or len(sources) != len(names)
-                                or not all(x is None or isinstance(x, str) for x in sources)):
-        raise ResultError(f"{result_dir / 'result.json'}: sources must list one path (or null) per name")
-    return recon
-
-
 def import_reconstruction(context, result_dir: Path, name: str, options: ImportOptions = ImportOptions()):
     """Build the reconstruction in ``result_dir`` (result.npz/json) into ``context.scene``, all or
     nothing; returns the root. Any failure is a ResultError naming the folder."""
     try:
-        return _build(context, load_result(result_dir), name, options)
-    except ResultError:
+        return _build(context, reconstruction.Reconstruction.load(result_dir), name, options)
+    except reconstruction.ResultError:
         raise
     except Exception as e:  # a value the checks let through or a bug: one line for the user, the trace in the console
         traceback.print_exc()
-        raise ResultError(f"{result_dir}: could not import the result ({type(e).__name__}: {e})") from e
+        raise reconstruction.ResultError(f"{result_dir}: could not import the result ({type(e).__name__}: {e})") from e
 
 
 def _build(context, recon, name: str, options: ImportOptions):
