@@ -223,6 +223,10 @@ class WORLDMIRROR_OT_reconstruct(bpy.types.Operator):
         _RUNNING[context.scene.name] = run
         try:
             run.worker.wait(lambda e: self._on_event(context, e))
+        except BaseException:  # Ctrl-C in a batch job, an error while reporting: stop the worker, drop its files
+            run.worker.cancel()
+            run.cleanup()
+            raise
         finally:
             _RUNNING.pop(context.scene.name, None)
         return self._end(context, run)

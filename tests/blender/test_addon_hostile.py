@@ -780,7 +780,7 @@ def test_zip_of_a_checkout_ships_no_build_artefacts(tmp_path):
     source.mkdir()
     for name in ("blender_manifest.toml", "__init__.py", "README.md"):
         shutil.copy(REPO / name, source / name)
-    for name in ("wm_core", "worldmirror_blender"):
+    for name in ("wm_core", "worldmirror_blender", "requirements", "configs"):
         shutil.copytree(REPO / name, source / name, ignore=shutil.ignore_patterns("__pycache__"))
     for stale in ("build/lib/wm_core/reconstruction.py", "dist/worldmirror-0.0.1.whl",
                   "worldmirror.egg-info/PKG-INFO", "data/synth/view.png", "runs/eval/metrics.json"):
@@ -791,7 +791,9 @@ def test_zip_of_a_checkout_ships_no_build_artefacts(tmp_path):
     (zip_path,) = tmp_path.glob("worldmirror-*.zip")
     names = zipfile.ZipFile(zip_path).namelist()
     assert "worldmirror_blender/build/scene.py" in names and "wm_core/reconstruction.py" in names
-    assert not [n for n in names if n.split("/")[0] in ("build", "dist", "data", "runs") or ".egg-info" in n]
+    assert "requirements/worker.txt" in names  # what Set up runtime installs
+    assert not [n for n in names if n.split("/")[0] in ("build", "dist", "data", "runs", "configs")
+                or ".egg-info" in n or n.startswith(("requirements/bpy", "requirements/dev"))]
 
 
 def test_every_row_names_a_test_of_this_module():
