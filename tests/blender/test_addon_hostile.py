@@ -379,7 +379,7 @@ ROWS = [
     ('batch',
      'zip_without_build_artefacts',
      'weak',
-     'the extension zip built from a checkout with build/lib, dist, *.egg-info, data/',
+     'the extension zip built from a checkout with build/lib, dist, *.egg-info, data/, configs/',
      '(none)',
      0,
      'a zip with worldmirror_blender/build/ and none of those',
