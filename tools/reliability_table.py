@@ -21,13 +21,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
+import test_reliability as suite  # noqa: E402
+
 
 def _cell(text) -> str:
     return str(text).replace("|", "\\|").replace("\n", "\\n")
 
 
 def engine_rows():
-    import test_reliability as suite
     from golden import hf_layout
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -62,8 +63,12 @@ def main(argv=None) -> int:
     passed_before = None
     if args.before:
         text = args.before.read_text()
-        passed_before = {m.group(1) for m in re.finditer(r"^PASSED \S+::test_row\[([^\]]+)\]", text, re.M)}
-        failed_before = {m.group(1) for m in re.finditer(r"^(?:FAILED|ERROR) \S+::test_row\[([^\]]+)\]", text, re.M)}
+        outcome = {m.group(2): m.group(1) for m in re.finditer(r"^(PASSED|FAILED|ERROR) \S+::(\S+?)(?: - |$)", text, re.M)}
+        tests = {row.id: row.test.partition("::")[2] for row in suite.PROCESS_CASES}
+        passed_before = {id for id in [c.id for c in suite.CASES] + list(tests)
+                         if outcome.get(tests.get(id, f"test_row[{id}]")) == "PASSED"}
+        failed_before = {id for id in [c.id for c in suite.CASES] + list(tests)
+                         if outcome.get(tests.get(id, f"test_row[{id}]")) in ("FAILED", "ERROR")}
     rows = list(engine_rows()) + list(addon_rows())
     header = ["#", "surface", "row", "before", "input", "message contains", "exit", "left afterwards"]
     if passed_before is not None:
