@@ -1,8 +1,10 @@
 """Shared fixtures: the tiny golden model in the HuggingFace layout, once per session."""
 
+import cv2
 import pytest
 
 from golden import hf_layout
+from wm_core import imageio
 
 # tests/blender runs inside Blender, through tools/blender (see test_blender_suite.py).
 collect_ignore = ["blender"]
@@ -11,3 +13,22 @@ collect_ignore = ["blender"]
 @pytest.fixture(scope="session")
 def tiny_model_dir(tmp_path_factory):
     return hf_layout(tmp_path_factory.mktemp("tiny_model"))
+
+
+@pytest.fixture
+def video_calls(monkeypatch):
+    """{"grab", "retrieve", "read"}: how often the engine called each on its OpenCV video captures
+    (a counting wrapper around the real cv2.VideoCapture), to show what was decoded."""
+    real, calls = cv2.VideoCapture, {"grab": 0, "retrieve": 0, "read": 0}
+
+    class Counting:
+        def __init__(self, *args):
+            self.cap = real(*args)
+
+        def __getattr__(self, name):
+            if name in calls:
+                calls[name] += 1
+            return getattr(self.cap, name)
+
+    monkeypatch.setattr(imageio.cv2, "VideoCapture", Counting)
+    return calls

@@ -4,9 +4,7 @@ Each run uses 140x112 images at ``--size 140`` so that it takes a few seconds. T
 inputs are rows of tests/test_reliability.py; here, what succeeds and the CLI's own surface.
 """
 
-import hashlib
 import json
-import os
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -16,9 +14,9 @@ import cv2
 import numpy as np
 import pytest
 
+from run_inputs import H, K, W, camera_view, leftovers, tree_state, write_cameras, write_depths, write_images
+
 ROOT = Path(__file__).resolve().parents[1]
-W, H = 140, 112
-K = [[100.0, 0.0, 70.0], [0.0, 100.0, 56.0], [0.0, 0.0, 1.0]]
 FAST = ["--size", "140"]
 TIMEOUT_S = 180
 
@@ -45,57 +43,6 @@ def run_cli(*args, model) -> Run:
     return Run(proc.returncode, proc.stdout, proc.stderr)
 
 
-def write_images(folder: Path, n: int, seed: int = 0) -> list:
-    folder.mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(seed)
-    paths = []
-    for i in range(n):
-        path = folder / f"img_{i}.png"
-        assert cv2.imwrite(str(path), (rng.random((H, W, 3)) * 255).astype(np.uint8))
-        paths.append(path)
-    return paths
-
-
-def c2w(i: int) -> list:
-    m = np.eye(4)
-    m[:3, 3] = [0.3 * i, 0.05 * i, 0.1 * i]
-    return m.tolist()
-
-
-def camera_view(i: int, **changes) -> dict:
-    return {"name": f"img_{i}.png", "width": W, "height": H, "K": K, "c2w": c2w(i), **changes}
-
-
-def write_cameras(path: Path, views: list) -> Path:
-    path.write_text(json.dumps({"schema": 1, "frame": "test rig", "views": views}))  # NaN/Inf as JSON allows
-    return path
-
-
-def write_depths(folder: Path, n: int, value: float = 2.0) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    for i in range(n):
-        np.save(folder / f"img_{i}.npy", np.full((H // 2, W // 2), value, np.float32))
-    return folder
-
-
-def tree_state(folder: Path) -> dict:
-    """Relative path -> sha256 of each file (link target of links, "dir" for folders)."""
-    state = {}
-    for path in sorted(folder.rglob("*")):
-        rel = str(path.relative_to(folder))
-        if path.is_symlink():
-            state[rel] = "link:" + os.readlink(path)
-        elif path.is_dir():
-            state[rel] = "dir"
-        else:
-            state[rel] = hashlib.sha256(path.read_bytes()).hexdigest()
-    return state
-
-
-def partials(parent: Path) -> list:
-    return [p.name for p in parent.iterdir() if ".partial-" in p.name or ".old-" in p.name]
-
-
 # --- A. success ------------------------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -118,7 +65,7 @@ def test_success_exit_code_and_files(success):
     assert (out / "points.ply").stat().st_size > 0 and (out / "cameras.json").stat().st_size > 0
     for not_requested in ("gaussians.ply", "colmap", "depth", "normals"):
         assert not (out / not_requested).exists(), f"{not_requested} was not requested"
-    assert partials(out.parent) == [], "a temporary sibling was left behind"
+    assert leftovers(out.parent) == [], "a temporary sibling was left behind"
     assert before == after, "the input images changed"
     meta = json.loads((out / "result.json").read_text())
     assert meta["names"] == ["img_0.png", "img_1.png", "img_2.png"]
@@ -177,7 +124,7 @@ def test_monocular_single_image(tmp_path, tiny_model_dir):
         np.testing.assert_allclose(z["c2w"][0], np.eye(4), atol=1e-5)
         assert np.isfinite(z["K"]).all() and z["K"][0, 0, 0] > 0
     assert (out / "points.ply").stat().st_size > 0
-    assert partials(tmp_path) == []
+    assert leftovers(tmp_path) == []
 
 
 def test_default_colmap_is_binary_within_the_point_budget(tmp_path, tiny_model_dir):
@@ -218,7 +165,7 @@ def test_bad_input_with_json_progress_reports_a_json_error(tmp_path, tiny_model_
     assert r.code != 0
     last = json.loads(r.stdout.strip().splitlines()[-1])
     assert str(tmp_path / "images" / "notes.txt") in last["error"] and last["type"], last
-    assert not (tmp_path / "out").exists() and partials(tmp_path) == []
+    assert not (tmp_path / "out").exists() and leftovers(tmp_path) == []
 
 
 # --- C. priors that work ---------------------------------------------------------------------------------------

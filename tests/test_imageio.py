@@ -14,7 +14,7 @@ import pytest
 from PIL import Image, ImageOps
 
 from wm_core import formats, imageio  # enables OpenCV's EXR codec (before the first EXR use, which is all it needs)
-from wm_core.imageio import InputFileError
+from wm_core.formats import InputFileError
 
 RNG = np.random.default_rng(0)
 REPO = Path(__file__).resolve().parents[1]
@@ -311,7 +311,7 @@ def test_image_size_does_not_decode(tmp_path):
 
 def test_natural_key():
     names = ["frame10.png", "frame2.png", "Frame3.png", "frame02.png", "frame1.png", "a.png"]
-    assert sorted(names, key=lambda n: (imageio.natural_key(n), n)) == [
+    assert sorted(names, key=lambda n: (formats.natural_key(n), n)) == [
         "a.png", "frame1.png", "frame02.png", "frame2.png", "Frame3.png", "frame10.png"]
 
 
@@ -320,11 +320,11 @@ def test_list_folder_of_images(tmp_path):
         (tmp_path / name).write_bytes(b"x")
     (tmp_path / "sub").mkdir()
     (tmp_path / "sub" / "notes.txt").write_text("ignored")
-    listed = formats.list_folder(tmp_path, imageio.IMAGE_SUFFIXES, "image")
+    listed = formats.list_folder(tmp_path, formats.IMAGE_SUFFIXES, "image")
     assert [p.name for p in listed] == ["frame1.exr", "frame2.jpg", "frame10.PNG", "img.TIF"]
     (tmp_path / "notes.txt").write_text("x")
     with pytest.raises(InputFileError) as err:
-        formats.list_folder(tmp_path, imageio.IMAGE_SUFFIXES, "image")
+        formats.list_folder(tmp_path, formats.IMAGE_SUFFIXES, "image")
     assert str(tmp_path / "notes.txt") in str(err.value) and ".png" in str(err.value)
     assert "move or remove this file" in str(err.value)
 
@@ -332,9 +332,9 @@ def test_list_folder_of_images(tmp_path):
 def test_list_folder_empty(tmp_path):
     (tmp_path / ".DS_Store").write_bytes(b"x")
     with pytest.raises(InputFileError, match=f"^no images in {tmp_path}"):
-        formats.list_folder(tmp_path, imageio.IMAGE_SUFFIXES, "image")
+        formats.list_folder(tmp_path, formats.IMAGE_SUFFIXES, "image")
     with pytest.raises(InputFileError, match="not a folder"):
-        formats.list_folder(tmp_path / "missing", imageio.IMAGE_SUFFIXES, "image")
+        formats.list_folder(tmp_path / "missing", formats.IMAGE_SUFFIXES, "image")
 
 
 def test_input_file_error_is_one_type():
@@ -418,26 +418,15 @@ def test_video_unknown_frame_count(tmp_path, monkeypatch):
     assert _indices(_read(path, fps=10, max_frames=4)) == [0, 9, 18, 27]
 
 
-def test_video_known_count_retrieves_only_the_picked_frames(tmp_path, monkeypatch):
+def test_video_known_count_retrieves_only_the_picked_frames(tmp_path, video_calls):
     path = _write_video(tmp_path / "v.avi", 30)
-    real, calls = cv2.VideoCapture, {"grab": 0, "retrieve": 0}
-
-    class Counting:
-        def __init__(self, *args):
-            self.cap = real(*args)
-
-        def __getattr__(self, name):
-            if name in calls:
-                calls[name] += 1
-            return getattr(self.cap, name)
-
-    monkeypatch.setattr(imageio.cv2, "VideoCapture", Counting)
-    assert imageio.video_info(path)[0] == 30 and calls == {"grab": 0, "retrieve": 0}
+    calls = video_calls
+    assert imageio.video_info(path)[0] == 30 and calls == {"grab": 0, "retrieve": 0, "read": 0}
     assert _indices(_read(path, max_frames=3)) == [0, 14, 29]
-    assert calls == {"grab": 30, "retrieve": 3}
+    assert calls == {"grab": 30, "retrieve": 3, "read": 0}
     calls.update(grab=0, retrieve=0)
     assert _indices(_read(path, max_frames=1)) == [0]
-    assert calls == {"grab": 1, "retrieve": 1}  # stops decoding after the last picked frame
+    assert calls == {"grab": 1, "retrieve": 1, "read": 0}  # stops decoding after the last picked frame
 
 
 @pytest.mark.parametrize("name,fourcc", [("v.mp4", "mp4v"), ("v.MOV", "mp4v"), ("v.mkv", "FFV1")])

@@ -196,19 +196,8 @@ def long_video(tmp_path_factory):
     return path
 
 
-def test_plan_of_a_1000_frame_video_decodes_nothing(long_video, monkeypatch):
-    real, calls = cv2.VideoCapture, {"grab": 0, "retrieve": 0, "read": 0}
-
-    class Counting:
-        def __init__(self, *args):
-            self.cap = real(*args)
-
-        def __getattr__(self, name):
-            if name in calls:
-                calls[name] += 1
-            return getattr(self.cap, name)
-
-    monkeypatch.setattr(imageio.cv2, "VideoCapture", Counting)
+def test_plan_of_a_1000_frame_video_decodes_nothing(long_video, video_calls):
+    calls = video_calls
     plan = plan_views(long_video)
     assert calls == {"grab": 0, "retrieve": 0, "read": 0}
     assert len(plan.names) == 1000 and plan.video_frames == list(range(1000))

@@ -16,16 +16,13 @@ the tiny golden model makes a full run a second or two.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -36,50 +33,14 @@ import pytest
 from PIL import Image
 
 from peak_memory import run_measured
+from run_inputs import (H, K, W, c2w, camera_view, leftovers, tree_state, write_cameras, write_depths,  # noqa: F401
+                        write_images)
 from wm_core import cli
 from wm_core.reconstruction import RESULT_SCHEMA
 
 ROOT = Path(__file__).resolve().parents[1]
-W, H = 140, 112
-K = [[100.0, 0.0, 70.0], [0.0, 100.0, 56.0], [0.0, 0.0, 1.0]]
 FAST = ["--size", "140", "--formats", "points"]
 NOTHING = "nothing: no output, partial or lock folder; inputs, priors and model byte-identical"
-
-
-# --- building inputs ---------------------------------------------------------------------------------------------
-
-def write_images(folder: Path, n: int = 2, seed: int = 0, names=None) -> list:
-    folder.mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(seed)
-    paths = []
-    for i, name in enumerate(names or [f"img_{i}.png" for i in range(n)]):
-        path = folder / name
-        assert cv2.imwrite(str(path.with_name("tmp.png")), (rng.random((H, W, 3)) * 255).astype(np.uint8))
-        path.with_name("tmp.png").rename(path)  # any name, even one OpenCV cannot write to
-        paths.append(path)
-    return paths
-
-
-def c2w(i: int) -> list:
-    m = np.eye(4)
-    m[:3, 3] = [0.3 * i, 0.05 * i, 0.1 * i]
-    return m.tolist()
-
-
-def camera_view(i: int, **changes) -> dict:
-    return {"name": f"img_{i}.png", "width": W, "height": H, "K": K, "c2w": c2w(i), **changes}
-
-
-def write_cameras(path: Path, views: list) -> Path:
-    path.write_text(json.dumps({"schema": 1, "frame": "test rig", "views": views}))  # NaN/Inf as JSON allows
-    return path
-
-
-def write_depths(folder: Path, n: int = 2, value: float = 2.0) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    for i in range(n):
-        np.save(folder / f"img_{i}.npy", np.full((H // 2, W // 2), value, np.float32))
-    return folder
 
 
 def previous_result(folder: Path) -> Path:
@@ -94,28 +55,6 @@ def copy_model(model_dir: Path, target: Path) -> Path:
     for f in ("config.json", "model.safetensors"):
         (target / f).write_bytes((model_dir / f).read_bytes())
     return target
-
-
-def tree_state(folder: Path) -> dict:
-    """Relative path -> sha256 of each file (link target of links, kind of special files)."""
-    state = {}
-    for path in sorted(folder.rglob("*")):
-        rel = str(path.relative_to(folder))
-        if path.is_symlink():
-            state[rel] = "link:" + os.readlink(path)
-        elif path.is_dir():
-            state[rel] = "dir"
-        elif path.is_file():
-            state[rel] = hashlib.sha256(path.read_bytes()).hexdigest()
-        else:
-            state[rel] = "special"
-    return state
-
-
-def leftovers(folder: Path) -> list:
-    """Partial, old and lock entries of any output under ``folder``."""
-    return sorted(str(p.relative_to(folder)) for p in folder.rglob(".*")
-                  if any(k in p.name for k in (".partial-", ".old-", ".lock")))
 
 
 # --- the table -------------------------------------------------------------------------------------------------------
@@ -1012,7 +951,7 @@ def test_two_runs_on_one_out_one_wins_and_the_other_says_so(tmp_path, tiny_model
     winners = [r for r in results if r[0].returncode == 0]
     losers = [r for r in results if r[0].returncode != 0]
     assert len(winners) == 1 and len(losers) == 1, [(p.returncode, out) for p, out, _ in results]
-    (winner, _, _), (loser, said, _) = winners[0], losers[0]
+    (winner, _, _), (_, said, _) = winners[0], losers[0]
     # Still running when the loser asked: the lock names it; already done: the folder exists.
     assert f"another WorldMirror run (process {winner.pid})" in said or "output folder exists" in said, said
     print("the loser said:", json.loads(said.strip().splitlines()[-1])["error"])

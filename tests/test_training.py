@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import wm_core
-from wm_core.training.data import SamplingOptions, SceneSampler, load_sample
+from wm_core.training.data import load_sample
 from wm_core.training.train import set_trainable, train
 
 TINY = {

@@ -23,8 +23,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from PIL import Image, TiffImagePlugin  # noqa: E402
 
-from .formats import (DEPTH_SUFFIXES, IMAGE_SUFFIXES, VIDEO_SUFFIXES, InputFileError,  # noqa: F401 (re-exported)
-                      natural_key, regular_file_size)
+from .formats import DEPTH_SUFFIXES, IMAGE_SUFFIXES, VIDEO_SUFFIXES, InputFileError, regular_file_size  # noqa: E402
 
 MAX_IMAGE_PIXELS = 150_000_000
 MAX_IMAGE_SIDE = 32768

@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from .exporters.cameras_json import read_cameras_json
-from .formats import check_view_names, list_folder, video_frame_name
+from .formats import (DEPTH_SUFFIXES, IMAGE_SUFFIXES, VIDEO_SUFFIXES, InputFileError, check_view_names, list_folder,
+                      video_frame_name)
 from .geometry import intrinsics_problem, pose_problem
-from .imageio import (DEPTH_SUFFIXES, IMAGE_SUFFIXES, VIDEO_SUFFIXES, InputFileError, image_size, read_depth,
-                      read_image, read_video_frames, select_video_frames, video_info)
+from .imageio import image_size, read_depth, read_image, read_video_frames, select_video_frames, video_info
 
 MIN_IMAGE_SIDE = 32  # pixels; from fewer the model invents a whole surface (a 1x1 image gave 41k points)
 FOCAL_RANGE = (0.05, 100.0)  # plausible focal lengths, in multiples of the image's longer side

@@ -6,12 +6,10 @@ the two are tested in test_geometry_build.py on every version."""
 
 import bpy
 import numpy as np
-import pytest
 from mathutils import Matrix, Quaternion
 
 from test_geometry_build import gaussian_arrays, pixel_at, random_gaussians, read, render, srgb_to_linear_reference
 from wm_core.exporters import read_gaussians_ply, write_gaussians_ply
-from worldmirror_blender import compat
 from worldmirror_blender.build import nodes
 from worldmirror_blender.build.gaussians import SH_C0, create_gaussians, export_gaussian_ply, import_gaussian_ply
 
