@@ -1,0 +1,109 @@
+"""The contract between the engine and its callers (the Blender add-on, batch jobs, tools), in one
+place. Pure Python: the add-on imports it without torch or numpy.
+
+* **Stages** a run reports, in order, and the share of the whole run each one spans (progress bars).
+* **Progress events**: one JSON object per stdout line of ``python -m wm_core reconstruct
+  --json-progress``: ``{"stage", "fraction", "elapsed"}`` while running, ``{"note": text}``,
+  ``{"stage": "done", "out", "num_views", "num_points", "num_gaussians", "frame"}`` at the end, or
+  ``{"error", "type"}``; :func:`parse_event` reads one line.
+* **Requests**: what a caller asks for, and the one place that turns it into the worker's command
+  line (:meth:`Request.arguments`).
+* **The result folder**: ``RESULT_SCHEMA`` of ``result.json`` (see ``reconstruction.py``).
+* **Models**: the official checkpoints' Hugging Face ids.
+* **Roles**: the ``wm_role`` custom property every scene object of a reconstruction carries, so
+  the add-on finds its objects by role, never by their attribute names.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+
+RESULT_SCHEMA = 1  # version of result.json / result.npz (reconstruction.Reconstruction)
+
+OFFICIAL_HUB_ID = "tencent/HunyuanWorld-Mirror"  # WorldMirror 1.0 (config.json + model.safetensors)
+
+# The stages of a run in order, each with the share of the whole run it spans: (start, end).
+STAGES = {
+    "loading": (0.0, 0.2),  # inputs, priors, the model
+    "encoding": (0.2, 0.5),  # encoder + aggregator
+    "heads": (0.5, 0.8),  # camera and dense heads (fraction = heads done)
+    "merging": (0.8, 0.9),  # filters and the Gaussian voxel merge
+    "writing": (0.9, 1.0),  # the result folder
+}
+DONE = "done"
+
+# Scene roles (custom property ROLE on every object the add-on builds for a reconstruction).
+ROLE = "wm_role"
+ROLES = ("root", "points", "gaussians", "view_camera", "shot_camera", "depth")
+
+
+def overall_progress(stage: str, fraction: float) -> float:
+    """The share of the whole run done at ``fraction`` of ``stage`` (0 for an unknown stage)."""
+    start, end = STAGES.get(stage, (0.0, 0.0))
+    return start + (end - start) * min(max(float(fraction), 0.0), 1.0)
+
+
+def parse_event(line: str) -> dict | None:
+    """One progress event from a line of the worker's stdout; None for anything else (libraries print)."""
+    try:
+        event = json.loads(line)
+    except ValueError:
+        return None
+    return event if isinstance(event, dict) else None
+
+
+@dataclass
+class Request:
+    """A reconstruction as a caller asks for it; :meth:`arguments` is the worker's command line after
+    ``python -m wm_core reconstruct`` (the CLI's ``--help`` explains each option).
+
+    ``model``: a checkpoint folder or Hugging Face id (None: the bundled demo model). ``frames``: for one
+    video input, the 0-based frame indices as a range. ``formats``: files besides result.npz/json
+    (None: the CLI's default set; [] writes only the result files).
+    """
+
+    inputs: list
+    out: str
+    model: str | None = None
+    offline: bool = False
+    device: str = "cpu"
+    dtype: str = "auto"
+    max_views: int | None = None
+    cameras: str | None = None
+    pose_output: str | None = None
+    use_poses: bool = True
+    use_intrinsics: bool = True
+    depth_dir: str | None = None
+    depth_scale: float | None = None
+    frames: range | None = None
+    gaussians: bool = True
+    formats: list | None = None
+    extra: list = field(default_factory=list)  # further CLI options, as given
+
+    def arguments(self) -> list[str]:
+        args = [*map(str, self.inputs), "--out", str(self.out)]
+        if self.formats is not None:
+            args += ["--formats", *self.formats]
+        if self.model is not None:
+            args += ["--model", str(self.model)]
+        if self.offline:
+            args.append("--offline")
+        args += ["--device", self.device, "--dtype", self.dtype]
+        if self.max_views is not None:
+            args += ["--max-views", str(self.max_views)]
+        if self.cameras is not None:
+            args += ["--cameras", str(self.cameras)]
+            if self.pose_output is not None:
+                args += ["--pose-output", self.pose_output]
+            args += [] if self.use_poses else ["--no-poses"]
+            args += [] if self.use_intrinsics else ["--no-intrinsics"]
+        if self.depth_dir is not None:
+            args += ["--depth-dir", str(self.depth_dir)]
+            if self.depth_scale is not None:
+                args += ["--depth-scale", str(self.depth_scale)]
+        if not self.gaussians:
+            args.append("--no-gaussians")
+        if self.frames is not None:
+            args += ["--frames", f"{self.frames.start}:{self.frames.stop}:{self.frames.step}"]
+        return args + list(map(str, self.extra))
