@@ -5,8 +5,8 @@ checkout (tests, tools) it is the top-level ``wm_core`` package of the repo.
 """
 
 try:
-    from ..wm_core import config, exporters, formats, geometry, reconstruction  # installed extension
+    from ..wm_core import config, contract, exporters, formats, geometry, reconstruction  # installed extension
 except ImportError:  # source checkout: worldmirror_blender is a top-level package
-    from wm_core import config, exporters, formats, geometry, reconstruction  # noqa: F401
+    from wm_core import config, contract, exporters, formats, geometry, reconstruction  # noqa: F401
 
-__all__ = ["config", "exporters", "formats", "geometry", "reconstruction"]
+__all__ = ["config", "contract", "exporters", "formats", "geometry", "reconstruction"]
