@@ -41,7 +41,7 @@ def test_the_model_declares_its_input_size_and_reconstruct_uses_it(tmp_path):
     import pytest
 
     from wm_core.config import ConfigError
-    from wm_core.reconstruct import reconstruct
+    from wm_core import reconstruct
 
     assert wm_core.parse_config({}).pipeline.target_size == 518
     images = [np.random.default_rng(i).uniform(0, 1, (120, 160, 3)).astype(np.float32) for i in range(2)]

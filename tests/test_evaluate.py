@@ -53,7 +53,7 @@ def test_novel_views_render_ground_truth_gaussians_sharply(tmp_path, tiny_model_
     and the score does not depend on the frame the reconstruction came out in."""
     from wm_core.evaluation.evaluate import _novel_view_metrics, load_scene, random_gaussians
     from wm_core.geometry import Similarity, quat_to_rotmat
-    from wm_core.reconstruct import reconstruct
+    from wm_core import reconstruct
 
     data = make_dataset(tmp_path / "data", scenes=1)
     gt = load_scene(data / "train" / "scene_000", 3)

@@ -620,7 +620,7 @@ def test_colmap_point_budget_keeps_a_consistent_spread_subset(tmp_path):
         write_colmap(tmp_path / "c", **scene, max_points=-1)
 
 
-# ---------------------------------------------------------------- a result folder (wm_core.output)
+# ---------------------------------------------------------------- a result folder (wm_core.reconstruction.result)
 
 
 def small_reconstruction(seed=0):
@@ -645,7 +645,7 @@ def small_reconstruction(seed=0):
 
 
 def test_write_outputs_colmap_text_only_when_asked(tmp_path):
-    from wm_core.output import DEFAULT_FORMATS, FORMATS, write_outputs
+    from wm_core.reconstruction.result import DEFAULT_FORMATS, FORMATS, write_outputs
 
     assert "colmap-text" in FORMATS and "colmap-text" not in DEFAULT_FORMATS and "colmap" in DEFAULT_FORMATS
     recon = small_reconstruction()
@@ -665,7 +665,7 @@ def test_write_outputs_colmap_text_only_when_asked(tmp_path):
 def test_write_outputs_colmap_budget_and_full_points_ply(tmp_path):
     import pycolmap
 
-    from wm_core.output import COLMAP_POINTS, write_outputs
+    from wm_core.reconstruction.result import COLMAP_POINTS, write_outputs
 
     assert COLMAP_POINTS == 300_000
     recon = small_reconstruction()

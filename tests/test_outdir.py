@@ -10,7 +10,7 @@ import textwrap
 import pytest
 
 from wm_core.outdir import OutputFolder, OutputFolderError
-from wm_core.reconstruction import RESULT_SCHEMA
+from wm_core.contract import RESULT_SCHEMA
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -15,7 +15,7 @@ import wm_core
 from wm_core import precision
 from wm_core.config import parse_config
 from wm_core.memory import MemoryBudgetError, activation_bytes, check_fits, head_chunk
-from wm_core.reconstruct import ReconstructionError, reconstruct
+from wm_core import ReconstructionError, reconstruct
 
 REPO = Path(__file__).resolve().parents[1]
 CPU = torch.device("cpu")
@@ -76,7 +76,7 @@ def test_reconstruct_in_bf16_records_it_and_matches_fp32(tiny_model_dir):
 def test_geometry_only_skips_the_gaussians(tiny_model_dir, tmp_path):
     r = reconstruct(IMAGES, model=str(tiny_model_dir), gaussians=False)
     assert r.gaussian_means.shape == (0, 3) and r.gaussian_sh_dc.shape == (0, 3) and r.mask.any()
-    from wm_core.output import write_outputs
+    from wm_core.reconstruction.result import write_outputs
 
     write_outputs(r, tmp_path / "out", ["points", "gaussians", "cameras"])
     assert (tmp_path / "out" / "points.ply").is_file() and not (tmp_path / "out" / "gaussians.ply").exists()

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 import wm_core
-from wm_core.filtering import FilterOptions
+from wm_core.reconstruction.select import FilterOptions
 from wm_core.geometry import Similarity, quat_to_rotmat
-from wm_core.reconstruct import ReconstructionError, reconstruct
+from wm_core import ReconstructionError, reconstruct
 from wm_core.reconstruction import Reconstruction
 
 REPO = Path(__file__).resolve().parents[1]
@@ -137,7 +137,7 @@ def test_colmap_export_of_names_with_spaces(model, tmp_path):
     import pycolmap
 
     from wm_core.inputs import load_views
-    from wm_core.output import write_outputs
+    from wm_core.reconstruction.result import write_outputs
 
     for i, image in enumerate(IMAGES[:2]):
         cv2.imwrite(str(tmp_path / f"my photo {i}.png"), (image * 255).astype(np.uint8))

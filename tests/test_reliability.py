@@ -36,7 +36,7 @@ from peak_memory import run_measured
 from run_inputs import (H, K, W, c2w, camera_view, leftovers, tree_state, write_cameras, write_depths,  # noqa: F401
                         write_images)
 from wm_core import cli
-from wm_core.reconstruction import RESULT_SCHEMA
+from wm_core.contract import RESULT_SCHEMA
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = ["--size", "140", "--formats", "points"]
@@ -789,7 +789,7 @@ def _(tmp, model):
 
 def _array_row(make, needles):
     def setup(tmp, model):
-        from wm_core.reconstruct import reconstruct
+        from wm_core import reconstruct
 
         return Setup(needles=needles, call=lambda: reconstruct(make(), model=str(model), target_size=140))
     return setup
@@ -813,7 +813,7 @@ for _id, _before, _what, _make, _needles in [
 
 @case("array_uint16", "held", "uint16 arrays: scaled by 65535", "the reconstruction")
 def _(tmp, model):
-    from wm_core.reconstruct import reconstruct
+    from wm_core import reconstruct
 
     images = [(_rng.random((H, W, 3)) * 65535).astype(np.uint16) for _ in range(2)]
 

@@ -1,5 +1,8 @@
 """wm_core: the WorldMirror engine (model, weights, reconstruction, exporters, CLI).
 
+The front door: ``wm_core.reconstruct(inputs, ...)`` -> ``wm_core.Reconstruction`` (the pipeline:
+``wm_core/reconstruction/``).
+
 ``import wm_core`` does not import torch: the torch-based names below are resolved lazily, so
 numpy-only modules (formats, camera maths) stay usable from Blender's Python.
 """
@@ -13,6 +16,9 @@ _LAZY = {
     "save_pretrained": "wm_core.weights",
     "WorldMirror": "wm_core.models.worldmirror",
     "InputError": "wm_core.models.worldmirror",
+    "reconstruct": "wm_core.reconstruction.pipeline",
+    "ReconstructionError": "wm_core.reconstruction.run",
+    "Reconstruction": "wm_core.reconstruction.result",
 }
 
 __all__ = sorted(_LAZY) + ["ConfigError", "parse_config"]

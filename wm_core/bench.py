@@ -3,7 +3,7 @@ the same inputs.
 
 Timing: for each precision and view count a fresh child process builds the model (default: the
 full-size architecture with random weights), runs one warm-up forward and ``--repeats`` timed ones
-on the same random images (dense heads chunked as ``wm_core.reconstruct`` chunks them), and reports
+on the same random images (dense heads chunked as ``wm_core.reconstruction.run`` chunks them), and reports
 the median wall time per forward and the process's peak RSS (or peak CUDA memory); ``--repeats 0``
 times one cold forward (for view counts too slow to repeat). Accuracy: for each
 ``--accuracy-models`` entry ("full" = random full-size weights, "default" = the bundled demo model,

@@ -17,11 +17,11 @@ import sys
 import time
 from pathlib import Path
 
-from .filtering import FilterOptions
-from .output import COLMAP_POINTS, DEFAULT_FORMATS, FORMATS
 from .outdir import OutputFolder
+from .reconstruction.result import COLMAP_POINTS, DEFAULT_FORMATS, FORMATS
+from .reconstruction.select import FilterOptions
 
-MAX_VIEWS = 1024  # reconstruct.MAX_VIEWS (not imported here: --help must not load torch)
+MAX_VIEWS = 1024  # reconstruction.run.MAX_VIEWS (not imported here: --help must not load torch)
 
 EPILOG = """\
 priors: --cameras gives poses and/or intrinsics per image name (schema of the cameras.json this
@@ -202,8 +202,9 @@ def main(argv=None) -> int:
     handlers = _catch_termination()
     try:
         from .inputs import load_priors, load_views, plan_views
-        from .output import write_outputs
-        from .reconstruct import preflight, reconstruct
+        from .reconstruction.pipeline import reconstruct
+        from .reconstruction.result import write_outputs
+        from .reconstruction.run import preflight
         from .weights import DEFAULT_MODEL_NOTE
 
         filters = FilterOptions(args.conf_percentile, not args.no_edge_filter, args.depth_edge, args.normal_edge,

@@ -11,6 +11,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+# Degree-0 real spherical harmonic: a Gaussian's colour is rgb = 0.5 + SH_C0 * sh_dc (3DGS).
+SH_C0 = 0.28209479177387814
+
 # The engine unprojects integer pixel coordinates (SPEC §8.1): its pixel u sits where this layer
 # puts u + 0.5. Model K = layer K - 0.5 on the principal point; converted only here.
 MODEL_PIXEL_OFFSET = 0.5
@@ -71,17 +74,6 @@ class ViewTransform:
         W, H = self.processed_size
         (x0, y0), (x1, y1) = self.to_original([[0.0, 0.0], [W, H]])
         return float(x0), float(y0), float(x1), float(y1)
-
-
-def c2w_from_camera_params(params: np.ndarray) -> np.ndarray:
-    """The engine's camera vectors [S, 9] (w2c ``[t, q (x, y, z, w), fov_v, fov_u]``) -> exact
-    float64 camera-to-world [S, 4, 4] (orthonormal rotations, closed-form inverse)."""
-    params = np.asarray(params, dtype=np.float64)
-    R = quat_to_rotmat(params[:, [6, 3, 4, 5]])
-    c2w = np.tile(np.eye(4), (len(params), 1, 1))
-    c2w[:, :3, :3] = np.swapaxes(R, 1, 2)
-    c2w[:, :3, 3] = -np.einsum("sji,sj->si", R, params[:, :3])
-    return c2w
 
 
 def project(points: np.ndarray, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:

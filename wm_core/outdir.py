@@ -23,7 +23,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from .reconstruction import RESULT_SCHEMA
+from .contract import RESULT_SCHEMA
 
 RESULT_ENTRIES = frozenset({"result.json", "result.npz", "points.ply", "gaussians.ply", "cameras.json", "colmap",
                             "depth", "normals"})  # every name output.write_outputs can create

@@ -68,7 +68,7 @@ def send(protocol, message: dict) -> None:
 
 def _model_keys() -> set:
     """Keys of the models reconstruct keeps loaded (none before the first request imported it)."""
-    module = sys.modules.get("wm_core.reconstruct")
+    module = sys.modules.get("wm_core.reconstruction.run")
     return set(module._MODEL_CACHE) if module is not None else set()
 
 

@@ -176,7 +176,8 @@ def random_gaussians(recon, rng: np.random.Generator) -> dict:
 def evaluate(data_root: Path, split: str, model, views: int = 4, max_scenes: int | None = None,
              prior_sets=tuple(PRIOR_SETS), target_size: int | None = None, device: str = "cpu") -> dict:
     """Mean metrics per configuration ("none", "pose", ..., plus "baseline") over the scenes of a split."""
-    from ..reconstruct import get_model, reconstruct, resolve_device
+    from ..reconstruction.pipeline import reconstruct
+    from ..reconstruction.run import get_model, resolve_device
     from ..training.losses import load_lpips
 
     net = get_model(model, resolve_device(device), "fp32")

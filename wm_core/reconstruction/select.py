@@ -1,4 +1,5 @@
-"""Per-pixel filters shared by points, depth meshes and Gaussians (numpy + OpenCV).
+"""What a reconstruction keeps: the per-pixel filters shared by points, depth meshes and Gaussians
+(numpy + OpenCV), then the voxel merge of the kept per-pixel Gaussians (torch, imported on use).
 
 Official defaults (SPEC §10.2): drop the lowest 10 % point confidences of each view; drop pixels
 that are both a depth edge (3x3 relative depth range > 0.03) and a normal edge (largest angle to
@@ -72,3 +73,25 @@ def keep_mask(depth, points_conf, normals, options: FilterOptions, inside=None) 
             m &= ~(depth_edges(d, m, options.depth_edge_threshold) & normal_edges(nrm, m, options.normal_edge_threshold_deg))
         masks.append(m)
     return np.stack(masks)
+
+
+def merge_gaussians(splats: dict | None, mask: np.ndarray, voxel_size: float, progress) -> dict:
+    """The per-pixel Gaussians (torch, [S*H*W, ...] in (view, row, column) order) of the kept pixels
+    ``mask`` [S, H, W], merged per voxel of ``voxel_size`` model units (0: unmerged), as numpy
+    ``means``, ``scales``, ``quats`` (w, x, y, z), ``opacities``, ``sh``; empty arrays without
+    Gaussians (``splats`` None: the Gaussian branch was skipped). ``progress(stage, fraction)``
+    reports "merging"."""
+    if splats is None:
+        return {"means": np.zeros((0, 3), np.float32), "scales": np.zeros((0, 3), np.float32),
+                "quats": np.zeros((0, 4), np.float32), "opacities": np.zeros(0, np.float32),
+                "sh": np.zeros((0, 1, 3), np.float32)}
+    import torch
+
+    from ..heads.gaussian_head import voxel_merge
+
+    progress("merging", 0.5)
+    keep = torch.from_numpy(mask.reshape(-1))
+    kept = {k: v[keep].float().cpu() for k, v in splats.items()}
+    merged = voxel_merge(voxel_size=voxel_size, **kept) if voxel_size > 0 else kept
+    progress("merging", 1.0)
+    return {k: v.numpy() for k, v in merged.items()}

@@ -1,0 +1,125 @@
+"""``reconstruct(...)``: the steps of the reconstruction package in order (see its docstring)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+
+import numpy as np
+
+from ..geometry import Similarity
+from ..inputs import ViewPlan, Views, load_priors, load_views, plan_views
+from ..precision import emulation_note, precision_name
+from ..preprocess import inside_image
+from .frame import fit_frame, output_cameras
+from .prepare import ModelInputs, prepare
+from .result import Reconstruction
+from .run import (DEFAULT_MAX_VIEWS, Prediction, ReconstructionError, device_and_precision, get_model, preflight,
+                  resolve_device, run_model)
+from .select import FilterOptions, keep_mask, merge_gaussians
+
+
+def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None, depth=None,
+                depth_scale: float = 0.001, use_poses: bool = True, use_intrinsics: bool = True,
+                use_depth: bool = True, mode: str = "crop", target_size: int | None = None, fps: float | None = None,
+                max_frames: int | None = None, max_views: int = DEFAULT_MAX_VIEWS, device: str = "cpu",
+                dtype: str = "fp32", filters: FilterOptions = FilterOptions(), voxel_size: float = 0.002,
+                pose_output: str = "aligned", intrinsics_output: str = "prior", gaussians: bool = True,
+                memory_limit_gib: float | None = None, offline: bool = False, progress=None) -> Reconstruction:
+    """Reconstruct a scene (see the package docstring).
+
+    ``inputs``: folder, image paths, a video, arrays, or what ``inputs.plan_views`` / ``load_views``
+    made of them. Every check of :func:`preflight` runs before any pixel is decoded or weight loaded.
+    ``model``: a loaded WorldMirror, a checkpoint folder or hub id (``weights.model_folder``;
+    ``offline``: the local cache only), or None for the bundled small demo model
+    (``weights.DEFAULT_MODEL_NOTE``). Priors: ``cameras`` (cameras.json),
+    ``poses`` [S,4,4] camera-to-world OpenCV, ``intrinsics`` [S,3,3] original pixels, ``depth``
+    (folder matched by stem, or arrays); ``use_*`` switch given priors off. ``pose_output``:
+    "aligned" (predicted cameras mapped into the prior frame) or "prior" (the prior poses
+    themselves); ``intrinsics_output``: "prior" (given K) or "predicted". ``voxel_size`` merges
+    Gaussians in model units (the model's scene is normalised to a mean distance of about 1);
+    0 keeps one Gaussian per kept pixel, in (view, row, column) order; ``gaussians=False`` skips the
+    Gaussian branch (empty Gaussian arrays; less memory and time). Before the forward pass the
+    memory it needs is compared with what is free (or ``memory_limit_gib``): a
+    ``memory.MemoryBudgetError`` names the largest view count that fits.
+    ``target_size``: the model input size; None takes the one the model declares
+    (``config.pipeline.target_size``: 518 for the official model, 154 for the demo model). ``dtype``:
+    "auto", "fp32" or "bf16" (``precision.resolve``; emulated bf16 is noted in ``info["notes"]``).
+    ``progress(stage, fraction)`` reports "loading", "encoding", "heads", "merging".
+    """
+    if pose_output not in ("aligned", "prior") or intrinsics_output not in ("prior", "predicted"):
+        raise ReconstructionError(f"pose_output must be aligned|prior and intrinsics_output prior|predicted, "
+                                  f"got {pose_output!r}, {intrinsics_output!r}")
+    device_and_precision(device, dtype)  # unknown options first, before the inputs
+    report = progress or (lambda stage, fraction: None)
+    report("loading", 0.0)
+    plan = inputs if isinstance(inputs, (Views, ViewPlan)) else plan_views(inputs, fps=fps, max_frames=max_frames)
+    checks = dict(model=model, mode=mode, max_views=max_views, device=device, dtype=dtype, gaussians=gaussians,
+                  memory_limit_gib=memory_limit_gib, offline=offline)
+    target_size = preflight(plan, target_size=target_size, **checks)
+    priors = load_priors(plan, poses=poses if use_poses else None, intrinsics=intrinsics if use_intrinsics else None,
+                         depth=depth if use_depth else None, cameras=cameras, depth_scale=depth_scale)
+    if not use_poses:
+        priors.c2w = None
+    if not use_intrinsics:
+        priors.K = None
+    views = load_views(plan)
+    report("loading", 0.3)
+    torch_device = resolve_device(device)
+    net = get_model(model, torch_device, dtype, offline)
+    model_inputs = prepare(views, priors, mode, target_size)
+    report("loading", 1.0)
+
+    pred = run_model(net, model_inputs, torch_device, gaussians, memory_limit_gib, report)
+    depth_pred = pred.arrays["depth"][..., 0]
+    sim, frame = fit_frame(pred.c2w, priors.c2w, model_inputs.prior_depth, depth_pred)
+    c2w, K = output_cameras(sim, pred.c2w, pred.arrays["camera_intrs"], priors, model_inputs.transforms,
+                            pose_output, intrinsics_output)
+    mask = keep_mask(depth_pred, pred.arrays["pts3d_conf"], pred.arrays["normals"], filters,
+                     inside=np.stack([inside_image(tf, w, h) for tf, (w, h) in zip(model_inputs.transforms, views.sizes)]))
+    merged = merge_gaussians(pred.splats, mask, voxel_size, report)
+
+    precision = precision_name(net)  # what really ran (a given model keeps its own precision)
+    info = {
+        "frame": frame,
+        "priors_used": {"poses": priors.c2w is not None, "intrinsics": priors.K is not None,
+                        "depth": priors.depth is not None},
+        "alignment": {"method": sim.method, "scale": sim.scale, "rotation": sim.R, "translation": sim.t,
+                      "rotation_residual_deg": sim.rotation_residual_deg, "centre_residual": sim.centre_residual},
+        "options": {"mode": mode, "target_size": target_size, "pose_output": pose_output,
+                    "intrinsics_output": intrinsics_output, "voxel_size": voxel_size, "filters": asdict(filters),
+                    "device": str(torch_device), "dtype": precision,
+                    "model": "default (small demo model)" if model is None else str(model)},
+        "sources": [str(s) if s is not None else None for s in views.sources],
+        "notes": [note] if precision == "bf16" and (note := emulation_note(torch_device)) else [],
+    }
+    return _result(views, model_inputs, pred, sim, c2w, K, mask, merged, info)
+
+
+def _result(views: Views, model_inputs: ModelInputs, pred: Prediction, sim: Similarity, c2w: np.ndarray,
+            K: np.ndarray, mask: np.ndarray, merged: dict, info: dict) -> Reconstruction:
+    """The :class:`Reconstruction` of the model's outputs mapped by ``sim`` into the result frame."""
+    tfs, arrays = model_inputs.transforms, pred.arrays
+    return Reconstruction(
+        names=views.names,
+        original_sizes=np.array(views.sizes, dtype=np.int64),
+        transforms=np.array([[tf.sx, tf.sy, tf.tx, tf.ty] for tf in tfs]),
+        crop_boxes=np.array([tf.crop_box for tf in tfs]),
+        c2w=np.asarray(c2w, dtype=np.float64),
+        K=np.asarray(K, dtype=np.float64),
+        K_processed=np.stack([tf.K_to_processed(k) for tf, k in zip(tfs, K)]),
+        images=np.round(model_inputs.images * 255).astype(np.uint8),
+        depth=(arrays["depth"][..., 0] * sim.scale).astype(np.float32),
+        depth_conf=arrays["depth_conf"],
+        points=sim.points(arrays["pts3d"]),
+        points_conf=arrays["pts3d_conf"],
+        normals_cam=arrays["normals"],
+        normals_world=np.einsum("sij,shwj->shwi", sim.R @ pred.c2w[:, :3, :3], arrays["normals"]).astype(np.float32),
+        normals_conf=arrays["normals_conf"],
+        mask=mask,
+        gaussian_means=sim.points(merged["means"]),
+        gaussian_scales=(merged["scales"] * sim.scale).astype(np.float32),
+        gaussian_quats=sim.quaternions(merged["quats"]),
+        gaussian_opacities=merged["opacities"],
+        gaussian_sh_dc=merged["sh"][:, 0],
+        info=info,
+    )
