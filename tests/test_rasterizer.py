@@ -1,4 +1,4 @@
-"""The PyTorch Gaussian rasteriser (wm_core.training.rasterizer) against a dense reference written
+"""The PyTorch Gaussian rasteriser (wm_core.render) against a dense reference written
 here: every Gaussian at every pixel centre, composited one Gaussian at a time, no tiles."""
 
 import sys
@@ -7,7 +7,8 @@ import types
 import pytest
 import torch
 
-from wm_core.training.rasterizer import SH_C0, render
+from wm_core.geometry import SH_C0
+from wm_core.render import render
 
 ALPHA_MAX, ALPHA_MIN, T_MIN = 0.99, 1.0 / 255.0, 1e-4
 
@@ -200,7 +201,7 @@ def test_gradients_match_dense_reference(dtype, rtol):
 
 def test_chunking_and_checkpointing_change_nothing(monkeypatch):
     """One tile per chunk (no padding), a few tiles per chunk (padding), and recomputation in backward."""
-    import wm_core.training.rasterizer as rasterizer
+    import wm_core.render as rasterizer
 
     args = scene(9, n=40)
 

@@ -116,7 +116,7 @@ def render_views(gaussians: dict, c2w: np.ndarray, K: np.ndarray, size: tuple[in
     black background."""
     import torch
 
-    from ..training.rasterizer import render
+    from ..render import render
 
     t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32))
     colours, degree = (gaussians["rgb"], None) if "rgb" in gaussians else (gaussians["sh_dc"], 0)

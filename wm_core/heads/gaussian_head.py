@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-SH_C0 = 0.28209479177387814
+from ..geometry import SH_C0
 
 
 def unproject_depth(depth: torch.Tensor, c2w: torch.Tensor, K: torch.Tensor) -> torch.Tensor:

@@ -4,10 +4,11 @@ quaternions in camera vectors are scalar-last (x, y, z, w); FoVs in radians."""
 import torch
 
 
-def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
-    """[..., 4] (x, y, z, w), not necessarily unit (uses s = 2/|q|^2) -> [..., 3, 3]."""
+def quat_xyzw_to_rotmat(q: torch.Tensor) -> torch.Tensor:
+    """[..., 4] (x, y, z, w), any norm (uses s = 2/|q|^2; a zero quaternion gives the identity) ->
+    [..., 3, 3]."""
     x, y, z, w = q.unbind(-1)
-    s = 2.0 / (q * q).sum(-1)
+    s = 2.0 / (q * q).sum(-1).clamp_min(1e-24)
     rows = [
         1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w),
         s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w),
@@ -16,7 +17,7 @@ def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
     return torch.stack(rows, dim=-1).reshape(q.shape[:-1] + (3, 3))
 
 
-def rotmat_to_quat(R: torch.Tensor) -> torch.Tensor:
+def rotmat_to_quat_xyzw(R: torch.Tensor) -> torch.Tensor:
     """[..., 3, 3] -> [..., 4] unit quaternion (x, y, z, w) with w >= 0.
 
     Picks the best-conditioned of the four closed-form candidates (largest of 1 +- m00 +- m11 +- m22),
@@ -47,7 +48,7 @@ def camera_params_to_matrices(params: torch.Tensor, height: int, width: int):
     """
     t, q, fov_v, fov_u = params[..., :3], params[..., 3:7], params[..., 7], params[..., 8]
     w2c = torch.zeros(params.shape[:-1] + (4, 4), dtype=params.dtype, device=params.device)
-    w2c[..., :3, :3] = quat_to_rotmat(q)
+    w2c[..., :3, :3] = quat_xyzw_to_rotmat(q)
     w2c[..., :3, 3] = t
     w2c[..., 3, 3] = 1.0
     c2w = torch.linalg.inv(w2c)

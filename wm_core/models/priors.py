@@ -7,7 +7,7 @@ of the caller's tensor, SPEC ODDITY-6; here the clean-up happens on a copy).
 import torch
 import torch.nn.functional as F
 
-from .cameras import rotmat_to_quat
+from .cameras import rotmat_to_quat_xyzw
 
 
 def _finite(x: torch.Tensor, neg_inf: float) -> torch.Tensor:
@@ -30,7 +30,7 @@ def normalize_pose_prior(c2w: torch.Tensor) -> torch.Tensor:
     extent = torch.maximum(hi - lo, (hi.abs() * 1e-6).clamp_min(1e-6))
     scale = extent.amax(dim=-1, keepdim=True).clamp(1e-6, 1e6) / (1 - 2 * 0.1)
     t_norm = ((t - (lo + hi) / 2) / scale + 0.5).clamp(0, 1)
-    return torch.cat([t_norm, rotmat_to_quat(R)], dim=-1)
+    return torch.cat([t_norm, rotmat_to_quat_xyzw(R)], dim=-1)
 
 
 def normalize_intrinsics_prior(K: torch.Tensor, height: int, width: int) -> torch.Tensor:

@@ -1,1 +1,2 @@
-"""Training-time utilities (a differentiable Gaussian rasteriser in plain PyTorch: ``rasterizer``)."""
+"""Training: the dataset layout and sampler (``data``), the losses, the training loop (``train``);
+views are rendered by ``wm_core.render``."""

@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from ..models.cameras import rotmat_to_quat
+from ..models.cameras import rotmat_to_quat_xyzw
 
 
 def _trimmed_mean(values: torch.Tensor, quantile: float = 0.98) -> torch.Tensor:
@@ -75,7 +75,7 @@ def camera_encoding(c2w: torch.Tensor, K: torch.Tensor, height: int, width: int)
     t = -(R @ c2w[..., :3, 3:4])[..., 0]
     fov_v = 2 * torch.atan(height / 2 / K[..., 1, 1])
     fov_u = 2 * torch.atan(width / 2 / K[..., 0, 0])
-    return torch.cat([t, rotmat_to_quat(R), fov_v[..., None], fov_u[..., None]], dim=-1)
+    return torch.cat([t, rotmat_to_quat_xyzw(R), fov_v[..., None], fov_u[..., None]], dim=-1)
 
 
 def camera_loss(steps: list[torch.Tensor], target: torch.Tensor, frame_valid: torch.Tensor | None = None,

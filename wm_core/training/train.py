@@ -42,6 +42,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
+from ..geometry import K_from_model
 from ..weights import build_model, load_pretrained, read_tensors
 from . import losses
 from .data import SamplingOptions, SceneSampler
@@ -101,10 +102,8 @@ def cosine_factor(step: int, total: int, min_ratio: float) -> float:
 
 
 def _pixel_centre_K(K: torch.Tensor) -> torch.Tensor:
-    """The engine's integer-pixel K -> the pixel-centre convention (as geometry.K_from_model)."""
-    out = K.clone()
-    out[..., :2, 2] += 0.5
-    return out
+    """A batch's K (the engine's integer-pixel convention) in the pixel-centre one (geometry.K_from_model)."""
+    return torch.from_numpy(K_from_model(K.detach().cpu().numpy())).to(K)
 
 
 def _views_and_flags(batch: dict, rng: np.random.Generator, dropout: float):
@@ -141,7 +140,7 @@ def geometry_losses(model, batch, views, flags, weights) -> dict:
 
 def gaussian_losses(model, batch, views, flags, weights, rng, lpips=None) -> dict:
     """Gaussians from the context views (placed with the ground-truth cameras), rendered into every view."""
-    from .rasterizer import render
+    from ..render import render
 
     S = batch["img"].shape[0]
     n_context = int(rng.integers(max(1, S // 2), S)) if S > 1 else 1

@@ -1,4 +1,5 @@
-"""Differentiable 3D Gaussian splatting rasteriser in plain PyTorch (CPU path; gsplat on CUDA).
+"""Differentiable 3D Gaussian splatting rasteriser in plain PyTorch (CPU path; gsplat on CUDA), used
+by training (rendered views as a loss) and evaluation (novel views).
 
 ``render`` draws 3D Gaussians into C pinhole cameras and returns RGB, expected depth and alpha.
 Gradients reach every floating-point input (means, quats, scales, opacities, colors, viewmats, Ks,
@@ -10,7 +11,7 @@ Conventions (those of the gsplat call in SPEC §8.3):
 * ``Ks`` are in pixels with the pixel-centre convention: pixel (i, j) (column, row) covers
   [i, i+1] x [j, j+1] and is sampled at its centre (i + 0.5, j + 0.5), so a centred principal
   point is (W/2, H/2). (gsplat samples pixel centres the same way.)
-* ``quats`` are (w, x, y, z), normalised here; ``scales`` are linear standard deviations;
+* ``quats`` are (w, x, y, z), any norm; ``scales`` are linear standard deviations;
   ``opacities`` in [0, 1].
 
 Model, per camera:
@@ -59,7 +60,9 @@ import math
 import torch
 from torch.utils.checkpoint import checkpoint
 
-SH_C0 = 0.28209479177387814
+from .geometry import SH_C0
+from .models.cameras import quat_xyzw_to_rotmat
+
 ALPHA_MAX = 0.99  # 3DGS; gsplat's CUDA kernels use 0.999
 ALPHA_MIN = 1.0 / 255.0
 LOG_ALPHA_MIN = math.log(ALPHA_MIN)
@@ -67,18 +70,6 @@ T_MIN = 1e-4  # stop when T * (1 - alpha) < T_MIN (3DGS; gsplat stops at <= 1e-4
 DEPTH_EPS = 1e-10  # gsplat's clamp of alpha in the expected-depth normalisation
 CHUNK_ELEMENTS = 1 << 21  # pixel-Gaussian pairs composited per vectorised chunk
 CHECKPOINT_ABOVE = 1 << 23  # with gradients, recompute chunks in backward above this many pairs
-
-
-def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
-    """[..., 4] (w, x, y, z), any norm -> [..., 3, 3] rotation matrices."""
-    q = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    rows = [
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ]
-    return torch.stack(rows, dim=-1).reshape(q.shape[:-1] + (3, 3))
 
 
 def project_gaussians(means, quats, scales, viewmats, Ks, width, height, near=0.01, far=1e10, eps2d=0.3):
@@ -91,7 +82,7 @@ def project_gaussians(means, quats, scales, viewmats, Ks, width, height, near=0.
     R = viewmats[:, :3, :3]
     t = viewmats[:, :3, 3]
     mean_c = torch.einsum("cij,nj->cni", R, means) + t[:, None, :]  # [C,N,3]
-    M = quat_to_rotmat(quats) * scales[:, None, :]  # R diag(s): columns scaled
+    M = quat_xyzw_to_rotmat(quats[:, [1, 2, 3, 0]]) * scales[:, None, :]  # R diag(s): columns scaled
     cov_w = M @ M.transpose(-1, -2)  # [N,3,3]
     cov_c = torch.einsum("cij,njk,clk->cnil", R, cov_w, R)  # R cov R^T
 
@@ -326,4 +317,4 @@ def render(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
     return rgb, depth, alpha
 
 
-__all__ = ["render", "project_gaussians", "quat_to_rotmat", "SH_C0", "ALPHA_MAX", "ALPHA_MIN", "T_MIN"]
+__all__ = ["render", "project_gaussians", "ALPHA_MAX", "ALPHA_MIN", "T_MIN"]
