@@ -13,17 +13,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from wm_core import contract
 from worldmirror_blender import worker
 
 ROOT = Path(__file__).resolve().parents[1]
 IMAGES = [str(ROOT / "examples" / "images" / f"view_0{i}.png") for i in (0, 1)]
 PYTHON = Path(sys.executable)
-FAST = ["--size", "140", "--formats"]  # result.npz/json only
 TIMEOUT_S = 120
 
 
 def args(out, inputs=IMAGES):
-    return [*inputs, "--out", str(out), *FAST]
+    """A small request: 140 px, result.npz/json only."""
+    return contract.Request(inputs=inputs, out=str(out), formats=[], extra=["--size", "140"])
 
 
 def quick(tmp_path):
@@ -135,11 +136,12 @@ def test_another_key_or_python_starts_a_new_worker(resident, tmp_path):
 
 def test_worker_key_follows_the_model_files(tmp_path):
     (tmp_path / "config.json").write_text("{}")
-    key = worker.worker_key(["--model", str(tmp_path)], "cpu", "auto")
-    assert key == worker.worker_key(["--model", str(tmp_path)], "cpu", "auto")
+    folder = contract.Request([], "", model=str(tmp_path))
+    key = worker.worker_key(folder)
+    assert key == worker.worker_key(folder)
     os.utime(tmp_path / "config.json", ns=(0, time.time_ns() + 10**9))
-    assert key != worker.worker_key(["--model", str(tmp_path)], "cpu", "auto")
-    assert worker.worker_key([], "cpu", "auto") != worker.worker_key([], "cpu", "bf16")
+    assert key != worker.worker_key(folder)
+    assert worker.worker_key(contract.Request([], "")) != worker.worker_key(contract.Request([], "", dtype="bf16"))
 
 
 def test_eof_ends_it_even_mid_run(resident, tmp_path):
@@ -206,4 +208,47 @@ def test_serve_without_the_runtime_says_what_is_missing(resident, tmp_path):
     run = resident.submit(python, args(tmp_path / "a"))
     finish(run)
     with pytest.raises(worker.WorkerError, match="lacks the runtime"):
+        run.outcome()
+
+
+def fake_worker(tmp_path, stdout_lines, exit_code=0, stderr=""):
+    """An executable standing in for the worker Python: prints ``stdout_lines``, then exits ``exit_code``."""
+    script = tmp_path / "fake-python"
+    script.write_text(f"#!{sys.executable}\nimport sys\nprint({chr(10).join(stdout_lines)!r})\n"
+                      f"sys.stderr.write({stderr!r})\nsys.exit({exit_code})\n")
+    script.chmod(0o755)
+    return script
+
+
+def test_a_run_is_the_requests_command_line(tmp_path):
+    request = args(tmp_path / "a")
+    run = worker.WorkerRun(fake_worker(tmp_path, []), request)
+    finish(run)
+    assert run.command[1:4] == ["-m", "wm_core", "reconstruct"]
+    assert run.command[4:] == [*request.arguments(), "--json-progress"]
+
+
+def test_only_json_objects_are_events_and_done_is_the_outcome(tmp_path):
+    lines = ["a library's print", "[1, 2]", '{"stage": "loading", "fraction": 0.5, "elapsed": 0.1}', '{"note": "n"}',
+             '{"stage": "done", "out": "r", "num_views": 2, "num_points": 3, "num_gaussians": 0, "frame": "prior"}']
+    run = worker.WorkerRun(fake_worker(tmp_path, lines), args(tmp_path / "a"))
+    events = finish(run)
+    assert [e.get("stage") for e in events] == ["loading", None, contract.DONE]
+    assert run.returncode == 0 and run.outcome()["out"] == "r"
+
+
+def test_an_error_event_is_the_outcome_and_the_exit_code_is_kept(tmp_path):
+    run = worker.WorkerRun(fake_worker(tmp_path, ['{"error": "x.png: unreadable", "type": "InputFileError"}'], 1),
+                           args(tmp_path / "a"))
+    finish(run)
+    assert run.returncode == 1 and run.error == "x.png: unreadable"
+    with pytest.raises(worker.WorkerError, match=r"^x\.png: unreadable$"):
+        run.outcome()
+
+
+def test_an_exit_without_done_names_the_code_and_the_last_lines(tmp_path):
+    run = worker.WorkerRun(fake_worker(tmp_path, ['{"stage": "loading", "fraction": 0}'], 3, "Traceback\nBoom\n"),
+                           args(tmp_path / "a"))
+    finish(run)
+    with pytest.raises(worker.WorkerError, match=r"^the worker exited with code 3: Traceback; Boom$"):
         run.outcome()

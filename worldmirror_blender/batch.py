@@ -118,8 +118,8 @@ def save_outputs(addon, root, out: Path, export_dir: Path | None) -> None:
             made += _made_folder(export_dir.parent)
             staged_export = Path(tempfile.mkdtemp(prefix=f".{export_dir.name}-", dir=export_dir.parent))
             written.append(staged_export)
-            for fmt in ("PLY", "CAMERAS", "COLMAP"):
-                addon.operators.export_reconstruction(root, staged_export, fmt)
+            for fmt in addon.build.export.FORMATS:
+                addon.build.export.export_reconstruction(root, staged_export, fmt)
         written.append(staged_blend)
         bpy.ops.wm.save_as_mainfile(filepath=str(staged_blend), copy=True)
         if export_dir is not None:
@@ -167,7 +167,7 @@ def main(argv) -> int:
     result = bpy.ops.worldmirror.reconstruct(python_exe=args.python_exe, cameras=cameras)
     if result != {"FINISHED"}:
         raise RuntimeError(f"reconstruction failed: {s.status}")
-    root = bpy.data.objects[s.status.removeprefix("done: ")]
+    root = s.result
     save_outputs(addon, root, args.out.resolve(), args.export_dir.resolve() if args.export_dir else None)
     print(f"WorldMirror: saved {root.name} into {args.out}", flush=True)
     return 0

@@ -11,7 +11,8 @@ import bpy
 
 from .build.cameras import animated_camera_priors, camera_priors
 from .core import config as config_module
-from .core import exporters, formats
+from .core import contract, exporters, formats
+from .preferences import preferences
 
 
 class GatherError(ValueError):
@@ -148,16 +149,20 @@ def write_camera_priors(path: Path, job: Job, priors: tuple) -> None:
     exporters.write_cameras_json(path, job.names, [size] * len(job.names), K, c2w, "blender_world")
 
 
-def prior_arguments(settings, cameras_json: Path | None) -> list:
-    """The worker options for the priors chosen in the settings."""
-    args = []
-    if cameras_json is not None:
-        args += ["--cameras", str(cameras_json), "--pose-output", "prior"]
-        args += [] if settings.use_poses else ["--no-poses"]
-        args += [] if settings.use_lenses else ["--no-intrinsics"]
-    if settings.depth_folder:
-        args += ["--depth-dir", bpy.path.abspath(settings.depth_folder), "--depth-scale", str(settings.depth_scale)]
-    return args
+def reconstruct_request(context, job: Job, out: Path, cameras_json: Path | None) -> contract.Request:
+    """The worker's request for ``job`` from the scene's settings and the preferences (result files
+    only, into ``out``; ``cameras_json``: the priors written by :func:`write_camera_priors`)."""
+    settings, prefs = context.scene.worldmirror, preferences(context)
+    model, offline = prefs.model_option()
+    return contract.Request(
+        inputs=job.inputs, out=str(out), formats=[], model=model, offline=offline, device=prefs.device,
+        dtype=prefs.precision, max_views=settings.max_views,
+        cameras=None if cameras_json is None else str(cameras_json), pose_output="prior",
+        use_poses=settings.use_poses, use_intrinsics=settings.use_lenses,
+        depth_dir=bpy.path.abspath(settings.depth_folder) if settings.depth_folder else None,
+        depth_scale=settings.depth_scale,
+        gaussians=settings.import_gaussians,  # nothing will show them: skip the Gaussian branch (time, memory)
+        frames=job.video_frames)
 
 
 def model_input_size(prefs) -> int | None:

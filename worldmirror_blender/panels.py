@@ -2,8 +2,8 @@
 
 import bpy
 
-from . import compat, gather
-from .operators import _RUNNING, reconstruction_root
+from . import compat, gather, scene_model
+from .operators import _RUNNING
 from .preferences import HUB_OFFLINE_NOTE, preferences
 
 
@@ -119,10 +119,10 @@ class WORLDMIRROR_PT_live(_Panel, bpy.types.Panel):
 
     @classmethod
     def poll(cls, context):
-        return reconstruction_root(context.active_object) is not None
+        return scene_model.root_of(context.active_object) is not None
 
     def draw(self, context):
-        root = reconstruction_root(context.active_object)
+        root = scene_model.root_of(context.active_object)
         layout = self.layout
         layout.label(text=root.name, icon="EMPTY_ARROWS")
         for obj in root.children_recursive:

@@ -9,13 +9,12 @@ from pathlib import Path
 import bpy
 
 from . import worker
-from .core import config
+from .core import config, contract
 
 ADDON_ID = __package__.rpartition(".")[0] or __package__  # the extension module (bl_ext.<repo>.worldmirror)
-OFFICIAL_HUB_ID = "tencent/HunyuanWorld-Mirror"
 OFFICIAL_MODEL_NOTE = ("~5 GB (1.26 B parameters, safetensors). Licence: Tencent Hunyuan Community License; it "
                        "does not apply in the European Union, the United Kingdom and South Korea. Read it at "
-                       f"https://huggingface.co/{OFFICIAL_HUB_ID} before downloading.")
+                       f"https://huggingface.co/{contract.OFFICIAL_HUB_ID} before downloading.")
 HUB_OFFLINE_NOTE = ("Online Access is off (Preferences > System > Network): a Hugging Face id can only be used "
                     "from the local cache; turn it on or choose a checkpoint folder")
 
@@ -66,7 +65,7 @@ class WorldMirrorPreferences(bpy.types.AddonPreferences):
                                                         "else only from the local Hugging Face cache)")],
         default="BUNDLED")
     checkpoint_path: bpy.props.StringProperty(name="Checkpoint folder", subtype="DIR_PATH")
-    hub_id: bpy.props.StringProperty(name="Hub id", default=OFFICIAL_HUB_ID)
+    hub_id: bpy.props.StringProperty(name="Hub id", default=contract.OFFICIAL_HUB_ID)
     worker_python: bpy.props.StringProperty(
         name="Worker Python", subtype="FILE_PATH",
         description="A Python with torch (or its virtual environment folder); empty: $WORLDMIRROR_PYTHON")
@@ -95,15 +94,15 @@ class WorldMirrorPreferences(bpy.types.AddonPreferences):
         """A Hugging Face id while Blender's Online Access is off: the worker may use its local cache only."""
         return self.model_source == "HUB" and not bpy.app.online_access
 
-    def model_arguments(self) -> list:
-        """The worker's --model option (none: the bundled demo model), --offline for :attr:`hub_offline`."""
+    def model_option(self) -> tuple[str | None, bool]:
+        """(``Request.model``: None for the bundled demo model, ``Request.offline``: :attr:`hub_offline`)."""
         if self.model_source == "BUNDLED":
-            return []
+            return None, False
         if self.model_source == "CHECKPOINT":
             if not self.checkpoint_path:
                 raise worker.WorkerError("no checkpoint folder is set in the WorldMirror preferences")
-            return ["--model", bpy.path.abspath(self.checkpoint_path)]
-        return ["--model", self.hub_id, *(["--offline"] if self.hub_offline else [])]
+            return bpy.path.abspath(self.checkpoint_path), False
+        return self.hub_id, self.hub_offline
 
     def draw(self, context):
         layout = self.layout
@@ -201,7 +200,7 @@ class WORLDMIRROR_OT_get_model_weights(bpy.types.Operator):
         return context.window_manager.invoke_props_dialog(self, width=600)
 
     def draw(self, context):
-        for line in (OFFICIAL_HUB_ID, *OFFICIAL_MODEL_NOTE.split(". ")):
+        for line in (contract.OFFICIAL_HUB_ID, *OFFICIAL_MODEL_NOTE.split(". ")):
             self.layout.label(text=line)
         self.layout.prop(self, "accept_licence")
 
@@ -216,7 +215,7 @@ class WORLDMIRROR_OT_get_model_weights(bpy.types.Operator):
         prefs = preferences(context)
         target = user_dir("models") / "HunyuanWorld-Mirror"
         code = ("import sys; from huggingface_hub import snapshot_download; import wm_core; "
-                f"p = snapshot_download({OFFICIAL_HUB_ID!r}, local_dir={str(target)!r}, "
+                f"p = snapshot_download({contract.OFFICIAL_HUB_ID!r}, local_dir={str(target)!r}, "
                 "allow_patterns=['config.json', '*.safetensors', '*.safetensors.index.json']); "
                 "print(wm_core.verify_checkpoint(p))")  # every tensor name and shape, without loading
         try:

@@ -43,6 +43,8 @@ class WorldMirrorSettings(bpy.types.PropertyGroup):
 
     status: bpy.props.StringProperty(name="Status", default="")
     progress: bpy.props.FloatProperty(name="Progress", subtype="FACTOR", min=0, max=1)
+    result: bpy.props.PointerProperty(name="Result", type=bpy.types.Object,
+                                      description="The root of the reconstruction the last Reconstruct imported")
 
 
 CLASSES = (WorldMirrorSettings,)

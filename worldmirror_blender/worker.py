@@ -3,10 +3,9 @@ with a Python that has torch (never Blender's own), or one resident ``python -m 
 process that keeps the model loaded between runs (see wm_core/serve.py). No bpy here, so it is
 testable anywhere.
 
-Protocol: one JSON object per stdout line: ``{"stage", "fraction", "elapsed"}`` while running,
-``{"stage": "done", ...}`` at the end, or ``{"error", "type"}``; the result folder holds
-``result.npz`` + ``result.json`` (see wm_core.reconstruction). The resident worker adds the
-request id to each line and ends each request with ``{"id", "exit", "model_loads", "model_cached"}``.
+A run is a ``contract.Request``; its progress events and result folder are those of
+wm_core/contract.py (``parse_event`` reads each stdout line). The resident worker adds the request
+id to each line and ends each request with ``{"id", "exit", "model_loads", "model_cached"}``.
 """
 
 from __future__ import annotations
@@ -23,6 +22,8 @@ import sys
 import threading
 import time
 from pathlib import Path
+
+from .core import contract
 
 # The folder that holds wm_core: the extension's root when installed, the repo root in a checkout.
 PACKAGE_ROOT = Path(__file__).resolve().parents[1]
@@ -84,13 +85,18 @@ def setup_commands(venv: Path, requirements: Path, base_python: str = sys.execut
             [str(venv_python(venv)), "-m", "pip", "install", "-r", str(requirements)]]
 
 
-def worker_key(model_args: list[str], device: str, precision: str) -> tuple:
-    """What a resident worker is started for: the model (for a folder also its newest file's time, so
-    weights replaced in place are loaded again), the device and the precision."""
+def worker_key(request: contract.Request) -> tuple:
+    """What a resident worker is started for: the request's model (for a folder also its newest file's
+    time, so weights replaced in place are loaded again), offline, device and precision."""
     stamp = 0
-    if len(model_args) == 2 and Path(model_args[1]).is_dir():
-        stamp = max((e.stat().st_mtime_ns for e in os.scandir(model_args[1]) if e.is_file()), default=0)
-    return (*model_args, stamp, device, precision)
+    if request.model is not None and Path(request.model).is_dir():
+        stamp = max((e.stat().st_mtime_ns for e in os.scandir(request.model) if e.is_file()), default=0)
+    return (request.model, request.offline, stamp, request.device, request.dtype)
+
+
+def reconstruct_command(python: Path, request: contract.Request) -> list[str]:
+    """The command line of one reconstruction in a process of its own."""
+    return [str(python), "-m", "wm_core", "reconstruct", *request.arguments(), "--json-progress"]
 
 
 def _spawn(command: list[str], python: Path, stdin=subprocess.DEVNULL) -> subprocess.Popen:
@@ -143,7 +149,7 @@ class _Run:
                 event = self.events.get_nowait()
             except queue.Empty:
                 break
-            if event.get("stage") == "done":
+            if event.get("stage") == contract.DONE:
                 self.done = event
             elif "error" in event:
                 self.error = event["error"]
@@ -192,9 +198,9 @@ class _Run:
 class WorkerRun(_Run):
     """One reconstruction in a child process of its own."""
 
-    def __init__(self, python: Path, args: list[str]):
+    def __init__(self, python: Path, request: contract.Request):
         super().__init__(python)
-        self.command = [str(python), "-m", "wm_core", "reconstruct", *args, "--json-progress"]
+        self.command = reconstruct_command(python, request)
         self.process = _spawn(self.command, python)
         stderr = threading.Thread(target=self._read_stderr, daemon=True)
         stderr.start()
@@ -202,10 +208,9 @@ class WorkerRun(_Run):
 
     def _read_stdout(self, stderr: threading.Thread):
         for line in self.process.stdout:
-            try:
-                self.events.put(json.loads(line))
-            except ValueError:
-                continue  # stray prints from libraries
+            event = contract.parse_event(line)
+            if event is not None:  # else a stray print from a library
+                self.events.put(event)
         stderr.join()
         self.process.stdout.close()
         self.process.stderr.close()
@@ -260,8 +265,8 @@ class ResidentWorker:
     def busy(self) -> bool:
         return self.alive and self.run is not None and not self.run.finished
 
-    def submit(self, python: Path, args: list[str], key: tuple = (), idle_timeout: float = 600) -> ResidentRun:
-        """Start ``python -m wm_core reconstruct ARGS`` on the resident worker (``idle_timeout`` seconds, 0 = none)."""
+    def submit(self, python: Path, request: contract.Request, key: tuple = (), idle_timeout: float = 600) -> ResidentRun:
+        """Start ``request`` on the resident worker (``idle_timeout`` seconds, 0 = none)."""
         if self.busy:
             raise WorkerError("the resident worker is busy with another reconstruction")
         key = (str(python), *key)
@@ -277,7 +282,7 @@ class ResidentWorker:
             threading.Thread(target=self._read_stdout, args=(self.process, stderr), daemon=True).start()
         run.process, self._idle_timeout = self.process, idle_timeout
         try:
-            self.process.stdin.write(json.dumps({"id": run.id, "args": list(args), "idle_timeout": idle_timeout}) + "\n")
+            self.process.stdin.write(json.dumps({"id": run.id, "args": request.arguments(), "idle_timeout": idle_timeout}) + "\n")
             self.process.stdin.flush()
         except OSError:
             pass  # the worker is gone; its reader reports why
@@ -289,12 +294,9 @@ class ResidentWorker:
 
     def _read_stdout(self, process: subprocess.Popen, stderr: threading.Thread):
         for line in process.stdout:
-            try:
-                event = json.loads(line)
-            except ValueError:
-                continue
+            event = contract.parse_event(line)
             run = self._current(process)
-            if run is None or event.get("id") != run.id:
+            if event is None or run is None or event.get("id") != run.id:
                 continue
             if "exit" in event:
                 self._idle_since = time.monotonic()
@@ -341,11 +343,11 @@ RESIDENT = ResidentWorker()  # the add-on's one resident worker
 atexit.register(RESIDENT.close)
 
 
-def start_run(python: Path, args: list[str], key: tuple | None = None, idle_timeout: float = 600) -> _Run:
+def start_run(python: Path, request: contract.Request, key: tuple | None = None, idle_timeout: float = 600) -> _Run:
     """A reconstruction on the resident worker for ``key``, or with ``key`` None (the preference off) in a
     process of its own, as it is too while the resident worker is busy with another scene's run."""
     if key is not None and not RESIDENT.busy:
-        return RESIDENT.submit(python, args, key, idle_timeout)
+        return RESIDENT.submit(python, request, key, idle_timeout)
     if key is None and not RESIDENT.busy:
         RESIDENT.close()
-    return WorkerRun(python, args)
+    return WorkerRun(python, request)

@@ -58,9 +58,10 @@ def test_extension_is_installed_from_the_zip(addon):
     assert addon.__name__ == MODULE
     assert Path(addon.__file__).parent != REPO  # the installed copy, not the checkout
     installed = Path(addon.__file__).parent
-    assert (installed / "wm_core" / "reconstruction.py").is_file()
+    assert (installed / "wm_core" / "contract.py").is_file()
     assert (installed / "worldmirror_blender" / "build" / "scene.py").is_file()  # the add-on's build package
-    for development_only in ("tests", "tools", "build", "dist", "data", "runs"):
+    for development_only in ("tests", "tools", "build", "dist", "data", "runs", "wm_core/training",
+                             "wm_core/evaluation", "wm_core/bench.py", "wm_core/render.py"):
         assert not (installed / development_only).exists(), development_only
 
 
@@ -79,9 +80,9 @@ def test_reconstruct_without_priors_builds_every_output(scene):
     inputs = {i.name for i in modifier.node_group.interface.items_tree if getattr(i, "in_out", "") == "INPUT"}
     assert {"Confidence Threshold", "Point Radius", "Viewport Density"} <= inputs
     splats = children[f"{root.name} Gaussians"]
-    assert splats["wm_kind"] == "gaussians" and splats.type == ("POINTCLOUD" if NATIVE_GAUSSIAN_SPLATS else "MESH")
+    assert splats["wm_role"] == "gaussians" and splats.type == ("POINTCLOUD" if NATIVE_GAUSSIAN_SPLATS else "MESH")
     assert json.loads(root["wm_reconstruction"])["num_gaussians"] == len(splats.data.attributes["position"].data) > 0
-    cams = sorted((o for o in root.children_recursive if o.type == "CAMERA" and "wm_view_index" in o),
+    cams = sorted((o for o in root.children_recursive if o.get("wm_role") == "view_camera"),
                   key=lambda o: o["wm_view_index"])
     assert len(cams) == 6 and all(c.data.background_images for c in cams)
     assert len([o for o in root.children_recursive if o.name.startswith(f"{root.name} Depth ")]) == 6
@@ -123,7 +124,8 @@ def test_priors_from_scene_cameras_land_on_them(scene):
     assert np.allclose(np.array(root.matrix_world), np.eye(4))  # already in the scene's world
     info = json.loads(root["wm_reconstruction"])
     assert info["frame"] == "prior" and info["priors_used"]["poses"] and info["priors_used"]["intrinsics"]
-    made = sorted((o for o in root.children_recursive if "wm_view_index" in o), key=lambda o: o["wm_view_index"])
+    made = sorted((o for o in root.children_recursive if o.get("wm_role") == "view_camera"),
+                  key=lambda o: o["wm_view_index"])
     for mine, theirs in zip(made, sorted(cams, key=lambda o: o.name)):
         assert np.allclose(np.array(mine.matrix_world), np.array(theirs.matrix_world), atol=1e-5)
         assert abs(mine.data.angle_x - theirs.data.angle_x) < 1e-6  # the same lens
@@ -238,7 +240,7 @@ def test_import_result_folder_and_gaussian_ply(addon, empty_scene, tmp_path):
     subprocess.run(cmd, check=True, capture_output=True, cwd=REPO)
     assert bpy.ops.worldmirror.import_result(filepath=str(result / "result.json")) == {"FINISHED"}
     assert bpy.ops.worldmirror.import_result(filepath=str(result / "gaussians.ply")) == {"FINISHED"}
-    splats = [o for o in bpy.data.objects if o.get("wm_kind") == "gaussians"]
+    splats = [o for o in bpy.data.objects if o.get("wm_role") == "gaussians"]
     sizes = [len(o.data.attributes["position"].data) for o in splats]
     assert len(splats) == 2 and sizes[0] == sizes[1]
     assert {o.type for o in splats} == {"POINTCLOUD" if NATIVE_GAUSSIAN_SPLATS else "MESH"}

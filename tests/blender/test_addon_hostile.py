@@ -379,7 +379,8 @@ ROWS = [
     ('batch',
      'zip_without_build_artefacts',
      'weak',
-     'the extension zip built from a checkout with build/lib, dist, *.egg-info, data/, configs/',
+     'the extension zip built from a checkout with build/lib, dist, *.egg-info, data/, configs/, and the '
+     "engine's training/, evaluation/, bench.py",
      '(none)',
      0,
      'a zip with worldmirror_blender/build/ and none of those',
@@ -584,12 +585,12 @@ def test_replace_selected_is_all_or_nothing(scene, monkeypatch):
     bpy.context.view_layer.objects.active = first
     scene.worldmirror.replace_selected = True
     before, counts = scene_state(), data_counts()
-    operators = addon_module("operators")
+    scene_model = addon_module("scene_model")
 
     def removal_fails(root, target_scene):
         raise RuntimeError(f"{root.name} is locked")
 
-    monkeypatch.setattr(operators, "remove_reconstruction", removal_fails)
+    monkeypatch.setattr(scene_model, "remove", removal_fails)
     with pytest.raises(RuntimeError) as err:
         bpy.ops.worldmirror.reconstruct()
     assert f"could not replace {first.name}" in one_line(err)
@@ -604,7 +605,7 @@ def test_align_to_floor_refuses_degenerate_points(addon, empty_scene, tmp_path, 
     assert bpy.ops.worldmirror.import_result(filepath=str(synthetic_result(tmp_path / "r") / "result.json")) \
         == {"FINISHED"}
     root = next(o for o in bpy.data.objects if "wm_reconstruction" in o)
-    cloud = next(o for o in root.children_recursive if o.get("wm_kind") == "points")
+    cloud = next(o for o in root.children_recursive if o.get("wm_role") == "points")
     n = len(cloud.data.vertices)
     scattered = np.random.default_rng(0).normal(size=(n, 3))
     xyz = {"identical": np.ones((n, 3)), "collinear": np.outer(np.arange(n), [1.0, 2.0, 3.0]),
@@ -677,8 +678,8 @@ def test_untampered_synthetic_result_imports(addon, empty_scene, tmp_path):
     assert bpy.ops.worldmirror.import_result(filepath=str(synthetic_result(tmp_path / "r") / "result.json")) \
         == {"FINISHED"}
     root = next(o for o in bpy.data.objects if "wm_reconstruction" in o)
-    kinds = sorted(o.get("wm_kind", o.type) for o in root.children_recursive)
-    assert kinds == ["CAMERA", "CAMERA", "depth", "depth", "gaussians", "points"]
+    roles = sorted(o["wm_role"] for o in root.children_recursive)
+    assert root["wm_role"] == "root" and roles == ["depth", "depth", "gaussians", "points", "view_camera", "view_camera"]
 
 
 # 6. No network without consent --------------------------------------------------------------------------
@@ -700,7 +701,7 @@ def test_hub_id_uses_only_the_local_cache_while_online_access_is_off(scene, pref
     monkeypatch.setenv("HF_HUB_CACHE", str(_hub_cache(tmp_path / "hub", "wm-test/tiny")))
     monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
     prefs.model_source, prefs.hub_id = "HUB", "wm-test/not-cached"
-    assert prefs.hub_offline and prefs.model_arguments() == ["--model", "wm-test/not-cached", "--offline"]
+    assert prefs.hub_offline and prefs.model_option() == ("wm-test/not-cached", True)
     before = scene_state()
     with pytest.raises(RuntimeError) as err:
         bpy.ops.worldmirror.reconstruct()
@@ -775,6 +776,9 @@ def test_batch_failure_after_exports_removes_them(addon, prefs, empty_scene, two
 
 # 8. The zip of a dirty checkout --------------------------------------------------------------------------
 
+DEVELOPMENT_ONLY_ENGINE = ("wm_core/training/", "wm_core/evaluation/", "wm_core/bench.py", "wm_core/render.py")
+
+
 def test_zip_of_a_checkout_ships_no_build_artefacts(tmp_path):
     source = tmp_path / "checkout"
     source.mkdir()
@@ -790,10 +794,12 @@ def test_zip_of_a_checkout_ships_no_build_artefacts(tmp_path):
                     "--output-dir", str(tmp_path)], check=True, capture_output=True, text=True)
     (zip_path,) = tmp_path.glob("worldmirror-*.zip")
     names = zipfile.ZipFile(zip_path).namelist()
-    assert "worldmirror_blender/build/scene.py" in names and "wm_core/reconstruction.py" in names
+    assert "worldmirror_blender/build/scene.py" in names and "wm_core/contract.py" in names
+    assert "wm_core/cli.py" in names and "wm_core/serve.py" in names  # the worker's commands
     assert "requirements/worker.txt" in names  # what Set up runtime installs
     assert not [n for n in names if n.split("/")[0] in ("build", "dist", "data", "runs", "configs")
                 or ".egg-info" in n or n.startswith(("requirements/bpy", "requirements/dev"))]
+    assert not [n for n in names if n.startswith(DEVELOPMENT_ONLY_ENGINE)]
 
 
 def test_every_row_names_a_test_of_this_module():

@@ -167,7 +167,7 @@ def test_groups_and_materials_are_made_once(empty_scene):
     else:
         assert sorted(g.name for g in bpy.data.node_groups) == [nodes.GAUSSIANS_GROUP, nodes.POINTS_GROUP]
         assert sorted(m.name for m in bpy.data.materials) == [nodes.GAUSSIAN_MATERIAL, nodes.POINT_MATERIAL]
-    assert [o["wm_kind"] for o in (a, g1)] == ["points", "gaussians"]
+    assert [o["wm_role"] for o in (a, g1)] == ["points", "gaussians"]
 
 
 def test_modifier_inputs_resolve_for_the_ui(empty_scene):
@@ -305,7 +305,7 @@ def test_ply_round_trip(empty_scene, tmp_path):
     obj = create_gaussians("Splats", means, scales, quats, opacities, sh_dc, empty_scene.collection)
     export_gaussian_ply(obj, tmp_path / "splats.ply")
     back = import_gaussian_ply(tmp_path / "splats.ply", empty_scene.collection)
-    assert back.name == "splats" and back["wm_kind"] == "gaussians"
+    assert back.name == "splats" and back["wm_role"] == "gaussians"
     assert back.modifiers[0].node_group == obj.modifiers[0].node_group
     (m_in, s_in, q_in, o_in, sh_in), (m_out, s_out, q_out, o_out, sh_out) = gaussian_arrays(obj), gaussian_arrays(back)
     for a, b in ((m_in, m_out), (s_in, s_out), (o_in, o_out), (sh_in, sh_out)):
@@ -503,7 +503,7 @@ def test_gaussians_default_to_native_splats_exactly_where_blender_has_them(empty
     rng = np.random.default_rng(11)
     obj = create_gaussians("Default", *random_gaussians(4, rng), empty_scene.collection)
     native = obj.type == "POINTCLOUD" and obj.data.type == "GAUSSIAN_SPLAT"
-    assert native == compat.NATIVE_GAUSSIAN_SPLATS and obj["wm_kind"] == "gaussians"
+    assert native == compat.NATIVE_GAUSSIAN_SPLATS and obj["wm_role"] == "gaussians"
     assert create_gaussians("Instanced", *random_gaussians(4, rng), empty_scene.collection, native=False).type == "MESH"
     if not compat.NATIVE_GAUSSIAN_SPLATS:
         with pytest.raises(ValueError, match="no native Gaussian splats"):

@@ -77,7 +77,7 @@ def test_matches_blenders_own_ply_import(empty_scene, tmp_path):
     # The same data and object settings (no material either); ours adds its modifier and tag only.
     assert rna_settings(ours.data) == rna_settings(theirs.data) and len(ours.data.materials) == 0
     assert rna_settings(ours) == rna_settings(theirs)
-    assert (len(theirs.modifiers), len(ours.modifiers), ours["wm_kind"]) == (0, 1, "gaussians")
+    assert (len(theirs.modifiers), len(ours.modifiers), ours["wm_role"]) == (0, 1, "gaussians")
 
 
 def test_splats_from_arrays(empty_scene):
@@ -85,7 +85,7 @@ def test_splats_from_arrays(empty_scene):
     means, scales, quats, opacities, sh_dc = random_gaussians(300, rng)
     opacities[:2] = [-0.5, 1.5]  # clipped to [0, 1]
     obj = create_gaussians("Splats", means, scales, 3.0 * quats, opacities, sh_dc[:, None, :], empty_scene.collection)
-    assert (obj.type, obj.data.type, obj["wm_kind"], len(obj.data.points)) == ("POINTCLOUD", "GAUSSIAN_SPLAT",
+    assert (obj.type, obj.data.type, obj["wm_role"], len(obj.data.points)) == ("POINTCLOUD", "GAUSSIAN_SPLAT",
                                                                                 "gaussians", 300)
     m, s, q, o, sh = gaussian_arrays(obj)
     np.testing.assert_allclose(m, means, rtol=1e-6)
@@ -139,7 +139,7 @@ def test_native_splats_survive_save_and_reopen(empty_scene, tmp_path):
     bpy.ops.wm.read_homefile(use_empty=True)
     bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "splats.blend"))
     obj = bpy.data.objects["Splats"]
-    assert (obj.data.type, obj["wm_kind"]) == ("GAUSSIAN_SPLAT", "gaussians")
+    assert (obj.data.type, obj["wm_role"]) == ("GAUSSIAN_SPLAT", "gaussians")
     for name, value in before.items():
         np.testing.assert_array_equal(values(obj.data, name), value)
     assert nodes.get_modifier_input(obj.modifiers[0], "Scale Factor") == 1.5

@@ -52,6 +52,30 @@ def decimate(n, max_points, seed=SEED):
     return np.sort(np.random.default_rng(seed).choice(n, max_points, replace=False))
 
 
+def inside_image(x, y, sizes):
+    """Whether pixel coordinates (x, y) [N] lie in their image of (width, height) ``sizes`` [N, 2]
+    (the borders included: pixel i covers [i, i+1])."""
+    return (x >= 0) & (y >= 0) & (x <= sizes[:, 0]) & (y <= sizes[:, 1])
+
+
+def projected_tracks(points_xyz, image_index, sizes, K, c2w):
+    """Each point observed where it projects in its own image: (indices of the points in front of
+    that camera and inside that image, their tracks (image_index, x, y) for :func:`write_colmap`).
+
+    points_xyz [N, 3] world, image_index [N] int, sizes [S] (width, height), K [S, 3, 3], c2w [S, 4, 4].
+    """
+    xyz = np.asarray(points_xyz, np.float64).reshape(-1, 3)
+    view = np.asarray(image_index, np.int64)
+    w2c = np.linalg.inv(np.asarray(c2w, np.float64))[view]
+    camera = np.einsum("nij,nj->ni", w2c[:, :3, :3], xyz) + w2c[:, :3, 3]
+    uvw = np.einsum("nij,nj->ni", np.asarray(K, np.float64)[view], camera)
+    with np.errstate(divide="ignore", invalid="ignore"):  # behind or on the camera plane: dropped below
+        x, y = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+    wh = np.asarray(sizes, np.float64).reshape(-1, 2)[view]
+    keep = np.flatnonzero((camera[:, 2] > 0) & inside_image(x, y, wh))
+    return keep, (view[keep], x[keep], y[keep])
+
+
 def write_colmap(model_dir, names, sizes, K, c2w, points_xyz, points_rgb, tracks, *,
                  max_points=0, text=True):
     """Write the model into ``model_dir`` (created if needed; e.g. ``<out>/colmap/sparse/0``).
@@ -86,7 +110,7 @@ def write_colmap(model_dir, names, sizes, K, c2w, points_xyz, points_rgb, tracks
     if n and (image_index.min() < 0 or image_index.max() >= s):
         raise ValueError(f"tracks image_index: values must lie in [0, {s})")
     wh = np.array(sizes, np.float64).reshape(s, 2)[image_index]
-    outside = np.flatnonzero((px < 0) | (py < 0) | (px > wh[:, 0]) | (py > wh[:, 1]))
+    outside = np.flatnonzero(~inside_image(px, py, wh))
     if len(outside):
         i = outside[0]
         raise ValueError(f"tracks: point {i} at ({px[i]}, {py[i]}) lies outside image "

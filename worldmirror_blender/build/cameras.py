@@ -12,6 +12,7 @@ import numpy as np
 from mathutils import Euler, Matrix
 
 from .. import compat
+from .points import new_object
 from ..camera_math import (K_from_camera_settings, blender_from_cv, camera_settings_from_K,
                            cv_from_blender)
 
@@ -19,14 +20,13 @@ LENS_FIELDS = ("lens", "sensor_width", "sensor_height", "sensor_fit", "shift_x",
 PROJECTION_NAMES = {"ORTHO": "orthographic", "PANO": "panoramic"}
 
 
-def _new_camera(name, K, c2w_cv, width, height, collection):
-    """A camera object with K's lens settings and the wm_* props (K, c2w_cv [N,3,3], [N,4,4])."""
+def _new_camera(name, K, c2w_cv, width, height, collection, role):
+    """A camera object with ``role``, K's lens settings and the wm_* props (K, c2w_cv [N,3,3], [N,4,4])."""
     settings = camera_settings_from_K(K[0], width, height)
     data = bpy.data.cameras.new(name)
     for field in LENS_FIELDS:
         setattr(data, field, settings[field])
-    camera = bpy.data.objects.new(name, data)
-    collection.objects.link(camera)
+    camera = new_object(name, data, collection, role)
     camera["wm_width"], camera["wm_height"] = int(width), int(height)
     camera["wm_K"] = np.asarray(K, dtype=np.float64).ravel().tolist()
     camera["wm_c2w_cv"] = np.asarray(c2w_cv, dtype=np.float64).ravel().tolist()
@@ -42,7 +42,7 @@ def create_view_camera(name, K, c2w_cv, width, height, collection, image_path=No
     """A camera object for one view (K [3,3], c2w_cv [4,4], width x height pixels), linked to
     collection, with the image at image_path (if given) as its background."""
     camera = _new_camera(name, np.asarray(K)[None], np.asarray(c2w_cv)[None], width, height,
-                         collection)
+                         collection, "view_camera")
     camera.matrix_world = Matrix(blender_from_cv(c2w_cv).tolist())
     if image_path is not None:
         _new_background(camera.data).image = bpy.data.images.load(str(image_path),
@@ -73,7 +73,7 @@ def create_shot_camera(name, Ks, c2ws_cv, frames, width, height, collection, cli
     shifts = np.array([[s["shift_x"], s["shift_y"]] for s in settings])
     key_shift = not np.array_equal(shifts, np.broadcast_to(shifts[0], shifts.shape))
 
-    camera = _new_camera(name, Ks, c2ws_cv, width, height, collection)
+    camera = _new_camera(name, Ks, c2ws_cv, width, height, collection, "shot_camera")
     camera["wm_frames"] = [int(frame) for frame in frames]
     data, euler = camera.data, Euler()
     for frame, c2w, setting in zip(frames, c2ws_cv, settings):

@@ -8,7 +8,7 @@ are dropped. UV map "UVMap" puts each vertex on its pixel centre: on the process
 u = (col + 0.5) / W, v = 1 - (row + 0.5) / H; or, given ``image_transform`` = (sx, sy, tx, ty, width,
 height) of the view (x_processed = s * x_original + t), on the ORIGINAL image, so the source file
 textures the mesh exactly through any crop or pad. Point attributes ``wm_confidence`` FLOAT and
-``wm_normal`` FLOAT_VECTOR (world normals). Tagged ``obj["wm_kind"] = "depth"``.
+``wm_normal`` FLOAT_VECTOR (world normals). Role "depth".
 """
 
 import numpy as np

@@ -1,7 +1,7 @@
 """3D Gaussians in Blender, and 3DGS PLY import / export (bpy + numpy).
 
-Two representations, picked by ``compat.NATIVE_GAUSSIAN_SPLATS``; either object is tagged
-``obj["wm_kind"] = "gaussians"``.
+Two representations, picked by ``compat.NATIVE_GAUSSIAN_SPLATS``; either object has the role
+"gaussians".
 
 * Native splats (Blender 5.3+): a POINTCLOUD whose data ``type`` is 'GAUSSIAN_SPLAT', with exactly
   the point attributes Blender's own PLY import (``wm.ply_import``) gives a 3DGS file:

@@ -4,8 +4,8 @@ builders share.
 Point attributes (POINT domain): ``wm_color`` FLOAT_COLOR (linear RGBA, alpha 1, converted from
 sRGB uint8), ``wm_confidence`` FLOAT, ``wm_normal`` FLOAT_VECTOR (world normals, result frame),
 ``wm_view`` INT (source view index). The "WorldMirror Points" modifier (``nodes.points_group``)
-turns the vertices into render points. Every built object is tagged with what it is,
-``obj[KIND]`` ("wm_kind": "points", "gaussians" or "depth"); callers find objects by that tag.
+turns the vertices into render points. Every object the importer builds is made by
+``new_object``, which gives it its role (``obj[contract.ROLE]``, one of ``contract.ROLES``).
 
 Arrays are written with ``foreach_set`` from contiguous float32 / int32 buffers, positions
 through the ``position`` attribute; attributes are looked up by name after each creation (a
@@ -20,7 +20,6 @@ from . import nodes
 
 _FOREACH_KEY = {"FLOAT": "value", "INT": "value", "QUATERNION": "value",
                 "FLOAT_VECTOR": "vector", "FLOAT2": "vector", "FLOAT4": "vector", "FLOAT_COLOR": "color"}
-KIND = "wm_kind"  # object custom property naming what a built object is: "points", "gaussians", "depth"
 
 
 def srgb_to_linear(c):
@@ -57,10 +56,12 @@ def add_attribute(geometry, name, data_type, domain, values):
     geometry.attributes[name].data.foreach_set(_FOREACH_KEY[data_type], np.ascontiguousarray(values, dtype).ravel())
 
 
-def new_object(name, data, collection, kind):
-    """A new object for ``data`` tagged ``obj[KIND] = kind``, linked into ``collection``."""
+def new_object(name, data, collection, role):
+    """A new object for ``data`` (None: an empty) with ``obj[contract.ROLE] = role``, linked into ``collection``."""
+    if role not in core.contract.ROLES:
+        raise ValueError(f"role {role!r} is none of {core.contract.ROLES}")
     obj = bpy.data.objects.new(name, data)
-    obj[KIND] = kind
+    obj[core.contract.ROLE] = role
     collection.objects.link(obj)
     return obj
 

@@ -10,8 +10,10 @@ result's own frame; the root maps it into the scene:
 * otherwise (the first camera's OpenCV frame, or another prior world): the root turns OpenCV axes
   into Blender's (x, y, z) -> (x, z, −y): upright, Z up, looking along +Y, times a user scale.
 
-The root and every object and collection made for it carry the same ``RECONSTRUCTION_ID``, so a
-reconstruction's parts are found however the user renames or moves them. A result folder that does
+Every object has its role (``contract.ROLE``: "root", "points", "gaussians", "view_camera",
+"shot_camera", "depth"); the root also holds the result's metadata as JSON (``ROOT_TAG``). The root
+and every object and collection made for it carry the same ``RECONSTRUCTION_ID``, so a
+reconstruction's parts are found however the user renames or moves them (scene_model.py). A result folder that does
 not hold what ``reconstruction.Reconstruction`` describes raises ResultError naming the folder
 (``Reconstruction.load`` checks it) before anything is built.
 """
@@ -33,10 +35,10 @@ from ..core import formats, reconstruction
 from .cameras import create_shot_camera, create_view_camera
 from .depth_meshes import create_depth_mesh
 from .gaussians import create_gaussians
-from .points import create_point_cloud
+from .points import create_point_cloud, new_object
 
 OPENCV_TO_BLENDER_WORLD = np.array([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]])
-ROOT_TAG = "wm_reconstruction"
+ROOT_TAG = "wm_reconstruction"  # the root's metadata (JSON)
 RECONSTRUCTION_ID = "wm_reconstruction_id"  # on the root and on every object and collection made for it
 _ID_COLLECTIONS = ("objects", "meshes", "pointclouds", "cameras", "materials", "node_groups", "images", "movieclips",
                    "actions", "collections")
@@ -108,10 +110,9 @@ def _build(context, recon, name: str, options: ImportOptions):
     key = uuid.uuid4().hex
     with all_or_nothing():
         collection = _new_collection(f"WorldMirror {name}", context.scene.collection, key)
-        root = bpy.data.objects.new(name, None)
+        root = new_object(name, None, collection, "root")
         root[RECONSTRUCTION_ID] = key
         root.empty_display_type = "ARROWS"
-        collection.objects.link(root)
         to_scene = np.eye(4) if (options.in_scene_frame and recon.frame == "prior") else OPENCV_TO_BLENDER_WORLD
         root.matrix_world = Matrix((to_scene @ np.diag([options.scale] * 3 + [1.0])).tolist())
         root[ROOT_TAG] = json.dumps({"frame": recon.frame, "names": recon.names, "alignment": recon.info.get("alignment"),
