@@ -40,6 +40,20 @@ def set_linear_interpolation(obj):
                 key.interpolation = "LINEAR"
 
 
+# --- Video Sequencer: 4.4 renamed sequences to strips; 5.0 removed ``sequences_all`` ---------------
+
+def all_strips(sequence_editor):
+    """Every strip of a scene's sequence editor, in meta-strips too."""
+    if "strips_all" in sequence_editor.bl_rna.properties:
+        return sequence_editor.strips_all
+    return sequence_editor.sequences_all
+
+
+# --- Evaluated geometry: ``Object.evaluated_geometry()`` (a GeometrySet) exists from 4.3 ----------
+
+EVALUATED_GEOMETRY = "evaluated_geometry" in bpy.types.Object.bl_rna.functions
+
+
 # --- Materials: 5.0 gives every new material a node tree and deprecates use_nodes ---------------
 
 def new_node_material(name):

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import bpy
 
+from . import compat
 from .build.cameras import animated_camera_priors, camera_priors
 from .core import config as config_module
 from .core import contract, exporters, formats
@@ -37,12 +38,38 @@ def _frame_filter(settings, frames):
     return [f for f in frames if settings.frame_start <= f <= settings.frame_end][::settings.frame_step]
 
 
-def _image_files(folder: Path) -> list[Path]:
-    """The images of ``folder`` by the engine's own listing rule (formats.list_folder)."""
+def _image_files(folder: Path, cached: bool) -> list[Path]:
+    """The images of ``folder`` by the engine's own listing rule (formats.list_folder); ``cached``:
+    as listed when the folder last changed (its mtime), for poll and draw, which run on every redraw."""
+    if cached:
+        try:
+            mtime_ns = folder.stat().st_mtime_ns
+        except OSError:
+            mtime_ns = None  # listed once: the engine's rule says why
+        files, error = _listing(folder, mtime_ns)
+    else:
+        files, error = _list_images(folder)
+    if error is not None:
+        raise GatherError(error)
+    return list(files)
+
+
+def _list_images(folder: Path) -> tuple[tuple[Path, ...], str | None]:
+    """(the images of ``folder``, None), or ((), why it cannot be listed)."""
     try:
-        return formats.list_folder(folder, formats.IMAGE_SUFFIXES, "image")
+        return tuple(formats.list_folder(folder, formats.IMAGE_SUFFIXES, "image")), None
     except formats.InputFileError as e:
-        raise GatherError(str(e)) from None
+        return (), str(e)
+
+
+@functools.lru_cache(maxsize=8)
+def _listing(folder: Path, mtime_ns: int | None) -> tuple[tuple[Path, ...], str | None]:
+    return _list_images(folder)
+
+
+def forget_listings() -> None:
+    """Drop the cached folder listings (when the folder setting is set)."""
+    _listing.cache_clear()
 
 
 def _sequence_job(files: list[Path], first_frame: int, settings, clip_path=None) -> Job:
@@ -59,14 +86,15 @@ def _video_job(path: str, first_frame: int, duration: int, settings) -> Job:
     return Job([path], [f"frame_{o:06d}.png" for o in offsets], frames, video_frames=offsets, clip_path=path)
 
 
-def gather_job(context) -> Job:
-    """The images to reconstruct for the scene's WorldMirror settings; GatherError explains what is missing."""
+def gather_job(context, cached: bool = False) -> Job:
+    """The images to reconstruct for the scene's WorldMirror settings; GatherError explains what is
+    missing. ``cached``: folders as listed when they last changed (poll and draw)."""
     s = context.scene.worldmirror
     if s.source == "FOLDER":
         folder = Path(bpy.path.abspath(s.folder))
         if not s.folder or not folder.is_dir():
             raise GatherError(f"choose an image folder (now {s.folder or 'empty'})")
-        job = _sequence_job(_image_files(folder), context.scene.frame_start, s)  # image i <-> scene frame start + i
+        job = _sequence_job(_image_files(folder, cached), context.scene.frame_start, s)  # image i <-> scene frame start + i
     elif s.source == "VIDEO":
         path = bpy.path.abspath(s.video)
         if not s.video or not Path(path).is_file():
@@ -80,7 +108,7 @@ def gather_job(context) -> Job:
             raise GatherError("choose a Movie Clip")
         path = Path(bpy.path.abspath(clip.filepath))
         if clip.source == "SEQUENCE":
-            job = _sequence_job(_image_files(path.parent), clip.frame_start, s, clip_path=str(path))
+            job = _sequence_job(_image_files(path.parent, cached), clip.frame_start, s, clip_path=str(path))
         else:
             job = _video_job(str(path), clip.frame_start, clip.frame_duration, s)
     else:
@@ -94,7 +122,8 @@ def gather_job(context) -> Job:
 
 def _strips_job(context, settings) -> Job:
     editor = context.scene.sequence_editor
-    strips = [] if editor is None else [st for st in _all_strips(editor) if st.select and st.type in ("IMAGE", "MOVIE")]
+    strips = [] if editor is None else [st for st in compat.all_strips(editor)
+                                        if st.select and st.type in ("IMAGE", "MOVIE")]
     if not strips:
         raise GatherError("select image or movie strips in the Video Sequencer")
     if len(strips) == 1 and strips[0].type == "MOVIE":
@@ -115,10 +144,6 @@ def _strips_job(context, settings) -> Job:
     keep = _frame_filter(settings, frames)
     picked = [i for i, f in enumerate(frames) if f in set(keep)]
     return Job([inputs[i] for i in picked], [names[i] for i in picked], [frames[i] for i in picked])
-
-
-def _all_strips(editor):
-    return editor.strips_all if hasattr(editor, "strips_all") else editor.sequences_all
 
 
 def camera_priors_of(context, job: Job) -> tuple | None:

@@ -102,7 +102,7 @@ class WORLDMIRROR_OT_reconstruct(bpy.types.Operator):
             cls.poll_message_set("a reconstruction is already running in this scene")
             return False
         try:
-            gather.gather_job(context)
+            gather.gather_job(context, cached=True)
         except gather.GatherError as e:
             cls.poll_message_set(str(e))
             return False
@@ -166,15 +166,21 @@ class WORLDMIRROR_OT_reconstruct(bpy.types.Operator):
     def invoke(self, context, event):
         if context.window is None:
             return self.execute(context)
+        if not self._begin(context):
+            return {"CANCELLED"}
+        context.window_manager.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def _begin(self, context) -> bool:
+        """Start the run that :meth:`modal` follows on each timer tick, with the window manager's progress."""
         run = self._start(context)
         if run is None:
-            return {"CANCELLED"}
+            return False
         _RUNNING[context.scene.name] = run
         self._run = run
         self._timer = context.window_manager.event_timer_add(0.25, window=context.window)
-        context.window_manager.modal_handler_add(self)
         context.window_manager.progress_begin(0, 1)
-        return {"RUNNING_MODAL"}
+        return True
 
     def modal(self, context, event):
         if event.type != "TIMER":

@@ -38,7 +38,7 @@ class WORLDMIRROR_PT_main(_Panel, bpy.types.Panel):
         layout.prop(s, "frame_step")
         layout.prop(s, "max_views")
         try:
-            job = gather.gather_job(context)
+            job = gather.gather_job(context, cached=True)
             prefs = preferences(context)
             size = gather.model_input_size(prefs)
             target = f"{size} px model input" if size else "the model's own input size"

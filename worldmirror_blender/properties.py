@@ -2,6 +2,12 @@
 
 import bpy
 
+from . import gather
+
+
+def _folder_set(settings, context):
+    gather.forget_listings()
+
 
 class WorldMirrorSettings(bpy.types.PropertyGroup):
     source: bpy.props.EnumProperty(
@@ -11,7 +17,7 @@ class WorldMirrorSettings(bpy.types.PropertyGroup):
                ("FOLDER", "Folder", "A folder of images"),
                ("VIDEO", "Video file", "A video file")],
         default="FOLDER")
-    folder: bpy.props.StringProperty(name="Folder", subtype="DIR_PATH")
+    folder: bpy.props.StringProperty(name="Folder", subtype="DIR_PATH", update=_folder_set)
     video: bpy.props.StringProperty(name="Video", subtype="FILE_PATH")
     clip: bpy.props.PointerProperty(name="Clip", type=bpy.types.MovieClip)
     use_frame_range: bpy.props.BoolProperty(name="Frame range", description="Only frames in this range (sequences)")

@@ -303,3 +303,81 @@ def test_gaussians_off_skips_the_gaussian_branch(scene):
     assert info["num_gaussians"] == 0 and info["dtype"] in ("bf16", "fp32")
     assert not any(o.name.endswith(" Gaussians") for o in root.children_recursive)
     assert any(o.name.endswith(" Points") for o in root.children_recursive)
+
+
+class Event:
+    """A stand-in for the window manager's event: modal() reads its type only."""
+
+    def __init__(self, type):
+        self.type = type
+
+
+def modal_reconstruct(addon):
+    """The Reconstruct operator's own methods on a plain object: background mode has no event loop to
+    call modal(), and Python cannot make an operator instance outside an operator call."""
+    cls = addon.worldmirror_blender.operators.WORLDMIRROR_OT_reconstruct
+    methods = {name: getattr(cls, name) for name in ("_begin", "_start", "_on_event", "_end", "modal")}
+    driver = type("ModalReconstruct", (), methods)()
+    driver.python_exe, driver.cameras, driver.reports = "", "", []
+    driver.report = lambda kind, message: driver.reports.append((kind, message))
+    return driver
+
+
+def tick_until_done(driver, on_tick=lambda: None, timeout=300):
+    """TIMER events to ``driver.modal`` until it stops running; (its result, the progress seen)."""
+    progress, deadline = [], time.monotonic() + timeout
+    while (result := driver.modal(bpy.context, Event("TIMER"))) == {"RUNNING_MODAL"}:
+        assert time.monotonic() < deadline, "the modal run did not end"
+        progress.append(bpy.context.scene.worldmirror.progress)
+        on_tick()
+        time.sleep(0.05)
+    return result, progress
+
+
+def test_modal_reconstruct_follows_timer_events(addon, scene):
+    running = addon.worldmirror_blender.operators._RUNNING
+    driver = modal_reconstruct(addon)
+    assert driver._begin(bpy.context) and scene.name in running
+    assert not bpy.ops.worldmirror.reconstruct.poll()  # one run per scene
+    assert driver.modal(bpy.context, Event("MOUSEMOVE")) == {"PASS_THROUGH"}
+    result, progress = tick_until_done(driver)
+    s = scene.worldmirror
+    assert result == {"FINISHED"} and scene.name not in running
+    assert progress == sorted(progress) and s.progress == 1.0  # the contract's stages, in order
+    assert s.result is not None and s.result["wm_role"] == "root" and s.status == f"done: {s.result.name}"
+    assert driver.reports == [({"INFO"}, f"WorldMirror: imported {s.result.name}")]
+
+
+def test_modal_reconstruct_cancelled_mid_run_leaves_the_scene(addon, scene):
+    before = scene_state()
+    driver = modal_reconstruct(addon)
+    assert driver._begin(bpy.context)
+
+    def cancel_once_running():
+        if scene.worldmirror.progress > 0 and bpy.ops.worldmirror.cancel.poll():
+            assert bpy.ops.worldmirror.cancel() == {"FINISHED"}
+
+    result, _ = tick_until_done(driver, cancel_once_running)
+    assert result == {"CANCELLED"} and scene.worldmirror.status == "cancelled"
+    assert scene_state() == before and scene.name not in addon.worldmirror_blender.operators._RUNNING
+
+
+def test_poll_lists_the_folder_once_per_change(addon, scene, tmp_path, monkeypatch):
+    gather = addon.worldmirror_blender.gather
+    listed = []
+    list_folder = gather.formats.list_folder
+    monkeypatch.setattr(gather.formats, "list_folder", lambda folder, *a: listed.append(folder) or list_folder(folder, *a))
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for name in ("view_00.png", "view_01.png"):
+        (folder / name).symlink_to(EXAMPLES / name)
+    scene.worldmirror.folder = str(folder)  # the update callback drops earlier listings
+    for _ in range(5):  # redraws
+        assert bpy.ops.worldmirror.reconstruct.poll()
+    assert listed == [folder]
+    (folder / "view_02.png").symlink_to(EXAMPLES / "view_02.png")
+    os.utime(folder, ns=(0, folder.stat().st_mtime_ns + 10**9))  # a later mtime, whatever the clock's resolution
+    assert bpy.ops.worldmirror.reconstruct.poll() and len(listed) == 2
+    assert len(gather.gather_job(bpy.context).names) == 3 and len(listed) == 3  # the run itself lists afresh
+    scene.worldmirror.folder = str(folder)  # set again: listed again
+    assert bpy.ops.worldmirror.reconstruct.poll() and len(listed) == 4

@@ -17,7 +17,6 @@ from worldmirror_blender.build.gaussians import (SH_C0, create_gaussians, export
                                                  import_gaussian_ply, transform_gaussians)
 from worldmirror_blender.build.points import create_point_cloud
 
-HAS_GEOMETRY_SET = hasattr(bpy.types.Object, "evaluated_geometry")  # 4.3+
 
 
 def srgb_to_linear_reference(c):
@@ -36,7 +35,7 @@ def read(mesh, name, width, key="value"):
 def point_count(obj):
     """Points in obj's evaluated geometry (a viewport depsgraph, so Is Viewport is true)."""
     depsgraph = bpy.context.evaluated_depsgraph_get()
-    if HAS_GEOMETRY_SET:
+    if compat.EVALUATED_GEOMETRY:
         geometry = obj.evaluated_get(depsgraph).evaluated_geometry()  # keep it referenced
         return len(geometry.pointcloud.points) if geometry.pointcloud else 0
     return sum(len(i.object.data.points) for i in depsgraph.object_instances
