@@ -1,5 +1,6 @@
 """The add-on's worker client (worldmirror_blender/worker.py, bpy-free) against the real
-``python -m wm_core serve``: this environment's Python, the bundled demo model, two small views.
+``python -m wm_core serve``: this environment's Python, the bundled demo model, two small views;
+and its reading of the protocol (events, done, error, exit codes) from a stand-in worker.
 
 Every test ends the processes it started.
 """
