@@ -21,7 +21,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from wm_core.exporters import write_colmap, write_gaussians_ply, write_points_ply  # noqa: E402
 from wm_core.inputs import load_views  # noqa: E402
-from wm_core.output import COLMAP_POINTS, DEFAULT_FORMATS, FORMATS, write_outputs  # noqa: E402
+from wm_core.reconstruction.result import COLMAP_POINTS, DEFAULT_FORMATS, FORMATS, write_outputs  # noqa: E402
 from wm_core.reconstruction import Reconstruction  # noqa: E402
 
 S, W, H = 8, 518, 392

@@ -8,7 +8,7 @@ place. Pure Python: the add-on imports it without torch or numpy.
   ``{"error", "type"}``; :func:`parse_event` reads one line.
 * **Requests**: what a caller asks for, and the one place that turns it into the worker's command
   line (:meth:`Request.arguments`).
-* **The result folder**: ``RESULT_SCHEMA`` of ``result.json`` (see ``reconstruction.py``).
+* **The result folder**: ``RESULT_SCHEMA`` of ``result.json`` (see ``reconstruction/result.py``).
 * **Models**: the official checkpoints' Hugging Face ids.
 * **Roles**: the ``wm_role`` custom property every scene object of a reconstruction carries, so
   the add-on finds its objects by role, never by their attribute names.
