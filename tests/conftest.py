@@ -1,4 +1,11 @@
-"""Shared fixtures: the tiny golden model in the HuggingFace layout, once per session."""
+"""The suite's tiers and shared fixtures (the tiny golden model in the HuggingFace layout, once per session).
+
+Tiers, one folder each, marked by it: ``unit`` (no ../shared, no model run beyond the bundled demo
+model), ``golden`` (the official fixtures in ../shared and the tiny golden model), ``cli`` (the
+command line, the worker, packaging and tools, in processes of their own), ``blender`` (the add-on
+inside each supported Blender, run by test_blender_suite.py). ``slow`` marks the tests that
+``tools/test.sh --fast`` leaves out.
+"""
 
 import cv2
 import pytest
@@ -8,6 +15,13 @@ from wm_core import imageio
 
 # tests/blender runs inside Blender, through tools/blender (see test_blender_suite.py).
 collect_ignore = ["blender"]
+TIERS = ("unit", "golden", "cli")
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        tier = item.path.parent.name
+        item.add_marker(tier if tier in TIERS else "blender")
 
 
 @pytest.fixture(scope="session")

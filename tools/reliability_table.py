@@ -1,10 +1,10 @@
-"""Print the reliability case table as Markdown: every row of tests/test_reliability.py (engine) and
+"""Print the reliability case table as Markdown: every row of tests/cli/test_reliability.py (engine) and
 of tests/blender/test_addon_hostile.py (add-on and batch), with its input, the words the message
 must contain, the exit code, what is left afterwards and how the row ended before issue 12.
 
     .venv/bin/python tools/reliability_table.py [--before PYTEST_RA_OUTPUT]
 
-``--before``: the ``pytest -rA`` output of tests/test_reliability.py run against the code before
+``--before``: the ``pytest -rA`` output of tests/cli/test_reliability.py run against the code before
 the reliability work; each engine row then also says whether it passed there.
 """
 
@@ -19,7 +19,7 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "tests" / "cli")]
 
 import test_reliability as suite  # noqa: E402
 

@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from paths import REPO
 from wm_core import contract
 from worldmirror_blender import worker
 
-ROOT = Path(__file__).resolve().parents[1]
-IMAGES = [str(ROOT / "examples" / "images" / f"view_0{i}.png") for i in (0, 1)]
+IMAGES = [str(REPO / "examples" / "images" / f"view_0{i}.png") for i in (0, 1)]
 PYTHON = Path(sys.executable)
 TIMEOUT_S = 120
 
@@ -203,7 +203,7 @@ def test_start_run_without_a_key_is_todays_one_process_per_run(tmp_path, monkeyp
 
 
 def test_serve_without_the_runtime_says_what_is_missing(resident, tmp_path):
-    python = ROOT / ".venv-bpy42" / "bin" / "python"  # Blender's kind of Python: numpy, no cv2/torch
+    python = REPO / ".venv-bpy42" / "bin" / "python"  # Blender's kind of Python: numpy, no cv2/torch
     if not python.exists():
         pytest.skip("no .venv-bpy42 here")
     run = resident.submit(python, args(tmp_path / "a"))

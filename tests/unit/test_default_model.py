@@ -3,15 +3,13 @@
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
 
+from paths import REPO
 import wm_core
 from wm_core.weights import DEFAULT_MODEL_DIR
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def test_default_model_loads_and_is_small_and_documented():

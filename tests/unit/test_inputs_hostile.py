@@ -7,19 +7,18 @@ import signal
 import socket
 import subprocess
 import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 from PIL import Image
 
+from paths import REPO
 from peak_memory import run_measured
 from wm_core import formats, imageio, inputs
 from wm_core.formats import InputFileError
 from wm_core.inputs import PriorError, ViewPlan, load_priors, load_views, plan_views
 
-REPO = Path(__file__).resolve().parents[1]
 RNG = np.random.default_rng(7)
 W, H = 64, 48
 

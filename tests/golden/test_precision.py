@@ -4,20 +4,19 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 import golden
+from paths import REPO
 import wm_core
 from wm_core import precision
 from wm_core.config import parse_config
 from wm_core.memory import MemoryBudgetError, activation_bytes, check_fits, head_chunk
 from wm_core import ReconstructionError, reconstruct
 
-REPO = Path(__file__).resolve().parents[1]
 CPU = torch.device("cpu")
 
 IMAGES = [np.random.default_rng(i).uniform(0, 1, (84, 112, 3)).astype(np.float32) for i in range(3)]
@@ -115,6 +114,7 @@ def test_memory_guard_before_loading_counts_the_weights_and_the_decoded_images()
                    images=2**29)
 
 
+@pytest.mark.slow  # tools/test.sh --fast leaves it out
 def test_bench_compares_both_precisions_in_one_run(tmp_path, capsys):
     from wm_core.bench import main
 

@@ -12,11 +12,11 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
+from paths import REPO
 import wm_core
 from golden import GOLDEN, load_case, views_of
 
 PUBLIC = GOLDEN / "public"
-REPO = Path(__file__).resolve().parents[1]
 
 
 def hf_dir(tmp_path: Path, config: dict, set_dir: Path = PUBLIC) -> Path:

@@ -9,11 +9,9 @@ import textwrap
 
 import pytest
 
+from paths import REPO
 from wm_core.outdir import OutputFolder, OutputFolderError
 from wm_core.contract import RESULT_SCHEMA
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
 
 def previous_result(folder):
     folder.mkdir(parents=True)
@@ -139,7 +137,7 @@ HOLD = textwrap.dedent("""
 
 def test_a_second_run_on_the_same_folder_is_refused_while_the_first_runs(tmp_path):
     out = tmp_path / "out"
-    first = subprocess.Popen([sys.executable, "-c", HOLD.format(root=ROOT, out=str(out))], stdout=subprocess.PIPE,
+    first = subprocess.Popen([sys.executable, "-c", HOLD.format(root=str(REPO), out=str(out))], stdout=subprocess.PIPE,
                              text=True)
     try:
         assert first.stdout.readline().strip() == "holding"

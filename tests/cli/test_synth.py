@@ -6,13 +6,13 @@ the train scene is an open one (sky) and the test scene a room, so both kinds ar
 import json
 import os
 import subprocess
-from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+from paths import REPO
+
 WIDTH, HEIGHT, VIEWS, SEED = 64, 48, 3, 1
 
 
@@ -20,8 +20,8 @@ def synth(out, split="train"):
     """Run the generator for one scene and return its folder."""
     env = {key: value for key, value in os.environ.items() if key != "BLENDER"}
     result = subprocess.run(
-        [str(REPO_ROOT / "tools" / "blender"), "-b", "--python-exit-code", "1", "--python",
-         str(REPO_ROOT / "tools" / "synth.py"), "--", "--out", str(out), "--scenes", "1",
+        [str(REPO / "tools" / "blender"), "-b", "--python-exit-code", "1", "--python",
+         str(REPO / "tools" / "synth.py"), "--", "--out", str(out), "--scenes", "1",
          "--views", str(VIEWS), "--seed", str(SEED), "--split", split, "--width", str(WIDTH),
          "--height", str(HEIGHT), "--samples", "2"],
         env=env, capture_output=True, text=True, timeout=120)

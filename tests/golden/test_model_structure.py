@@ -3,11 +3,11 @@
 import dataclasses
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import torch
 
+from paths import REPO
 import wm_core
 from golden import SHARED, load_case, model, views_of
 from wm_core.models.priors import normalize_pose_prior
@@ -42,7 +42,7 @@ def test_flat_official_kwargs_equal_fixture_form():
 
 def test_import_wm_core_does_not_import_torch():
     code = "import sys, wm_core; wm_core.parse_config({}); assert 'torch' not in sys.modules, 'torch imported'"
-    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
 
 
 def test_pose_prior_uses_robust_quantiles_above_ten_views():

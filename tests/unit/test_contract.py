@@ -3,10 +3,9 @@
 import subprocess
 import sys
 
+from paths import REPO
 from wm_core import contract
 from wm_core.cli import build_parser
-
-ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 
 
 def test_a_request_is_a_command_line_the_cli_parses_back():
@@ -40,4 +39,4 @@ def test_events_are_json_objects_per_line():
 
 def test_the_contract_imports_without_numpy_or_torch():
     code = "import sys; import wm_core.contract; assert not {'numpy', 'torch'} & set(sys.modules), sys.modules"
-    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)
+    subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True)

@@ -1,22 +1,21 @@
 """``python -m wm_core reconstruct``: run as a subprocess with the tiny golden model.
 
 Each run uses 140x112 images at ``--size 140`` so that it takes a few seconds. The refusals of bad
-inputs are rows of tests/test_reliability.py; here, what succeeds and the CLI's own surface.
+inputs are rows of tests/cli/test_reliability.py; here, what succeeds and the CLI's own surface.
 """
 
 import json
 import subprocess
 import sys
 from dataclasses import dataclass
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from paths import REPO
 from run_inputs import H, K, W, camera_view, leftovers, tree_state, write_cameras, write_depths, write_images
 
-ROOT = Path(__file__).resolve().parents[1]
 FAST = ["--size", "140"]
 TIMEOUT_S = 180
 
@@ -36,7 +35,7 @@ def run_cli(*args, model) -> Run:
     """``python -m wm_core reconstruct ARGS --model MODEL`` from the repo root; exit code and output."""
     cmd = [sys.executable, "-m", "wm_core", "reconstruct", *map(str, args), "--model", str(model)]
     try:
-        proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, stdin=subprocess.DEVNULL,
+        proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, stdin=subprocess.DEVNULL,
                               timeout=TIMEOUT_S)
     except subprocess.TimeoutExpired:
         pytest.fail(f"{cmd} ran over {TIMEOUT_S} s")
@@ -97,7 +96,7 @@ def test_success_json_progress(success):
 
 
 def test_help_mentions_every_option():
-    r = subprocess.run([sys.executable, "-m", "wm_core", "reconstruct", "--help"], cwd=ROOT, capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "wm_core", "reconstruct", "--help"], cwd=REPO, capture_output=True,
                        text=True, timeout=TIMEOUT_S)
     assert r.returncode == 0, r.stderr
     options = ["--out", "--overwrite", "--model", "--cameras", "--depth-dir", "--depth-scale", "--no-poses",
@@ -156,7 +155,7 @@ def test_colmap_points_must_be_a_count(capsys):
         assert "--colmap-points" in capsys.readouterr().err
 
 
-# --- B. bad input: tests/test_reliability.py holds the table of refusals; here, the JSON form ---------------------
+# --- B. bad input: tests/cli/test_reliability.py holds the table of refusals; here, the JSON form ---------------------
 
 def test_bad_input_with_json_progress_reports_a_json_error(tmp_path, tiny_model_dir):
     write_images(tmp_path / "images", 2)

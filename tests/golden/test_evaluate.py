@@ -3,11 +3,13 @@
 import json
 
 import numpy as np
+import pytest
 
 from test_training import make_dataset
 from wm_core.evaluation.evaluate import PRIOR_SETS, evaluate, main
 
 
+@pytest.mark.slow  # tools/test.sh --fast leaves it out
 def test_eval_runs_every_prior_configuration_and_baselines(tmp_path, tiny_model_dir):
     data = make_dataset(tmp_path / "data")
     (data / "test").symlink_to(data / "train")  # any split folder in the layout

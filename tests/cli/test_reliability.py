@@ -32,13 +32,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from paths import REPO
 from peak_memory import run_measured
 from run_inputs import (H, K, W, c2w, camera_view, leftovers, tree_state, write_cameras, write_depths,  # noqa: F401
                         write_images)
 from wm_core import cli
 from wm_core.contract import RESULT_SCHEMA
 
-ROOT = Path(__file__).resolve().parents[1]
 FAST = ["--size", "140", "--formats", "points"]
 NOTHING = "nothing: no output, partial or lock folder; inputs, priors and model byte-identical"
 
@@ -880,10 +880,10 @@ def test_row(row, tmp_path, tiny_model_dir, capsys):
 
 # --- rows that need a process of their own ----------------------------------------------------------------------------
 
-def start_cli(*args, env=None, cwd=ROOT) -> subprocess.Popen:
+def start_cli(*args, env=None, cwd=REPO) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "wm_core", "reconstruct", *map(str, args)], cwd=cwd,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
-                            env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})})
+                            env={**os.environ, "PYTHONPATH": str(REPO), **(env or {})})
 
 
 HERE = "test_reliability.py::"

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 from PIL import Image, ImageOps
 
+from paths import REPO
 from wm_core import formats, imageio  # enables OpenCV's EXR codec (before the first EXR use, which is all it needs)
 from wm_core.formats import InputFileError
 
 RNG = np.random.default_rng(0)
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _rgb8(h=12, w=16):
@@ -307,7 +307,7 @@ def test_image_size_does_not_decode(tmp_path):
         imageio.image_size(_write_1bit_png(tmp_path / "huge.png", 20000, 20000))
 
 
-# ---------------------------------------------------------------- list_folder (the rule itself: tests/test_inputs_hostile.py)
+# ---------------------------------------------------------------- list_folder (the rule itself: tests/unit/test_inputs_hostile.py)
 
 def test_natural_key():
     names = ["frame10.png", "frame2.png", "Frame3.png", "frame02.png", "frame1.png", "a.png"]

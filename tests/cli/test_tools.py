@@ -8,11 +8,12 @@ import subprocess
 import zipfile
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-LAUNCHER = REPO_ROOT / "tools" / "blender"
+from paths import REPO
+
+LAUNCHER = REPO / "tools" / "blender"
 
 
-def blender(*args, cwd=REPO_ROOT):
+def blender(*args, cwd=REPO):
     """Run tools/blender (the bpy emulation, even if $BLENDER is set) and capture its output."""
     env = {key: value for key, value in os.environ.items() if key != "BLENDER"}
     return subprocess.run([str(LAUNCHER), *args], cwd=cwd, env=env, capture_output=True,
@@ -83,7 +84,7 @@ def test_manifest_validates():
 
 
 def test_extension_build_ships_add_on_without_dev_files(tmp_path):
-    result = blender("--command", "extension", "build", "--source-dir", str(REPO_ROOT),
+    result = blender("--command", "extension", "build", "--source-dir", str(REPO),
                      "--output-dir", str(tmp_path))
     assert result.returncode == 0, result.stdout + result.stderr
     (archive,) = tmp_path.glob("*.zip")
@@ -98,7 +99,7 @@ def test_intrinsics_match_blender_projection(tmp_path):
     every sensor fit, portrait and landscape, lens shift and non-square pixels."""
     script = write_script(tmp_path / "check_k.py", f"""
 import sys
-sys.path.insert(0, {str(REPO_ROOT / "tools")!r})
+sys.path.insert(0, {str(REPO / "tools")!r})
 import bpy
 from bpy_extras.object_utils import world_to_camera_view
 from mathutils import Matrix, Vector
@@ -137,10 +138,10 @@ def png_size(path):
 
 
 def test_example_views_match_cameras_json():
-    cameras = json.loads((REPO_ROOT / "examples" / "cameras.json").read_text())
+    cameras = json.loads((REPO / "examples" / "cameras.json").read_text())
     assert cameras["schema"] == 1 and cameras["frame"] == "blender_world_opencv"
     assert [view["name"] for view in cameras["views"]] == [f"view_{i:02d}.png" for i in range(6)]
-    images = REPO_ROOT / "examples" / "images"
+    images = REPO / "examples" / "images"
     for view in cameras["views"]:
         assert png_size(images / view["name"]) == (view["width"], view["height"]) == (518, 392)
         assert len(view["K"]) == 3 and len(view["c2w"]) == 4

@@ -2,18 +2,17 @@
 
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from paths import REPO
 import wm_core
 from wm_core.reconstruction.select import FilterOptions
 from wm_core.geometry import Similarity, quat_to_rotmat
 from wm_core import ReconstructionError, reconstruct
 from wm_core.reconstruction import Reconstruction
 
-REPO = Path(__file__).resolve().parents[1]
 rng = np.random.default_rng(3)
 IMAGES = [rng.uniform(0, 1, (112, 140, 3)).astype(np.float32) for _ in range(3)]
 K = np.array([[120.0, 0, 71.0], [0, 118.0, 55.0], [0, 0, 1]])
