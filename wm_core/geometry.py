@@ -84,7 +84,7 @@ def project(points: np.ndarray, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
     return uvw[:, :2] / uvw[:, 2:3], cam[:, 2]
 
 
-def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
+def quat_wxyz_to_rotmat(q: np.ndarray) -> np.ndarray:
     """[..., 4] (w, x, y, z) -> [..., 3, 3] (normalised first)."""
     q = np.asarray(q, dtype=np.float64)
     w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
@@ -95,7 +95,7 @@ def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
     ], axis=-1).reshape(q.shape[:-1] + (3, 3))
 
 
-def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
+def rotmat_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
     """[..., 3, 3] rotations -> [..., 4] unit quaternions (w, x, y, z) with w >= 0.
 
     Uses Q = 4 q q^T written out from R; its row with the largest diagonal is best conditioned.
@@ -206,7 +206,7 @@ class Similarity:
 
     def quaternions(self, q: np.ndarray) -> np.ndarray:
         """(w, x, y, z) orientations rotated by R."""
-        return quat_multiply(rotmat_to_quat(self.R), q).astype(np.asarray(q).dtype)
+        return quat_multiply(rotmat_to_quat_wxyz(self.R), q).astype(np.asarray(q).dtype)
 
 
 def _spread(centres: np.ndarray) -> float:

@@ -63,6 +63,11 @@ def test_extension_is_installed_from_the_zip(addon):
     for development_only in ("tests", "tools", "build", "dist", "data", "runs", "wm_core/training",
                              "wm_core/evaluation", "wm_core/bench.py", "wm_core/render.py"):
         assert not (installed / development_only).exists(), development_only
+    worker = os.environ["WORLDMIRROR_PYTHON"]
+    for command, code, said in (("train", 2, "not part of this installation"), ("reconstruct", 0, "--out")):
+        run = subprocess.run([worker, "-m", "wm_core", command, "--help"], cwd=installed, capture_output=True,
+                             text=True, timeout=120)
+        assert run.returncode == code and said in run.stdout + run.stderr, (command, run.stderr)
 
 
 def test_reconstruct_without_priors_builds_every_output(scene):

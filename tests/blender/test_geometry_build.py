@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 from mathutils import Matrix, Quaternion
 
+from wm_core.geometry import SH_C0
 from worldmirror_blender import compat
 from worldmirror_blender.build import nodes
 from worldmirror_blender.build.depth_meshes import create_depth_mesh
-from worldmirror_blender.build.gaussians import (SH_C0, create_gaussians, export_gaussian_ply,
+from worldmirror_blender.build.gaussians import (create_gaussians, export_gaussian_ply,
                                                  import_gaussian_ply, transform_gaussians)
 from worldmirror_blender.build.points import create_point_cloud
 

@@ -10,8 +10,9 @@ from mathutils import Matrix, Quaternion
 
 from test_geometry_build import gaussian_arrays, pixel_at, random_gaussians, read, render, srgb_to_linear_reference
 from wm_core.exporters import read_gaussians_ply, write_gaussians_ply
+from wm_core.geometry import SH_C0
 from worldmirror_blender.build import nodes
-from worldmirror_blender.build.gaussians import SH_C0, create_gaussians, export_gaussian_ply, import_gaussian_ply
+from worldmirror_blender.build.gaussians import create_gaussians, export_gaussian_ply, import_gaussian_ply
 
 ULP = 2.4e-7  # float32 rounding: two units in the last place, relative
 

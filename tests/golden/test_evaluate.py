@@ -54,7 +54,7 @@ def test_novel_views_render_ground_truth_gaussians_sharply(tmp_path, tiny_model_
     """The true scene, seen from a frame the model never got, scores high; random Gaussians do not;
     and the score does not depend on the frame the reconstruction came out in."""
     from wm_core.evaluation.evaluate import _novel_view_metrics, load_scene, random_gaussians
-    from wm_core.geometry import Similarity, quat_to_rotmat
+    from wm_core.geometry import Similarity, quat_wxyz_to_rotmat
     from wm_core import reconstruct
 
     data = make_dataset(tmp_path / "data", scenes=1)
@@ -73,7 +73,7 @@ def test_novel_views_render_ground_truth_gaussians_sharply(tmp_path, tiny_model_
     assert _novel_view_metrics(recon, gt, truth, lpips=spatial)["lpips"] < \
         _novel_view_metrics(recon, gt, random_gaussians(recon, np.random.default_rng(0)), lpips=spatial)["lpips"]
     # The same scene and cameras in another frame (rotated, scaled by 3, moved): the same images.
-    frame = Similarity(3.0, quat_to_rotmat(np.array([0.9, 0.1, -0.3, 0.2]) / np.linalg.norm([0.9, 0.1, -0.3, 0.2])),
+    frame = Similarity(3.0, quat_wxyz_to_rotmat(np.array([0.9, 0.1, -0.3, 0.2]) / np.linalg.norm([0.9, 0.1, -0.3, 0.2])),
                        np.array([1.0, -2.0, 0.5]))
     recon.c2w = frame.cameras(gt["c2w"])
     moved = {**truth, "means": frame.points(truth["means"]), "quats": frame.quaternions(truth["quats"]),

@@ -9,7 +9,7 @@ import pytest
 from paths import REPO
 import wm_core
 from wm_core.reconstruction.select import FilterOptions
-from wm_core.geometry import Similarity, quat_to_rotmat
+from wm_core.geometry import Similarity, quat_wxyz_to_rotmat
 from wm_core import ReconstructionError, reconstruct
 from wm_core.reconstruction import Reconstruction
 
@@ -21,7 +21,7 @@ K = np.array([[120.0, 0, 71.0], [0, 118.0, 55.0], [0, 0, 1]])
 def poses(n=3):
     c2w = np.tile(np.eye(4), (n, 1, 1))
     for i in range(n):
-        c2w[i, :3, :3] = quat_to_rotmat(np.array([1.0, 0.05 * i, -0.1 * i, 0.02]))
+        c2w[i, :3, :3] = quat_wxyz_to_rotmat(np.array([1.0, 0.05 * i, -0.1 * i, 0.02]))
         c2w[i, :3, 3] = [0.4 * i, 0.1 * i, -0.2 * i]
     return c2w
 
@@ -55,7 +55,7 @@ def test_one_image_is_a_valid_input(model):
 
 def test_results_land_in_the_callers_frame(model):
     """Priors moved by a known similarity give the same model input, so every output must move by it."""
-    world = Similarity(3.0, quat_to_rotmat(np.array([0.9, 0.1, -0.3, 0.2])), np.array([5.0, -2.0, 1.0]))
+    world = Similarity(3.0, quat_wxyz_to_rotmat(np.array([0.9, 0.1, -0.3, 0.2])), np.array([5.0, -2.0, 1.0]))
     per_pixel = dict(filters=FilterOptions(0.0, False), voxel_size=0)  # same Gaussians in the same order
     a = reconstruct(IMAGES, model=model, poses=poses(), **per_pixel)
     b = reconstruct(IMAGES, model=model, poses=world.cameras(poses()), **per_pixel)
@@ -67,7 +67,7 @@ def test_results_land_in_the_callers_frame(model):
     np.testing.assert_allclose(b.gaussian_scales, 3.0 * a.gaussian_scales, rtol=1e-3, atol=1e-6)
     np.testing.assert_allclose(b.normals_world, world.directions(a.normals_world), atol=1e-4)
     np.testing.assert_allclose(b.depth, 3.0 * a.depth, rtol=1e-3)
-    np.testing.assert_allclose(quat_to_rotmat(b.gaussian_quats), world.R @ quat_to_rotmat(a.gaussian_quats), atol=1e-4)
+    np.testing.assert_allclose(quat_wxyz_to_rotmat(b.gaussian_quats), world.R @ quat_wxyz_to_rotmat(a.gaussian_quats), atol=1e-4)
     exact = reconstruct(IMAGES, model=model, poses=world.cameras(poses()), pose_output="prior")
     np.testing.assert_allclose(exact.c2w, world.cameras(poses()))
 

@@ -22,7 +22,7 @@ from wm_core.exporters import (
     write_gaussians_ply,
     write_points_ply,
 )
-from wm_core.geometry import rotmat_to_quat
+from wm_core.geometry import rotmat_to_quat_wxyz
 
 GAUSSIAN_PROPS = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
                   "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
@@ -541,7 +541,7 @@ def test_rotmat_to_quat_edge_cases():
     Rs = [np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1]),
           quat_to_matrix(np.array([1e-9, 0.6, 0.8, 0.0]))]
     Rs += [quat_to_matrix(q / np.linalg.norm(q)) for q in rng.normal(size=(50, 4))]
-    q = rotmat_to_quat(np.array(Rs))
+    q = rotmat_to_quat_wxyz(np.array(Rs))
     assert (q[:, 0] >= 0).all()
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1, atol=1e-12)
     for R, qi in zip(Rs, q):

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from wm_core.geometry import (K_from_model, K_to_model, Similarity, fit_similarity, project, quat_to_rotmat,
-                              rotmat_to_quat)
+from wm_core.geometry import (K_from_model, K_to_model, Similarity, fit_similarity, project, quat_wxyz_to_rotmat,
+                              rotmat_to_quat_wxyz)
 from wm_core.heads.gaussian_head import unproject_depth
 from wm_core.preprocess import MODES, processed_size, resample_image, view_transform
 
@@ -14,7 +14,7 @@ rng = np.random.default_rng(7)
 
 
 def random_rotation():
-    return quat_to_rotmat(rng.normal(size=4))
+    return quat_wxyz_to_rotmat(rng.normal(size=4))
 
 
 def cameras(centres, rotations=None):
@@ -24,7 +24,7 @@ def cameras(centres, rotations=None):
     return c2w
 
 
-KNOWN = Similarity(scale=2.7, R=quat_to_rotmat(np.array([0.3, -0.5, 0.2, 0.8])), t=np.array([4.0, -1.0, 2.5]))
+KNOWN = Similarity(scale=2.7, R=quat_wxyz_to_rotmat(np.array([0.3, -0.5, 0.2, 0.8])), t=np.array([4.0, -1.0, 2.5]))
 INVERSE = Similarity(1 / KNOWN.scale, KNOWN.R.T, -KNOWN.R.T @ KNOWN.t / KNOWN.scale)
 
 SCENES = {
@@ -68,8 +68,8 @@ def test_gaussian_orientations_follow_the_frame():
     q = rng.normal(size=(20, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     mapped = KNOWN.quaternions(q)
-    np.testing.assert_allclose(quat_to_rotmat(mapped), KNOWN.R @ quat_to_rotmat(q), atol=1e-9)
-    np.testing.assert_allclose(quat_to_rotmat(rotmat_to_quat(quat_to_rotmat(q))), quat_to_rotmat(q), atol=1e-12)
+    np.testing.assert_allclose(quat_wxyz_to_rotmat(mapped), KNOWN.R @ quat_wxyz_to_rotmat(q), atol=1e-9)
+    np.testing.assert_allclose(quat_wxyz_to_rotmat(rotmat_to_quat_wxyz(quat_wxyz_to_rotmat(q))), quat_wxyz_to_rotmat(q), atol=1e-12)
 
 
 SIZES = [(640, 480), (480, 640), (517, 389), (1001, 333), (300, 1000)]

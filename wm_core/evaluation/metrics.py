@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import rotation_angle_deg, rotmat_to_quat
+from ..geometry import rotation_angle_deg, rotmat_to_quat_wxyz
 
 __all__ = [
     "umeyama_sim3", "nearest_neighbors", "icp_point_to_point", "align_points",
@@ -300,7 +300,7 @@ def relative_pose_errors(pred_c2w, gt_c2w):
     i, j = np.triu_indices(len(pred), k=1)       # row-major: same order as combinations
     rel_p = _inverse_se3(pred)[j] @ pred[i]      # T_j · T_i⁻¹ with T = w2c, T_i⁻¹ = c2w_i
     rel_g = _inverse_se3(gt)[j] @ gt[i]
-    q_pred, q_gt = rotmat_to_quat(rel_p[:, :3, :3]), rotmat_to_quat(rel_g[:, :3, :3])
+    q_pred, q_gt = rotmat_to_quat_wxyz(rel_p[:, :3, :3]), rotmat_to_quat_wxyz(rel_g[:, :3, :3])
     loss = 1.0 - (q_pred * q_gt).sum(-1) ** 2
     rot = np.degrees(np.arccos(np.clip(1.0 - 2.0 * loss, -1.0, 1.0)))
     tp, tg = rel_p[:, :3, 3], rel_g[:, :3, 3]

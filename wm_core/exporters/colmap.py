@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry import rotmat_to_quat
+from ..geometry import rotmat_to_quat_wxyz
 from . import atomic_open, checked_array
 from .cameras_json import check_names, check_view, checked_cameras
 
@@ -132,7 +132,7 @@ def write_colmap(model_dir, names, sizes, K, c2w, points_xyz, points_rgb, tracks
 
     R_w2c = c2w[:, :3, :3].transpose(0, 2, 1)
     t_w2c = -np.einsum("sij,sj->si", R_w2c, c2w[:, :3, 3])
-    qvec = rotmat_to_quat(R_w2c)
+    qvec = rotmat_to_quat_wxyz(R_w2c)
     params = np.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], 1)
 
     cams = np.zeros(s, _CAMERA)

@@ -25,7 +25,6 @@ from .. import compat, core
 from . import nodes
 from .points import add_attribute, linear_rgba, new_mesh, new_object, srgb_to_linear
 
-SH_C0 = 0.28209479177387814
 VIEWPORT_GAUSSIANS = 250_000  # instanced path: the default Viewport Density shows about this many
 
 
@@ -77,7 +76,7 @@ def _instanced_splats(name, means, scales, quats, opacities, sh_dc, collection):
     add_attribute(mesh, "wm_rotation", "QUATERNION", "POINT", quats)
     add_attribute(mesh, "wm_opacity", "FLOAT", "POINT", opacities)
     add_attribute(mesh, "wm_color", "FLOAT_COLOR", "POINT",
-                  linear_rgba(srgb_to_linear(np.clip(0.5 + SH_C0 * sh_dc, 0.0, 1.0))))
+                  linear_rgba(srgb_to_linear(np.clip(0.5 + core.geometry.SH_C0 * sh_dc, 0.0, 1.0))))
     add_attribute(mesh, "wm_sh_dc", "FLOAT_VECTOR", "POINT", sh_dc)
     obj = new_object(name, mesh, collection, "gaussians")
     nodes.add_modifier(obj, nodes.gaussians_group(), {
@@ -139,10 +138,10 @@ def transform_gaussians(matrix, means, scales, quats):
     means = np.asarray(means, np.float64) @ a.T + t
     det = np.linalg.det(a)
     if det <= 0 or not np.allclose(a @ a.T, np.cbrt(det) ** 2 * np.eye(3), rtol=0, atol=1e-6 * np.cbrt(det) ** 2):
-        b = a @ core.geometry.quat_to_rotmat(quats) * np.asarray(scales, np.float64)[:, None, :]  # A R diag(s)
+        b = a @ core.geometry.quat_wxyz_to_rotmat(quats) * np.asarray(scales, np.float64)[:, None, :]  # A R diag(s)
         u, sigma, _ = np.linalg.svd(b)
         u[np.linalg.det(u) < 0, :, 2] *= -1  # a proper rotation; the covariance is unchanged
-        return means, sigma, core.geometry.rotmat_to_quat(u)
+        return means, sigma, core.geometry.rotmat_to_quat_wxyz(u)
     s = np.cbrt(det)
-    rotation = core.geometry.rotmat_to_quat(a[None] / s)
+    rotation = core.geometry.rotmat_to_quat_wxyz(a[None] / s)
     return means, np.asarray(scales, np.float64) * s, core.geometry.quat_multiply(rotation, quats)
