@@ -7,6 +7,13 @@ Two on-disk forms are accepted:
 
 * the flat official constructor kwargs (the released ``config.json``), and
 * the fixture form ``{"worldmirror": {...official kwargs...}, "overrides": {...}}``.
+
+Either form may carry ``"version"``: ``"worldmirror-1.0"`` (the default) or ``"worldmirror-2.0"``
+(SPEC-WM2 §1). Without it, a flat config holding a 2.0-only constructor argument (``model_size``,
+``normalized_rope``, ``enable_depth_mask``, ...) is read as 2.0. Both versions build the same model
+code; 2.0 differs by configuration only: the aggregator sizes and RoPE options are constructor
+arguments (``model_size`` presets override them), the normalised RoPE is on and the depth / GS
+heads get a mask channel.
 """
 
 from __future__ import annotations
@@ -60,7 +67,12 @@ class AggregatorConfig:
     mlp_ratio: float = 4.0
     num_register_tokens: int = 4  # also used by the DINOv2 encoder
     intermediate_idxs: tuple = (4, 11, 17, 23)
-    rope_freq: float = 100.0  # <= 0 disables RoPE
+    rope_freq: float = 100.0  # <= 0 disables RoPE (2.0 argument: rope_base)
+    normalized_rope: bool = False  # 2.0: coordinates in (-1, 1) (SPEC-WM2 §5.4); False = 1.0's integer RoPE
+    rope_normalize_coords: str = "separate"  # "separate" | "max" | "min"
+    rope_shift_coords: float | None = None  # training-time augmentations of the normalised RoPE
+    rope_jitter_coords: float | None = None
+    rope_rescale_coords: float | None = None
     init_values: float = 0.01
     qk_norm: bool = True
 
@@ -118,6 +130,7 @@ class PipelineConfig:
 
 @dataclass(frozen=True)
 class WorldMirrorConfig:
+    version: str = "worldmirror-1.0"  # one of VERSIONS
     img_size: int = 518
     patch_size: int = 14
     embed_dim: int = 1024
@@ -128,6 +141,7 @@ class WorldMirrorConfig:
     enable_depth: bool = True
     enable_norm: bool = True
     enable_gs: bool = True
+    enable_depth_mask: bool = False  # 2.0: a third (mask logit) channel in the depth and GS heads
     patch_embed: str = "dinov2_vitl14_reg"
     fixed_patch_embed: bool = False
     sampling_strategy: str = "uniform"  # stored only, as in the official model
@@ -155,10 +169,14 @@ class WorldMirrorConfig:
         return self.gs_dim if self.gs_renderer.feature_dim is None else self.gs_renderer.feature_dim
 
     def to_dict(self) -> dict:
-        """The fixture form: official kwargs under ``worldmirror``, the rest under ``overrides``."""
+        """The fixture form: official kwargs under ``worldmirror``, the rest under ``overrides`` (a 2.0
+        config with ``model_size`` null: the sizes are all recorded)."""
         data = dataclasses.asdict(self)
+        version = data.pop("version")
+        if version != VERSIONS[0]:
+            data["model_size"] = None
         overrides = {name: data.pop(name) for name in _SECTIONS}
-        return {"worldmirror": data, "overrides": overrides}
+        return {"version": version, "worldmirror": data, "overrides": overrides}
 
 
 _SECTIONS = {
@@ -170,7 +188,32 @@ _SECTIONS = {
     "gs_renderer": GSRendererConfig,
     "pipeline": PipelineConfig,
 }
-_OFFICIAL_KWARGS = {f.name for f in dataclasses.fields(WorldMirrorConfig)} - set(_SECTIONS)
+_OFFICIAL_KWARGS = {f.name for f in dataclasses.fields(WorldMirrorConfig)} - set(_SECTIONS) - {"version"}
+
+VERSIONS = ("worldmirror-1.0", "worldmirror-2.0")
+# 2.0 constructor arguments held in the aggregator section: argument -> AggregatorConfig field.
+_WM2_AGGREGATOR_KWARGS = {
+    "depth": "depth", "num_heads": "num_heads", "mlp_ratio": "mlp_ratio",
+    "num_register_tokens": "num_register_tokens", "rope_base": "rope_freq", "normalized_rope": "normalized_rope",
+    "rope_normalize_coords": "rope_normalize_coords", "rope_shift_coords": "rope_shift_coords",
+    "rope_jitter_coords": "rope_jitter_coords", "rope_rescale_coords": "rope_rescale_coords",
+}
+# 2.0 arguments without effect on the network here (bf16 mode: set_precision; sequence parallelism;
+# two legacy flags): type-checked, then ignored. model_size selects a preset (below).
+_WM2_IGNORED_KWARGS = {"enable_bf16": "bool", "sp_size": "int", "set_sky_region_to_maxdepth": "bool",
+                       "disable_gs_depth": "bool"}
+_WM2_ONLY_KWARGS = set(_WM2_AGGREGATOR_KWARGS) | set(_WM2_IGNORED_KWARGS) | {"model_size", "enable_depth_mask"}
+# model_size presets (SPEC-WM2 §1.1): they override the explicit arguments.
+WM2_PRESETS = {
+    "large": {"embed_dim": 1024, "gs_dim": 256, "aggregator": {"depth": 24, "num_heads": 16, "mlp_ratio": 4.0,
+              "num_register_tokens": 4, "intermediate_idxs": (4, 11, 17, 23)}},
+    "base": {"embed_dim": 768, "gs_dim": 256, "aggregator": {"depth": 12, "num_heads": 12, "mlp_ratio": 4.0,
+             "num_register_tokens": 4, "intermediate_idxs": (2, 5, 8, 11)}},
+    "small": {"embed_dim": 384, "gs_dim": 128, "aggregator": {"depth": 12, "num_heads": 6, "mlp_ratio": 4.0,
+              "num_register_tokens": 4, "intermediate_idxs": (2, 5, 8, 11)}},
+}
+# 2.0 constructor defaults that differ from 1.0 (model_size "large" gives the 1.0 sizes).
+_WM2_DEFAULTS = {"model_size": "large", "enable_depth_mask": True, "normalized_rope": True}
 
 
 # Bounds of the whole-number fields (counts and sizes): values outside are refused, naming the key.
@@ -232,23 +275,59 @@ def _section(cls, values: Mapping[str, Any], where: str, defaults=None):
     return dataclasses.replace(base, **converted)
 
 
+def _version_of(config: dict, kwargs: Mapping[str, Any]) -> str:
+    version = config.get("version")
+    if version is None:
+        return VERSIONS[1] if _WM2_ONLY_KWARGS & set(kwargs) else VERSIONS[0]
+    if version not in VERSIONS:
+        raise ConfigError(f"version must be one of {list(VERSIONS)}, got {version!r}")
+    return version
+
+
+def _wm2_kwargs(kwargs: dict, overrides: dict) -> tuple[dict, dict]:
+    """2.0 constructor arguments -> (kwargs, overrides) of the common form: the presets applied, the
+    aggregator arguments moved into ``overrides.aggregator``, the ignored ones checked and dropped."""
+    kwargs = {**_WM2_DEFAULTS, **kwargs}
+    for name, declared in {**_WM2_IGNORED_KWARGS, "model_size": "str | None"}.items():
+        if name in kwargs:
+            _checked(name, declared, None, kwargs[name], "worldmirror")
+    for name in _WM2_IGNORED_KWARGS:
+        kwargs.pop(name, None)
+    size = kwargs.pop("model_size")
+    aggregator = dict(overrides.get("aggregator") or {})
+    for name, target in _WM2_AGGREGATOR_KWARGS.items():
+        if name in kwargs:
+            aggregator[target] = kwargs.pop(name)
+    if size is not None:
+        if size not in WM2_PRESETS:
+            raise ConfigError(f"worldmirror.model_size must be one of {sorted(WM2_PRESETS)} or null, got {size!r}")
+        preset = WM2_PRESETS[size]
+        kwargs.update({k: v for k, v in preset.items() if k != "aggregator"})
+        aggregator.update(preset["aggregator"])
+    return kwargs, {**overrides, "aggregator": aggregator}
+
+
 def parse_config(config: Mapping[str, Any] | None) -> WorldMirrorConfig:
-    """Build a :class:`WorldMirrorConfig` from either on-disk form (``None`` or ``{}`` = official)."""
+    """Build a :class:`WorldMirrorConfig` from either on-disk form (``None`` or ``{}`` = official 1.0)."""
     config = dict(config or {})
     if "worldmirror" in config or "overrides" in config:
-        extra = sorted(set(config) - {"worldmirror", "overrides"})
+        extra = sorted(set(config) - {"version", "worldmirror", "overrides"})
         if extra:
-            raise ConfigError(f"unknown top-level key(s) {extra}; expected 'worldmirror' and 'overrides'")
+            raise ConfigError(f"unknown top-level key(s) {extra}; expected 'version', 'worldmirror' and 'overrides'")
         kwargs = dict(config.get("worldmirror") or {})
         overrides = dict(config.get("overrides") or {})
     else:
-        kwargs, overrides = config, {}
+        kwargs, overrides = {k: v for k, v in config.items() if k != "version"}, {}
+    version = _version_of(config, kwargs)
+    if version == VERSIONS[1]:
+        kwargs, overrides = _wm2_kwargs(kwargs, overrides)
 
     unknown = sorted(set(kwargs) - _OFFICIAL_KWARGS)
     if unknown:
         # The released config.json may carry bookkeeping keys; the official constructor takes none of them.
         warnings.warn(f"ignoring unknown WorldMirror constructor argument(s) {unknown}", stacklevel=2)
     cfg = _section(WorldMirrorConfig, {k: v for k, v in kwargs.items() if k in _OFFICIAL_KWARGS}, "worldmirror")
+    cfg = dataclasses.replace(cfg, version=version)
 
     unknown = sorted(set(overrides) - set(_SECTIONS))
     if unknown:
@@ -296,6 +375,8 @@ def validate_config(cfg: WorldMirrorConfig) -> None:
     head_dim = cfg.embed_dim // agg.num_heads
     if agg.rope_freq > 0 and head_dim % 4:
         raise ConfigError(f"2-D RoPE needs a head dim divisible by 4, got {head_dim}")
+    if agg.rope_normalize_coords not in ("separate", "max", "min"):
+        raise ConfigError(f"rope_normalize_coords must be 'separate', 'max' or 'min', got {agg.rope_normalize_coords!r}")
     idxs = list(agg.intermediate_idxs)
     if len(idxs) != 4 or idxs != sorted(set(idxs)) or not all(0 <= i < agg.depth for i in idxs):
         raise ConfigError(f"aggregator.intermediate_idxs must be 4 increasing block indices in [0, {agg.depth}), "

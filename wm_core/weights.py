@@ -5,6 +5,10 @@ Checkpoint layouts accepted by :func:`load_weights` and :func:`load_pretrained`:
 * a single ``.safetensors`` file with the official key names;
 * a directory in the HuggingFace layout: ``config.json`` + ``model.safetensors`` (or a sharded
   ``model.safetensors.index.json`` with its shards).
+
+The 2.0 models' ``*.rope.periods`` buffers (one tensor, recomputable from the config) are optional in a
+checkpoint: absent ones are recomputed, present ones must equal the recomputed values; they are not
+written (SPEC-WM2 §1.3).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from safetensors.torch import save_file
 
 from .config import DEFAULT_MODEL_DIR, ConfigError, hub_id, parse_config
 from .formats import InputFileError, regular_file_size
+from .layers.rope import NormalizedRotaryEmbedding2D, rope_periods
 from .models.worldmirror import WorldMirror
 
 OFFICIAL_HUB_ID = "tencent/HunyuanWorld-Mirror"
@@ -97,11 +102,17 @@ def _tensor_index(path: Path):
     return handles, {name: f for f, h in handles.items() for name in h.keys()}
 
 
+def _recomputable(model: torch.nn.Module) -> dict:
+    """State-dict name -> recomputed value (CPU) of the buffers a checkpoint may omit (RoPE periods)."""
+    return {f"{name}.periods" if name else "periods": rope_periods(m.base, m.head_dim)
+            for name, m in model.named_modules(remove_duplicate=False) if isinstance(m, NormalizedRotaryEmbedding2D)}
+
+
 def _checked_handles(model: torch.nn.Module, path: Path):
     """Open the checkpoint's files and compare every tensor name and shape with ``model`` (headers only)."""
     expected = model.state_dict()
     handles, where = _tensor_index(path)
-    missing = set(expected) - set(where)
+    missing = set(expected) - set(where) - set(_recomputable(model))
     unexpected = set(where) - set(expected)
     shapes = {}
     for name in set(expected) & set(where):
@@ -133,8 +144,16 @@ def load_weights(model: torch.nn.Module, path) -> torch.nn.Module:
     path = Path(path)
     expected, handles, where = _checked_handles(model, path)
     meta = any(t.is_meta for t in expected.values())
+    recomputable = _recomputable(model)
     state = {}
     for name, target in expected.items():
+        if name in recomputable:
+            value = recomputable[name]
+            if name in where and not torch.allclose(handles[where[name]].get_tensor(name).float(), value, rtol=1e-6):
+                raise CheckpointError(f"{where[name]}: {name} differs from the periods the config implies "
+                                      f"(rope_base {model.config.aggregator.rope_freq})")
+            state[name] = value.to(target.dtype)
+            continue
         file = where[name]
         try:
             tensor = handles[file].get_tensor(name)
@@ -178,7 +197,9 @@ def save_pretrained(model: WorldMirror, directory, dtype=None) -> Path:
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     (directory / "config.json").write_text(json.dumps(model.config.to_dict(), indent=1))
-    state = {k: (v.to(dtype) if dtype is not None else v).detach().contiguous() for k, v in model.state_dict().items()}
+    recomputable = _recomputable(model)
+    state = {k: (v.to(dtype) if dtype is not None else v).detach().contiguous() for k, v in model.state_dict().items()
+             if k not in recomputable}
     save_file(state, str(directory / "model.safetensors"))
     return directory
 

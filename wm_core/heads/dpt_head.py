@@ -1,7 +1,8 @@
 """DPT dense heads (SPEC §7): four aggregator levels fused into a full-resolution map.
 
 Outputs are channels-last; the last channel is the confidence (``1 + exp``), the others the
-attribute: points ``sign(x)·expm1(|x|)`` (world frame), depth ``exp`` (camera z), normals ``x/|x|``
+attribute (with ``mask_channel``, 2.0's depth and GS heads, the channel after the confidence is a
+mask logit, returned without activation: SPEC-WM2 §7): points ``sign(x)·expm1(|x|)`` (world frame), depth ``exp`` (camera z), normals ``x/|x|``
 (camera frame, OpenCV axes).
 """
 
@@ -97,8 +98,9 @@ class FusionBlock(nn.Module):
 
 class DPTHead(nn.Module):
     def __init__(self, dim_in: int, patch_size: int, cfg: DPTConfig, features: int, out_channels, output_dim: int,
-                 activation: str, with_gs_features: bool = False):
+                 activation: str, with_gs_features: bool = False, mask_channel: bool = False):
         super().__init__()
+        self.mask_channel = mask_channel
         self.patch_size = patch_size
         self.activation = activation
         self.use_pos_embed = cfg.pos_embed
@@ -122,7 +124,7 @@ class DPTHead(nn.Module):
         self.scratch.output_conv1 = nn.Conv2d(features, features // 2, 3, padding=1)
         self.scratch.output_conv2 = nn.Sequential(
             nn.Conv2d(features // 2, cfg.hidden_features, 3, padding=1), nn.ReLU(inplace=True),
-            nn.Conv2d(cfg.hidden_features, output_dim, 1),
+            nn.Conv2d(cfg.hidden_features, output_dim + mask_channel, 1),
         )
         if with_gs_features:
             self.input_merger = nn.Sequential(nn.Conv2d(3, features // 2, 7, padding=3), nn.ReLU(inplace=True))
@@ -150,6 +152,9 @@ class DPTHead(nn.Module):
 
     def _activate(self, out: torch.Tensor):
         out = out.permute(0, 2, 3, 1)
+        mask = ()
+        if self.mask_channel:
+            out, mask = out[..., :-1], (out[..., -1],)
         value, conf = out[..., :-1], out[..., -1]
         if self.activation == "inv_log":
             value = torch.sign(value) * torch.expm1(value.abs())
@@ -157,24 +162,24 @@ class DPTHead(nn.Module):
             value = torch.exp(value)
         elif self.activation == "norm":
             value = value / value.norm(dim=-1, keepdim=True)  # no epsilon, as trained (SPEC ODDITY-3)
-        return value, 1 + torch.exp(conf)
+        return value, 1 + torch.exp(conf), *mask
 
     def _forward_chunk(self, levels, images):
         H, W = images.shape[-2:]
         fused = self._features(levels, H, W)
-        value, conf = self._activate(self.scratch.output_conv2(fused))
+        outputs = self._activate(self.scratch.output_conv2(fused))
         if not hasattr(self, "input_merger"):
-            return value, conf
+            return outputs
         merged = self.input_merger(images)
         # Outside autograd in place on the fused map (read above; its layout is the maps' one).
-        return value, conf, (fused + merged) if torch.is_grad_enabled() else fused.add_(merged)
+        return *outputs, (fused + merged) if torch.is_grad_enabled() else fused.add_(merged)
 
     def forward(self, token_list: list[torch.Tensor], images: torch.Tensor, patch_start_idx: int,
                 frames_chunk: int | None = None):
         """token_list: 4 x [B, S, T, C]; images [B, S, 3, H, W] in [0, 1].
 
-        Returns (value [B, S, H, W, c], conf [B, S, H, W]) and, for the GS head, the Gaussian feature
-        map [B, S, features/2, H, W]. Views are processed in chunks of ``frames_chunk`` (default the
+        Returns (value [B, S, H, W, c], conf [B, S, H, W]), then with ``mask_channel`` the mask logits
+        [B, S, H, W] and, for the GS head, the Gaussian feature map [B, S, features/2, H, W]. Views are processed in chunks of ``frames_chunk`` (default the
         config's ``frames_chunk_size``; 0 = all at once).
         """
         B, S = images.shape[:2]

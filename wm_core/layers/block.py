@@ -5,7 +5,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .mlp import Mlp
-from .rope import RotaryEmbedding2D
+from .rope import NormalizedRotaryEmbedding2D, RotaryEmbedding2D
 
 
 class LayerScale(nn.Module):
@@ -25,7 +25,8 @@ class Attention(nn.Module):
     tensor; the attention reads q, k and v through strided views (no copies).
     """
 
-    def __init__(self, dim: int, num_heads: int, qk_norm: bool = False, rope: RotaryEmbedding2D | None = None):
+    def __init__(self, dim: int, num_heads: int, qk_norm: bool = False,
+                 rope: RotaryEmbedding2D | NormalizedRotaryEmbedding2D | None = None):
         super().__init__()
         self.num_heads = num_heads
         head_dim = dim // num_heads
@@ -45,7 +46,7 @@ class Attention(nn.Module):
         return torch.addcmul(torch.stack([qn.bias, kn.bias])[:, None], normed, weight)
 
     def forward(self, x: torch.Tensor, rope_tables: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
-        """x [B, T, C]; ``rope_tables`` from :meth:`RotaryEmbedding2D.tables` (None: no rotation)."""
+        """x [B, T, C]; ``rope_tables`` from ``self.rope.tables`` (None: no rotation)."""
         B, T, C = x.shape
         heads = (self.num_heads, C // self.num_heads)
         w, b = self.qkv.weight, self.qkv.bias
@@ -68,7 +69,7 @@ class Block(nn.Module):
         init_values: float = 0.01,
         norm_eps: float = 1e-5,
         qk_norm: bool = False,
-        rope: RotaryEmbedding2D | None = None,
+        rope: RotaryEmbedding2D | NormalizedRotaryEmbedding2D | None = None,
     ):
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, eps=norm_eps)

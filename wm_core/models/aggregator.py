@@ -13,7 +13,7 @@ from torch import nn
 from ..config import WorldMirrorConfig
 from ..layers.block import Block
 from ..layers.mlp import patchify_mlp, token_mlp
-from ..layers.rope import RotaryEmbedding2D, patch_positions
+from ..layers.rope import NormalizedRotaryEmbedding2D, RotaryEmbedding2D, patch_positions
 from .encoders import build_image_encoder
 from .priors import normalize_depth_prior, normalize_intrinsics_prior, normalize_pose_prior
 
@@ -42,7 +42,13 @@ class Aggregator(nn.Module):
             self.ray_embed = token_mlp(4, D)
             self.depth_embed = nn.Module()
             self.depth_embed.proj = patchify_mlp(1, cfg.patch_size, D)
-        self.rope = RotaryEmbedding2D(agg.rope_freq) if agg.rope_freq > 0 else None
+        self.rope = None
+        if agg.rope_freq > 0 and agg.normalized_rope:  # one module, also registered in every attention
+            self.rope = NormalizedRotaryEmbedding2D(agg.rope_freq, D // agg.num_heads, agg.rope_normalize_coords,
+                                                    agg.rope_shift_coords, agg.rope_jitter_coords,
+                                                    agg.rope_rescale_coords)
+        elif agg.rope_freq > 0:
+            self.rope = RotaryEmbedding2D(agg.rope_freq)
         block = lambda: Block(D, agg.num_heads, agg.mlp_ratio, agg.init_values, qk_norm=agg.qk_norm, rope=self.rope)
         self.frame_blocks = nn.ModuleList(block() for _ in range(agg.depth))
         self.global_blocks = nn.ModuleList(block() for _ in range(agg.depth))

@@ -100,17 +100,17 @@ class WorldMirror(nn.Module):
         self.visual_geometry_transformer = Aggregator(cfg)
         if cfg.enable_cam:
             self.cam_head = CameraHead(D2, cfg.camera_head)
-        dpt = lambda out_dim, act: DPTHead(D2, cfg.patch_size, cfg.dpt, cfg.dpt.features, cfg.dpt.out_channels,
-                                           out_dim, act)
+        dpt = lambda out_dim, act, mask=False: DPTHead(D2, cfg.patch_size, cfg.dpt, cfg.dpt.features,
+                                                       cfg.dpt.out_channels, out_dim, act, mask_channel=mask)
         if cfg.enable_pts:
             self.pts_head = dpt(4, "inv_log")
         if cfg.enable_depth:
-            self.depth_head = dpt(2, "exp")
+            self.depth_head = dpt(2, "exp", cfg.enable_depth_mask)
         if cfg.enable_norm:
             self.norm_head = dpt(4, "norm")
         if cfg.enable_gs:
             self.gs_head = DPTHead(D2, cfg.patch_size, cfg.dpt, cfg.gs_dim, cfg.gs_dpt.out_channels, 2, "exp",
-                                   with_gs_features=True)
+                                   with_gs_features=True, mask_channel=cfg.enable_depth_mask)
             g = cfg.gs_renderer
             self.gs_renderer = GaussianHead(cfg.gs_feature_dim, g.sh_degree, g.voxel_size, g.enable_prune)
 
@@ -206,7 +206,8 @@ class WorldMirror(nn.Module):
         * ``camera_intrs`` [B,S,3,3]: pixels of the model input, principal point at (W/2, H/2)
         * ``depth`` [B,S,H,W,1] camera z-depth, ``pts3d`` [B,S,H,W,3] world points,
           ``normals`` [B,S,H,W,3] unit camera-frame normals, ``gs_depth`` [B,S,H,W,1];
-          each with ``<key>_conf`` [B,S,H,W] >= 1
+          each with ``<key>_conf`` [B,S,H,W] >= 1; with ``enable_depth_mask`` (2.0) also
+          ``depth_mask_logits``, ``depth_mask`` (its sigmoid) and the same for ``gs_depth`` [B,S,H,W]
         * ``splats``: a list of B dicts ``means [K,3]``, ``sh [K,(d+1)²,3]``, ``opacities [K]``,
           ``scales [K,3]`` (linear), ``quats [K,4]`` (w,x,y,z), after the voxel merge; with
           ``merge_gaussians=False`` one Gaussian per pixel in (view, row, column) order, plus the
@@ -239,7 +240,12 @@ class WorldMirror(nn.Module):
             out["camera_poses"], out["camera_intrs"] = camera_params_to_matrices(out["camera_params"], H, W)
         for done, (name, key) in enumerate(dense):
             report("heads", done / len(dense))
-            out[key], out[key + "_conf"], *gs_feat = getattr(self, name)(token_list, img, start, frames_chunk)
+            head = getattr(self, name)
+            out[key], out[key + "_conf"], *rest = head(token_list, img, start, frames_chunk)
+            if head.mask_channel:
+                logits = rest.pop(0)
+                out[key + "_mask_logits"], out[key + "_mask"] = logits, torch.sigmoid(logits)
+            gs_feat = rest
         if self.config.enable_gs and gaussians:
             report("merging", 0.0)
             out["splats"] = self.gs_renderer(gs_feat[0], img, out["gs_depth"], out["camera_poses"],
