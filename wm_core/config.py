@@ -13,7 +13,7 @@ Either form may carry ``"version"``: ``"worldmirror-1.0"`` (the default) or ``"w
 ``normalized_rope``, ``enable_depth_mask``, ...) is read as 2.0. Both versions build the same model
 code; 2.0 differs by configuration only: the aggregator sizes and RoPE options are constructor
 arguments (``model_size`` presets override them), the normalised RoPE is on and the depth / GS
-heads get a mask channel.
+heads get a mask channel, the forward returns the Gaussians unmerged.
 """
 
 from __future__ import annotations
@@ -117,6 +117,7 @@ class GSRendererConfig:
     sh_degree: int = 0
     voxel_size: float = 0.002
     enable_prune: bool = True
+    merge_in_model: bool = True  # 2.0: False, the forward returns per-pixel Gaussians (SPEC-WM2 §8.1)
 
 
 @dataclass(frozen=True)
@@ -304,7 +305,8 @@ def _wm2_kwargs(kwargs: dict, overrides: dict) -> tuple[dict, dict]:
         preset = WM2_PRESETS[size]
         kwargs.update({k: v for k, v in preset.items() if k != "aggregator"})
         aggregator.update(preset["aggregator"])
-    return kwargs, {**overrides, "aggregator": aggregator}
+    gs_renderer = {"merge_in_model": False, **(overrides.get("gs_renderer") or {})}
+    return kwargs, {**overrides, "aggregator": aggregator, "gs_renderer": gs_renderer}
 
 
 def parse_config(config: Mapping[str, Any] | None) -> WorldMirrorConfig:

@@ -82,3 +82,62 @@ def test_normalized_rope_tables(file):
     sin, cos = rope.grid_tables(grid_h, grid_w, torch.float32, "cpu")
     np.testing.assert_allclose(sin.numpy(), case["inter_rope_sin"], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(cos.numpy(), case["inter_rope_cos"], rtol=1e-4, atol=1e-4)
+
+
+def _run_with_raw_outputs(case):
+    """The forward pass plus each head's ``scratch.output_conv2`` output and the Gaussian head's raw params."""
+    m, raw = wm2_model(), {}
+    hooks = [getattr(m, name).scratch.output_conv2.register_forward_hook(
+        lambda _m, _i, out, name=name: raw.setdefault(name, []).append(out)) for name in ("depth_head", "gs_head")]
+    hooks.append(m.gs_renderer.register_forward_hook(lambda mod, args, _o: raw.update(gs=mod.raw_params(args[0]))))
+    try:
+        with torch.no_grad():
+            out = m(views_of(case), flags_of(case))
+    finally:
+        for h in hooks:
+            h.remove()
+    return out, raw
+
+
+@pytest.mark.parametrize("file", WM2_CASES)
+def test_wm2_outputs_match_official(file):
+    case = load_case(WM2, file)
+    out, raw = _run_with_raw_outputs(case)
+    tol = dict(rtol=1e-4, atol=1e-4)
+    for name, key in (("depth_head", "inter_depth_head_raw"), ("gs_head", "inter_gs_head_raw")):
+        np.testing.assert_allclose(torch.cat(raw[name]).numpy(), case[key], **tol, err_msg=key)
+    dense = [k for k in case if k.startswith("out_") and not k.startswith("out_splats_")]
+    assert {"out_depth_mask", "out_gs_depth_mask_logits"} <= set(dense)
+    for k in dense:
+        np.testing.assert_allclose(out[k[4:]].numpy(), case[k], **tol, err_msg=k)
+    B, S, _, H, W = case["in_img"].shape
+    gs_feats = raw["gs"].unflatten(0, (B, S)).permute(0, 1, 3, 4, 2).reshape(B, S * H * W, -1)
+    for b, splats in enumerate(out["splats"]):  # per pixel (2.0 does not merge in the model)
+        for key in ("means", "quats", "scales", "opacities", "sh", "weights"):
+            np.testing.assert_allclose(splats[key].numpy(), case[f"out_splats_b{b}_{key}"], **tol, err_msg=key)
+        np.testing.assert_allclose(gs_feats[b].numpy(), case[f"out_splats_b{b}_gs_feats"], **tol)
+
+
+@pytest.mark.parametrize("file", [f for f in WM2_CASES if "prune_v0p05_b0_means" in np.load(GOLDEN / WM2 / f).files])
+@pytest.mark.parametrize("voxel", [0.05, 0.25])
+def test_voxel_merge_reproduces_official_prune_gs(file, voxel):
+    """2.0's model-side prune_gs has 1.0's arithmetic: voxel_merge on the stored per-pixel splats."""
+    from wm_core.heads.gaussian_head import voxel_merge
+
+    case, tag = load_case(WM2, file), f"v{voxel:g}".replace(".", "p")
+    b = 0
+    while f"prune_{tag}_b{b}_means" in case:
+        splats = {k: torch.from_numpy(case[f"out_splats_b{b}_{k}"])
+                  for k in ("means", "quats", "scales", "opacities", "sh", "weights")}
+        merged = voxel_merge(voxel_size=voxel, **splats)
+        for k in ("means", "sh", "opacities", "scales", "quats"):
+            np.testing.assert_allclose(merged[k].numpy(), case[f"prune_{tag}_b{b}_{k}"], rtol=1e-4, atol=1e-4,
+                                       err_msg=k)
+        b += 1
+
+
+def test_wm2_switches_give_wm1_shaped_model():
+    """enable_depth_mask=False and normalized_rope=False: 1.0's tensors (2-channel heads, no periods)."""
+    m = wm_core.build_model({"version": "worldmirror-2.0", "enable_depth_mask": False, "normalized_rope": False},
+                            device="meta")
+    assert {k: tuple(v.shape) for k, v in m.state_dict().items()} == reference_tensors("state_dict_full.tsv")

@@ -197,7 +197,7 @@ class WorldMirror(nn.Module):
                 priors[key] = value.to(self._param.device)
         return img.to(device=self._param.device, dtype=torch.float32), priors
 
-    def forward(self, views: dict, cond_flags=(0, 0, 0), merge_gaussians: bool = True, progress=None,
+    def forward(self, views: dict, cond_flags=(0, 0, 0), merge_gaussians: bool | None = None, progress=None,
                 gaussians: bool = True, frames_chunk: int | None = None) -> dict:
         """Run the model. All outputs are per view, in the frame of the predicted cameras:
 
@@ -211,7 +211,7 @@ class WorldMirror(nn.Module):
         * ``splats``: a list of B dicts ``means [K,3]``, ``sh [K,(d+1)²,3]``, ``opacities [K]``,
           ``scales [K,3]`` (linear), ``quats [K,4]`` (w,x,y,z), after the voxel merge; with
           ``merge_gaussians=False`` one Gaussian per pixel in (view, row, column) order, plus the
-          merge ``weights [N]``
+          merge ``weights [N]`` (default: the config's ``gs_renderer.merge_in_model``, False for 2.0)
 
         ``gaussians=False`` skips the GS branch (no ``gs_depth``/``splats``), e.g. while it is frozen.
         ``frames_chunk``: views per dense-head pass (default: the config's ``frames_chunk_size``);
@@ -248,6 +248,7 @@ class WorldMirror(nn.Module):
             gs_feat = rest
         if self.config.enable_gs and gaussians:
             report("merging", 0.0)
+            merge = self.config.gs_renderer.merge_in_model if merge_gaussians is None else merge_gaussians
             out["splats"] = self.gs_renderer(gs_feat[0], img, out["gs_depth"], out["camera_poses"],
-                                             out["camera_intrs"], merge=merge_gaussians)
+                                             out["camera_intrs"], merge=merge)
         return out if self.compute_dtype == torch.float32 else _outputs_to_fp32(out)
