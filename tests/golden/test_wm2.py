@@ -9,7 +9,9 @@ import pytest
 import torch
 
 import wm_core
-from golden import GOLDEN, SHARED, hf_layout, load_case, views_of, flags_of
+from golden import GOLDEN, SHARED, flags_of, hf_layout, load_case, views_of
+from wm_core.heads.gaussian_head import voxel_merge
+from wm_core.layers.rope import patch_positions
 
 WM2 = "wm2_public"
 WM2_CASES = [c["file"] for c in json.loads((GOLDEN / WM2 / "manifest.json").read_text())["cases"]]
@@ -122,8 +124,6 @@ def test_wm2_outputs_match_official(file):
 @pytest.mark.parametrize("voxel", [0.05, 0.25])
 def test_voxel_merge_reproduces_official_prune_gs(file, voxel):
     """2.0's model-side prune_gs has 1.0's arithmetic: voxel_merge on the stored per-pixel splats."""
-    from wm_core.heads.gaussian_head import voxel_merge
-
     case, tag = load_case(WM2, file), f"v{voxel:g}".replace(".", "p")
     b = 0
     while f"prune_{tag}_b{b}_means" in case:
@@ -141,3 +141,28 @@ def test_wm2_switches_give_wm1_shaped_model():
     m = wm_core.build_model({"version": "worldmirror-2.0", "enable_depth_mask": False, "normalized_rope": False},
                             device="meta")
     assert {k: tuple(v.shape) for k, v in m.state_dict().items()} == reference_tensors("state_dict_full.tsv")
+
+
+@pytest.mark.parametrize("file", WM2_CASES)
+def test_wm2_intermediates_match_official(file):
+    """Stage by stage: RoPE positions and grid, encoder tokens, the 4 distinct aggregator levels,
+    camera refinement steps, the GS feature map (with its mask logits before it)."""
+    case, m = load_case(WM2, file), wm2_model()
+    agg, tol = m.visual_geometry_transformer, dict(rtol=1e-4, atol=1e-4)
+    img, priors = m.check_inputs(views_of(case), flags_of(case))
+    B, S, _, H, W = img.shape
+    pos = patch_positions(B * S, H // 14, W // 14, agg.patch_start_idx, "cpu")
+    np.testing.assert_array_equal(pos.numpy(), case["inter_rope_pos"])
+    assert [H // 14 + 1, W // 14 + 1] == case["inter_rope_grid_hw"].tolist()
+    assert agg.patch_start_idx == int(case["inter_patch_start_idx"])
+    with torch.no_grad():
+        mean = img.new_tensor([0.485, 0.456, 0.406]).view(1, 1, 3, 1, 1)
+        std = img.new_tensor([0.229, 0.224, 0.225]).view(1, 1, 3, 1, 1)
+        np.testing.assert_allclose(agg.patch_embed(((img - mean) / std).flatten(0, 1)).numpy(),
+                                   case["inter_patch_tokens"], **tol)
+        tokens = agg(img, priors)
+        np.testing.assert_allclose(torch.stack(tokens).numpy(), case["inter_token_list"], **tol)
+        np.testing.assert_allclose(torch.stack(m.cam_head(tokens[-1])).numpy(), case["inter_cam_seq"], **tol)
+        _, _, _, gs_feat = m.gs_head(tokens, img, agg.patch_start_idx)
+        if "inter_gs_feat" in case:
+            np.testing.assert_allclose(gs_feat.numpy(), case["inter_gs_feat"], **tol)
