@@ -81,7 +81,7 @@ def test_normalized_rope_tables(file):
     case = load_case(WM2, file)
     rope = wm2_model().visual_geometry_transformer.rope
     grid_h, grid_w = case["inter_rope_grid_hw"].tolist()
-    sin, cos = rope.grid_tables(grid_h, grid_w, torch.float32, "cpu")
+    sin, cos = rope.grid_tables(grid_h, grid_w, "cpu")
     np.testing.assert_allclose(sin.numpy(), case["inter_rope_sin"], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(cos.numpy(), case["inter_rope_cos"], rtol=1e-4, atol=1e-4)
 

@@ -64,7 +64,8 @@ class NormalizedRotaryEmbedding2D(nn.Module):
     over the whole tensor; cell (i, j) has coordinates ``u = 2 (i + 1/2) / G - 1`` per axis
     (``normalize_coords`` "separate"; "max" / "min" divide both axes by the larger / smaller G).
     Angles ``a = 2 pi [u_y / p, u_x / p]`` with ``p = periods`` (``d/4`` each), ``theta = [a, a]``,
-    computed in the activation dtype. In training mode the optional shift / jitter / rescale
+    computed in fp32 and cast to the activation dtype (as for 1.0; the official GPU path computes
+    them in bf16: SPEC-WM2 §5.5). In training mode the optional shift / jitter / rescale
     augment the coordinates (in that order). ``periods`` is a persistent buffer (official key name).
     """
 
@@ -98,10 +99,10 @@ class NormalizedRotaryEmbedding2D(nn.Module):
             coords = coords * uniform(1, math.log(self.rescale)).exp()
         return coords
 
-    def grid_tables(self, grid_h: int, grid_w: int, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(sin theta, cos theta)`` per grid cell, [grid_h * grid_w, head_dim], row ``y * grid_w + x``."""
-        coords = self.cell_coords(grid_h, grid_w, dtype, device)
-        angles = 2 * math.pi * coords[:, :, None] / self.periods.to(dtype)  # [cells, 2 (row, col), d/4]
+    def grid_tables(self, grid_h: int, grid_w: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+        """fp32 ``(sin theta, cos theta)`` per grid cell, [grid_h * grid_w, head_dim], row ``y * grid_w + x``."""
+        coords = self.cell_coords(grid_h, grid_w, torch.float32, device)
+        angles = 2 * math.pi * coords[:, :, None] / self.periods.float()  # [cells, 2 (row, col), d/4]
         angles = angles.flatten(1)
         theta = torch.cat([angles, angles], dim=-1)
         return theta.sin(), theta.cos()
@@ -110,12 +111,12 @@ class NormalizedRotaryEmbedding2D(nn.Module):
         """pos [B, T, 2] integer (row, col) -> ``(cos, signed_sin)`` [B, T, 1, 1, head_dim] in ``dtype``;
         ``signed_sin = [-sin, sin]`` halves so that ``rotate_half(x) * sin == swap_halves(x) * signed_sin``."""
         grid_h, grid_w = (int(g) + 1 for g in pos.reshape(-1, 2).amax(dim=0))
-        sin, cos = self.grid_tables(grid_h, grid_w, dtype, pos.device)
+        sin, cos = self.grid_tables(grid_h, grid_w, pos.device)
         index = pos[..., 0] * grid_w + pos[..., 1]
         sin, cos = sin[index], cos[index]
         half = head_dim // 2
         signed_sin = torch.cat([-sin[..., :half], sin[..., half:]], dim=-1)
-        return cos[:, :, None, None], signed_sin[:, :, None, None]
+        return cos[:, :, None, None].to(dtype), signed_sin[:, :, None, None].to(dtype)
 
     @staticmethod
     def apply(x: torch.Tensor, tables: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:

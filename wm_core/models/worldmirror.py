@@ -28,6 +28,7 @@ from ..config import WorldMirrorConfig
 from ..heads.camera_head import CameraHead
 from ..heads.dpt_head import DPTHead
 from ..heads.gaussian_head import GaussianHead
+from ..layers.rope import NormalizedRotaryEmbedding2D
 from .aggregator import Aggregator
 from .cameras import camera_params_to_matrices
 
@@ -123,12 +124,13 @@ class WorldMirror(nn.Module):
         embeddings, modulation and predictor (its 4-block trunk, 201 M of the 1.26 B parameters,
         stores bf16 weights and adds to an fp32 residual stream like the aggregator: measured, the
         rotations move no more than with an fp32 trunk), each dense head's last (1x1) convolution,
-        and the LayerNorms that read an fp32 residual stream (``norm``/``norm1``/``norm2``; q/k norms
-        act on bf16 heads)."""
+        the LayerNorms that read an fp32 residual stream (``norm``/``norm1``/``norm2``; q/k norms
+        act on bf16 heads), and 2.0's RoPE (its ``periods``: angles are computed in fp32)."""
         keep = []
         if hasattr(self, "cam_head"):
             keep += [m for name, m in self.cam_head.named_children() if name != "refine_net"]
         keep += [head.scratch.output_conv2[-1] for head in self.modules() if isinstance(head, DPTHead)]
+        keep += [m for m in self.modules() if isinstance(m, NormalizedRotaryEmbedding2D)]
         return keep + [m for name, m in self.named_modules() if isinstance(m, nn.LayerNorm)
                        and name.rsplit(".", 1)[-1] in ("norm", "norm1", "norm2")]
 
