@@ -11,7 +11,7 @@ import torch
 import wm_core
 from golden import GOLDEN, SHARED, flags_of, hf_layout, load_case, views_of
 from wm_core.heads.gaussian_head import voxel_merge
-from wm_core.layers.rope import patch_positions
+from wm_core.layers.rope import NormalizedRotaryEmbedding2D, patch_positions
 
 WM2 = "wm2_public"
 WM2_CASES = [c["file"] for c in json.loads((GOLDEN / WM2 / "manifest.json").read_text())["cases"]]
@@ -166,3 +166,17 @@ def test_wm2_intermediates_match_official(file):
         _, _, _, gs_feat = m.gs_head(tokens, img, agg.patch_start_idx)
         if "inter_gs_feat" in case:
             np.testing.assert_allclose(gs_feat.numpy(), case["inter_gs_feat"], **tol)
+
+
+def test_rope_coordinate_options():
+    """SPEC-WM2 §5.4: "max" / "min" divide both axes by the larger / smaller grid side; the
+    augmentations act in training mode only."""
+    for mode, size in (("separate", None), ("max", 4), ("min", 2)):
+        rope = NormalizedRotaryEmbedding2D(100.0, 16, mode, shift=0.5, jitter=2.0, rescale=2.0).eval()
+        coords = rope.cell_coords(2, 4, torch.float32, "cpu")
+        ys, xs = (torch.arange(2) + 0.5), (torch.arange(4) + 0.5)
+        expect_y = 2 * ys / (size or 2) - 1
+        expect_x = 2 * xs / (size or 4) - 1
+        torch.testing.assert_close(coords[:, 0], expect_y.repeat_interleave(4))
+        torch.testing.assert_close(coords[:, 1], expect_x.repeat(2))
+        assert not torch.equal(rope.train().cell_coords(2, 4, torch.float32, "cpu"), coords)
