@@ -223,6 +223,7 @@ _INT_BOUNDS = {
     "num_iterations": (1, 64), "frames_chunk_size": (1, 1024), "sh_degree": (0, 4),
     "img_size": (14, 8192), "patch_size": (1, 64), "embed_dim": (1, 16384), "gs_dim": (8, 16384),
     "features": (8, 16384), "hidden_features": (1, 16384), "target_size": (14, 4088), "feature_dim": (8, 16384),
+    "sp_size": (1, 1 << 16),
 }
 
 
@@ -296,9 +297,11 @@ def _wm2_kwargs(kwargs: dict, overrides: dict) -> tuple[dict, dict]:
         kwargs.pop(name, None)
     size = kwargs.pop("model_size")
     aggregator = dict(overrides.get("aggregator") or {})
+    fields = {f.name: f for f in dataclasses.fields(AggregatorConfig)}
     for name, target in _WM2_AGGREGATOR_KWARGS.items():
-        if name in kwargs:
-            aggregator[target] = kwargs.pop(name)
+        if name in kwargs:  # checked under its constructor name, then held in the aggregator section
+            default = getattr(AggregatorConfig(), target)
+            aggregator[target] = _checked(name, str(fields[target].type), default, kwargs.pop(name), "worldmirror")
     if size is not None:
         if size not in WM2_PRESETS:
             raise ConfigError(f"worldmirror.model_size must be one of {sorted(WM2_PRESETS)} or null, got {size!r}")

@@ -60,7 +60,8 @@ def test_wm2_presets_and_type_checks():
     assert (custom.embed_dim, custom.aggregator.depth, custom.aggregator.intermediate_idxs) == (48, 5, (1, 2, 3, 4))
     assert wm_core.parse_config(custom.to_dict()) == custom
     for bad in ({"model_size": "huge"}, {"normalized_rope": "yes"}, {"rope_base": "100"}, {"sp_size": 1.5},
-                {"enable_bf16": 1}, {"version": "worldmirror-3.0"}, {"rope_normalize_coords": "mean"}):
+                {"enable_bf16": 1}, {"version": "worldmirror-3.0"}, {"rope_normalize_coords": "mean"}, {"sp_size": 0},
+                {"depth": 0}):
         with pytest.raises(wm_core.ConfigError):
             wm_core.parse_config(bad)
 
