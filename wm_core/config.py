@@ -381,7 +381,8 @@ def validate_config(cfg: WorldMirrorConfig) -> None:
     if agg.rope_freq > 0 and head_dim % 4:
         raise ConfigError(f"2-D RoPE needs a head dim divisible by 4, got {head_dim}")
     if agg.rope_normalize_coords not in ("separate", "max", "min"):
-        raise ConfigError(f"rope_normalize_coords must be 'separate', 'max' or 'min', got {agg.rope_normalize_coords!r}")
+        raise ConfigError(f"rope_normalize_coords must be 'separate', 'max' or 'min', "
+                          f"got {agg.rope_normalize_coords!r}")
     idxs = list(agg.intermediate_idxs)
     if len(idxs) != 4 or idxs != sorted(set(idxs)) or not all(0 <= i < agg.depth for i in idxs):
         raise ConfigError(f"aggregator.intermediate_idxs must be 4 increasing block indices in [0, {agg.depth}), "

@@ -1,9 +1,9 @@
 """DPT dense heads (SPEC §7): four aggregator levels fused into a full-resolution map.
 
 Outputs are channels-last; the last channel is the confidence (``1 + exp``), the others the
-attribute (with ``mask_channel``, 2.0's depth and GS heads, the channel after the confidence is a
-mask logit, returned without activation: SPEC-WM2 §7): points ``sign(x)·expm1(|x|)`` (world frame), depth ``exp`` (camera z), normals ``x/|x|``
-(camera frame, OpenCV axes).
+attribute: points ``sign(x)·expm1(|x|)`` (world frame), depth ``exp`` (camera z), normals ``x/|x|``
+(camera frame, OpenCV axes). With ``mask_channel`` (2.0's depth and GS heads) a mask logit follows
+the confidence, returned without activation (SPEC-WM2 §7).
 """
 
 import functools
