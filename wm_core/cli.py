@@ -17,11 +17,11 @@ import sys
 import time
 from pathlib import Path
 
+from .contract import MAX_INPUT_SIZE, MAX_VIEWS
 from .outdir import OutputFolder
 from .reconstruction.result import COLMAP_POINTS, DEFAULT_FORMATS, FORMATS
 from .reconstruction.select import FilterOptions
 
-MAX_VIEWS = 1024  # reconstruction.run.MAX_VIEWS (not imported here: --help must not load torch)
 
 EPILOG = """\
 priors: --cameras gives poses and/or intrinsics per image name (schema of the cameras.json this
@@ -42,16 +42,6 @@ def _frame_range(text: str) -> range:
     if len(frames) == 0 or frames.start < 0 or frames.step < 1:
         raise argparse.ArgumentTypeError(f"{text!r} selects no frame (need 0 <= START < STOP, STEP >= 1)")
     return frames
-
-
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
-    return value
 
 
 def _number(low: float, low_included: bool = True, high: float = math.inf, whole: bool = False):
@@ -94,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="K written when intrinsics are given: the given K (default) or the predicted one")
     p.add_argument("--mode", choices=["crop", "pad", "resize"], default="crop",
                    help="fit to the model size: centre crop (official default), white pad, or resize")
-    p.add_argument("--size", type=_number(14, high=4088, whole=True), default=None,
+    p.add_argument("--size", type=_number(14, high=MAX_INPUT_SIZE, whole=True), default=None,
                    help="model input size, a multiple of 14 (default: the size the model declares; 518 for the "
                         "official model, 154 for the bundled demo model)")
     p.add_argument("--fps", type=_number(0, False), help="video input: frames per second to sample")
@@ -126,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"files to write besides result.npz/json: {' '.join(FORMATS)} (default: all but "
                         "colmap-text; colmap is the binary COLMAP model, colmap-text adds its .txt files; none "
                         "after --formats writes only the result files)")
-    p.add_argument("--colmap-points", type=_count, default=COLMAP_POINTS, metavar="N",
+    p.add_argument("--colmap-points", type=_number(0, whole=True), default=COLMAP_POINTS, metavar="N",
                    help=f"at most N points in the COLMAP model, a seeded random subset (default {COLMAP_POINTS}; "
                         "0 = all; points.ply keeps every point)")
     p.add_argument("--json-progress", action="store_true", help="print one JSON object per line (for tools)")

@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from .contract import MAX_INPUT_SIZE
+
 # The bundled small demo model (config.json + model.safetensors + MODEL_CARD.md).
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "assets" / "default_model"
 
@@ -222,7 +224,7 @@ _INT_BOUNDS = {
     "depth": (1, 256), "num_heads": (1, 256), "num_register_tokens": (0, 64), "trunk_depth": (0, 64),
     "num_iterations": (1, 64), "frames_chunk_size": (1, 1024), "sh_degree": (0, 4),
     "img_size": (14, 8192), "patch_size": (1, 64), "embed_dim": (1, 16384), "gs_dim": (8, 16384),
-    "features": (8, 16384), "hidden_features": (1, 16384), "target_size": (14, 4088), "feature_dim": (8, 16384),
+    "features": (8, 16384), "hidden_features": (1, 16384), "target_size": (14, MAX_INPUT_SIZE), "feature_dim": (8, 16384),
     "sp_size": (1, 1 << 16),
 }
 

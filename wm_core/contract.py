@@ -21,6 +21,9 @@ from dataclasses import dataclass, field
 
 RESULT_SCHEMA = 1  # version of result.json / result.npz (reconstruction.Reconstruction)
 
+MAX_VIEWS = 1024  # views of one run, whatever --max-views says: global attention is quadratic in them
+MAX_INPUT_SIZE = 4088  # pixels, the largest model input size (a multiple of 14) a run accepts
+
 OFFICIAL_HUB_ID = "tencent/HunyuanWorld-Mirror"  # WorldMirror 1.0 (config.json + model.safetensors)
 
 # The stages of a run in order, each with the share of the whole run it spans: (start, end).

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from ..config import DEFAULT_MODEL_DIR, ConfigError, parse_config
+from ..contract import MAX_INPUT_SIZE, MAX_VIEWS
 from ..inputs import ViewPlan
 from ..memory import GIB, check_fits, head_chunk
 from ..models.cameras import camera_params_to_matrices
@@ -21,7 +22,6 @@ from ..weights import CheckpointError, load_pretrained, model_folder, read_confi
 from .prepare import ModelInputs
 
 DEFAULT_MAX_VIEWS = 64
-MAX_VIEWS = 1024  # whatever --max-views says: the global attention is quadratic in the view count
 _MODEL_CACHE: dict = {}
 
 
@@ -94,10 +94,10 @@ def preflight(views, *, model=None, target_size: int | None = None, mode: str = 
         if _cache_key(model, torch_device, precision) not in _MODEL_CACHE:
             weights = stored_parameters(folder) * DTYPES[precision].itemsize
     size = config.pipeline.target_size if target_size is None else target_size
-    if isinstance(size, bool) or not isinstance(size, int) or not config.patch_size <= size <= 4088 \
+    if isinstance(size, bool) or not isinstance(size, int) or not config.patch_size <= size <= MAX_INPUT_SIZE \
             or size % config.patch_size:
         raise ReconstructionError(f"input size {size!r} must be a multiple of {config.patch_size} between "
-                                  f"{config.patch_size} and 4088 (the model was trained at {config.img_size})")
+                                  f"{config.patch_size} and {MAX_INPUT_SIZE} (the model was trained at {config.img_size})")
     W, H = processed_size(views.sizes, mode, size)
     images = views.decoded_bytes if isinstance(views, ViewPlan) else 0
     limit = None if memory_limit_gib is None else int(memory_limit_gib * GIB)
