@@ -9,7 +9,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-from wm_core.weights import DEFAULT_MODEL_DIR, OFFICIAL_HUB_ID  # noqa: E402
+from wm_core.contract import OFFICIAL_HUB_ID  # noqa: E402
+from wm_core.weights import DEFAULT_MODEL_DIR  # noqa: E402
 
 
 def run_summary(run: Path) -> dict:

@@ -21,13 +21,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import re
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from .contract import MAX_INPUT_SIZE
+from .contract import MAX_INPUT_SIZE, OFFICIAL_MODELS
 
 # The bundled small demo model (config.json + model.safetensors + MODEL_CARD.md).
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "assets" / "default_model"
@@ -409,14 +410,96 @@ def validate_config(cfg: WorldMirrorConfig) -> None:
             raise ConfigError(f"camera head activation {act!r} is not one of 'linear', 'relu', 'exp'")
 
 
-def declared_target_size(model_dir) -> int:
-    """The input size a checkpoint folder's ``config.json`` declares (``pipeline.target_size``),
-    read without torch; ConfigError if it cannot be read."""
-    file = Path(model_dir) / "config.json"
+# A checkpoint folder's configuration: config.yaml wins over config.json (SPEC-WM2 §1.3).
+CONFIG_FILES = ("config.yaml", "config.json")
+# Official subfolders that hold the checkpoint inside a downloaded repository (2.0: HY-WorldMirror-2.0).
+CHECKPOINT_SUBFOLDERS = tuple(m.subfolder for m in OFFICIAL_MODELS.values() if m.subfolder)
+
+
+def _has_config(folder: Path) -> bool:
+    return any(os.path.lexists(folder / name) for name in CONFIG_FILES)
+
+
+def checkpoint_folder(path) -> Path:
+    """The folder that holds the checkpoint ``path`` names: ``path`` itself, or, for a folder without a
+    configuration, its official subfolder (``HY-WorldMirror-2.0``) that has one (SPEC-WM2 §1.3)."""
+    path = Path(path)
+    if path.is_dir() and not _has_config(path):
+        for sub in CHECKPOINT_SUBFOLDERS:
+            if _has_config(path / sub):
+                return path / sub
+    return path
+
+
+def config_file(folder) -> Path:
+    """The configuration file of a checkpoint folder: ``config.yaml`` if present, else ``config.json``
+    (which may not exist)."""
+    folder = Path(folder)
+    return next((folder / n for n in CONFIG_FILES if os.path.lexists(folder / n)), folder / CONFIG_FILES[-1])
+
+
+def read_checkpoint_config(folder) -> dict:
+    """The constructor configuration of a checkpoint folder (no torch): ``config.json`` as a whole, or
+    of ``config.yaml`` the node ``wrapper.model`` if it exists, else ``model``, without ``_target_``
+    (SPEC-WM2 §1.3). ConfigError naming the file for anything unreadable."""
+    from .formats import InputFileError, regular_file_size
+
+    file = config_file(folder)
+    if not os.path.lexists(file):
+        raise ConfigError(f"{folder}: no config.json (or config.yaml); a model folder holds a configuration "
+                          "and model.safetensors")
     try:
-        config = json.loads(file.read_text())
-    except (OSError, ValueError) as e:
+        regular_file_size(file, file.name)
+        text = file.read_text(encoding="utf-8")
+    except (InputFileError, OSError, UnicodeDecodeError) as e:
         raise ConfigError(f"{file}: cannot read the model configuration ({e})") from None
+    if file.suffix == ".json":
+        try:
+            config = json.loads(text)
+        except ValueError as e:
+            raise ConfigError(f"{file}: not valid JSON ({e})") from None
+        if not isinstance(config, dict):
+            raise ConfigError(f"{file}: expected a JSON object, got {type(config).__name__}")
+        return config
+    return _yaml_model_node(file, text)
+
+
+def _yaml_model_node(file: Path, text: str) -> dict:
+    try:
+        import yaml
+    except ImportError:
+        raise ConfigError(f"{file}: reading config.yaml needs PyYAML (pip install pyyaml), or convert it to "
+                          "config.json") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{file}: not valid YAML ({e})") from None
+    wrapper = data.get("wrapper") if isinstance(data, dict) else None
+    node = wrapper.get("model") if isinstance(wrapper, dict) and "model" in wrapper else \
+        data.get("model") if isinstance(data, dict) else None
+    if not isinstance(node, dict):
+        raise ConfigError(f"{file}: expected the model's arguments under 'wrapper.model' or 'model'")
+    node = {k: v for k, v in node.items() if k != "_target_"}
+    interpolated = sorted(k for k, v in node.items() if isinstance(v, str) and "${" in v)
+    if interpolated:
+        raise ConfigError(f"{file}: OmegaConf interpolations are not resolved here ({', '.join(interpolated)}); "
+                          "write their values")
+    return node
+
+
+def checkpoint_config(folder) -> WorldMirrorConfig:
+    """The parsed configuration of a checkpoint folder (no torch); ConfigError naming the file."""
+    raw = read_checkpoint_config(folder)
+    try:
+        return parse_config(raw)
+    except ConfigError as e:
+        raise ConfigError(f"{config_file(folder)}: {e}") from None
+
+
+def declared_config(model_dir) -> WorldMirrorConfig:
+    """The configuration a checkpoint folder (or its official subfolder) declares, read without torch
+    and without warnings for bookkeeping keys: its ``version`` and the ``pipeline`` defaults
+    (``target_size``, ...) that reconstruct uses; ConfigError if it cannot be read."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # bookkeeping keys of released configs
-        return parse_config(config).pipeline.target_size
+        return checkpoint_config(checkpoint_folder(model_dir))

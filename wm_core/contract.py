@@ -9,7 +9,8 @@ place. Pure Python: the add-on imports it without torch or numpy.
 * **Requests**: what a caller asks for, and the one place that turns it into the worker's command
   line (:meth:`Request.arguments`).
 * **The result folder**: ``RESULT_SCHEMA`` of ``result.json`` (see ``reconstruction/result.py``).
-* **Models**: the official checkpoints' Hugging Face ids.
+* **Models**: the official checkpoints (:data:`OFFICIAL_MODELS`): Hugging Face id, subfolder,
+  download size and licence, for the engine's loader and the add-on's download dialog.
 * **Roles**: the ``wm_role`` custom property every scene object of a reconstruction carries, so
   the add-on finds its objects by role, never by their attribute names.
 """
@@ -24,7 +25,39 @@ RESULT_SCHEMA = 1  # version of result.json / result.npz (reconstruction.Reconst
 MAX_VIEWS = 1024  # views of one run, whatever --max-views says: global attention is quadratic in them
 MAX_INPUT_SIZE = 4088  # pixels, the largest model input size (a multiple of 14) a run accepts
 
-OFFICIAL_HUB_ID = "tencent/HunyuanWorld-Mirror"  # WorldMirror 1.0 (config.json + model.safetensors)
+
+
+@dataclass(frozen=True)
+class OfficialModel:
+    """An official checkpoint: its ``version`` (the config's, ``config.VERSIONS``), Hugging Face
+    ``hub_id`` and the ``subfolder`` there that holds the config and ``model.safetensors`` (None: the
+    repository root), the download size and the licence terms shown before any download."""
+
+    version: str
+    label: str
+    hub_id: str
+    subfolder: str | None
+    download_size: str
+    licence: str
+
+    @property
+    def url(self) -> str:
+        return f"https://huggingface.co/{self.hub_id}"
+
+
+OFFICIAL_MODELS = {
+    "worldmirror-1.0": OfficialModel(
+        "worldmirror-1.0", "WorldMirror 1.0", "tencent/HunyuanWorld-Mirror", None,
+        "about 5 GB (1.26 B parameters, fp32 safetensors)",
+        "Tencent Hunyuan Community License; it does not apply in the European Union, the United Kingdom and "
+        "South Korea"),
+    "worldmirror-2.0": OfficialModel(
+        "worldmirror-2.0", "WorldMirror 2.0", "tencent/HY-World-2.0", "HY-WorldMirror-2.0",
+        "about 2.5 GB (1.26 B parameters, bf16 safetensors; 5 GB in memory in fp32)",
+        "Tencent HY-World 2.0 community licence (the terms on its model page; the 1.0 licence excludes the "
+        "European Union, the United Kingdom and South Korea: check whether this one does)"),
+}
+OFFICIAL_HUB_ID = OFFICIAL_MODELS["worldmirror-1.0"].hub_id
 
 # The stages of a run in order, each with the share of the whole run it spans: (start, end).
 STAGES = {

@@ -3,8 +3,12 @@
 Checkpoint layouts accepted by :func:`load_weights` and :func:`load_pretrained`:
 
 * a single ``.safetensors`` file with the official key names;
-* a directory in the HuggingFace layout: ``config.json`` + ``model.safetensors`` (or a sharded
-  ``model.safetensors.index.json`` with its shards).
+* a directory in the HuggingFace layout: ``config.json`` (or ``config.yaml``, SPEC-WM2 §1.3) +
+  ``model.safetensors`` (or a sharded ``model.safetensors.index.json`` with its shards), or a folder
+  whose official subfolder (``HY-WorldMirror-2.0``) is one (``config.checkpoint_folder``).
+
+The version (``worldmirror-1.0`` / ``worldmirror-2.0``) comes from the configuration
+(``config.parse_config``); a loaded model says it as ``model.version``.
 
 The 2.0 models' ``*.rope.periods`` buffers (one tensor, recomputable from the config) are optional in a
 checkpoint: absent ones are recomputed, present ones must equal the recomputed values; they are not
@@ -14,6 +18,7 @@ written (SPEC-WM2 §1.3).
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 from pathlib import Path
@@ -22,16 +27,21 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
-from .config import DEFAULT_MODEL_DIR, ConfigError, hub_id, parse_config
+from .config import (DEFAULT_MODEL_DIR, ConfigError, checkpoint_folder, config_file, hub_id, parse_config,
+                     read_checkpoint_config)
+from .contract import OFFICIAL_MODELS
 from .formats import InputFileError, regular_file_size
 from .layers.rope import NormalizedRotaryEmbedding2D, rope_periods
 from .models.worldmirror import WorldMirror
 
-OFFICIAL_HUB_ID = "tencent/HunyuanWorld-Mirror"
 CHECKPOINT_FILES = ("config.json", "model.safetensors")
 DEFAULT_MODEL_NOTE = ("the bundled default model is a small demo model trained on synthetic scenes (see "
-                      "wm_core/assets/default_model/MODEL_CARD.md); for real footage use the official checkpoint: "
-                      f"a folder with config.json + model.safetensors of {OFFICIAL_HUB_ID}")
+                      "wm_core/assets/default_model/MODEL_CARD.md); for real footage use an official checkpoint: "
+                      + " or ".join(m.hub_id + (f"/{m.subfolder}" if m.subfolder else "") + f" ({m.label})"
+                                    for m in OFFICIAL_MODELS.values()) + ", downloaded into a folder")
+
+
+log = logging.getLogger(__name__)
 
 
 class CheckpointError(RuntimeError):
@@ -186,7 +196,7 @@ def verify_checkpoint(directory) -> int:
     try:
         model = build_model(read_config(directory), device="meta")
     except ConfigError as e:
-        raise CheckpointError(f"{directory / 'config.json'}: {e}") from None
+        raise CheckpointError(f"{config_file(directory)}: {e}") from None
     _checked_handles(model, directory)
     return sum(p.numel() for p in model.parameters())
 
@@ -205,16 +215,12 @@ def save_pretrained(model: WorldMirror, directory, dtype=None) -> Path:
 
 
 def read_config(directory) -> dict:
-    """A checkpoint folder's ``config.json`` as a dict; CheckpointError naming the file otherwise."""
-    directory = Path(directory)
-    file = directory / "config.json"
-    if not os.path.lexists(file):
-        raise CheckpointError(f"{directory}: no config.json; a model directory holds {' + '.join(CHECKPOINT_FILES)}")
-    _regular(file, "config.json")
+    """A checkpoint folder's configuration as a dict (``config.read_checkpoint_config``);
+    CheckpointError naming the file otherwise."""
     try:
-        return json.loads(file.read_text())
-    except ValueError as e:
-        raise CheckpointError(f"{file}: not valid JSON ({e})") from None
+        return read_checkpoint_config(directory)
+    except ConfigError as e:
+        raise CheckpointError(str(e)) from None
 
 
 def model_folder(name_or_path, offline: bool = False) -> Path:
@@ -224,20 +230,25 @@ def model_folder(name_or_path, offline: bool = False) -> Path:
     text = str(name_or_path)
     path = Path(text).expanduser()
     if path.exists():
-        return path
+        return checkpoint_folder(path)
     repo = hub_id(text)
     if repo is None:
         nearest = next((p for p in path.parents if p.is_dir()), Path("."))
         near = f"; the nearest existing folder is {nearest}" if nearest != Path(".") else ""
         raise CheckpointError(f"{text}: no such folder{near} (a model is a folder with {' + '.join(CHECKPOINT_FILES)}"
                               ", or a Hugging Face id owner/name)")
-    return _download(repo, offline or os.environ.get("HF_HUB_OFFLINE", "") not in ("", "0"))
+    return checkpoint_folder(_download(repo, offline or os.environ.get("HF_HUB_OFFLINE", "") not in ("", "0")))
 
 
 def _download(repo_id: str, offline: bool) -> Path:
+    """The local snapshot of ``repo_id``: only the files a checkpoint needs (an official repository's
+    checkpoint subfolder only, ``contract.OFFICIAL_MODELS``)."""
+    official = next((m for m in OFFICIAL_MODELS.values() if m.hub_id == repo_id), None)
+    subfolder = official.subfolder if official else None
+    patterns = ["config.json", "config.yaml", "*.safetensors", "*.safetensors.index.json"]
+    page = f"https://huggingface.co/{repo_id}" + (f"/tree/main/{subfolder}" if subfolder else "")
     instructions = (
-        f"put {' and '.join(CHECKPOINT_FILES)} from https://huggingface.co/{repo_id} into one directory "
-        "and pass that directory's path"
+        f"put {' and '.join(CHECKPOINT_FILES)} from {page} into one directory and pass that directory's path"
     )
     try:
         from huggingface_hub import snapshot_download
@@ -246,7 +257,7 @@ def _download(repo_id: str, offline: bool) -> Path:
                               f"{instructions}") from None
     try:
         return Path(snapshot_download(repo_id, local_files_only=offline,
-                                      allow_patterns=["config.json", "*.safetensors", "*.safetensors.index.json"]))
+                                      allow_patterns=[f"{subfolder}/{p}" for p in patterns] if subfolder else patterns))
     except Exception as e:  # offline, unknown repo, gated, ...: the hub raises many types
         if offline:
             raise CheckpointError(f"{repo_id!r} is no local folder and not in the local Hugging Face cache, and "
@@ -274,6 +285,7 @@ def load_pretrained(name_or_path=None, device="cpu", dtype=torch.float32, offlin
     try:
         model = build_model(read_config(path), device="meta", dtype=dtype)
     except ConfigError as e:
-        raise CheckpointError(f"{path / 'config.json'}: {e}") from None
+        raise CheckpointError(f"{config_file(path)}: {e}") from None
     load_weights(model, path)
+    log.info("loaded %s from %s", model.version, path)
     return model.to(device)

@@ -205,7 +205,7 @@ def model_input_size(prefs) -> int | None:
 
 @functools.lru_cache(maxsize=8)
 def _declared_size(folder: Path, mtime_ns: int) -> int:  # the panel redraws often: read each config once
-    return config_module.declared_target_size(folder)
+    return config_module.declared_config(folder).pipeline.target_size
 
 
 def resolved_precision(prefs) -> tuple[str | None, bool]:

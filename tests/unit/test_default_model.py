@@ -31,7 +31,7 @@ def test_cli_uses_the_default_model_and_says_so(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "small demo model" in out.stderr and "tencent/HunyuanWorld-Mirror" in out.stderr
     info = json.loads((tmp_path / "o" / "result.json").read_text())
-    assert info["options"]["model"] == "default (small demo model)"
+    assert info["model"] == {"version": "worldmirror-1.0", "source": "default (small demo model)"}
 
 
 def test_the_model_declares_its_input_size_and_reconstruct_uses_it(tmp_path):

@@ -116,6 +116,11 @@ class WorldMirror(nn.Module):
             self.gs_renderer = GaussianHead(cfg.gs_feature_dim, g.sh_degree, g.voxel_size, g.enable_prune)
 
     @property
+    def version(self) -> str:
+        """Which WorldMirror this is: "worldmirror-1.0" or "worldmirror-2.0" (``config.VERSIONS``)."""
+        return self.config.version
+
+    @property
     def _param(self) -> torch.Tensor:
         return next(self.parameters())
 
@@ -123,13 +128,17 @@ class WorldMirror(nn.Module):
         """The layers kept in fp32 in bf16 mode (see the module docstring): the camera head's
         embeddings, modulation and predictor (its 4-block trunk, 201 M of the 1.26 B parameters,
         stores bf16 weights and adds to an fp32 residual stream like the aggregator: measured, the
-        rotations move no more than with an fp32 trunk), each dense head's last (1x1) convolution,
+        rotations move no more than with an fp32 trunk), each dense head's last (1x1) convolution
+        (2.0: its whole ``output_conv2``),
         the LayerNorms that read an fp32 residual stream (``norm``/``norm1``/``norm2``; q/k norms
         act on bf16 heads), and 2.0's RoPE (its ``periods``: angles are computed in fp32)."""
         keep = []
         if hasattr(self, "cam_head"):
             keep += [m for name, m in self.cam_head.named_children() if name != "refine_net"]
-        keep += [head.scratch.output_conv2[-1] for head in self.modules() if isinstance(head, DPTHead)]
+        # 2.0 (a mask channel, thresholded by the pipeline) keeps its official fp32 islands: the whole
+        # output_conv2 (3x3 conv, ReLU, 1x1 conv) of every dense head (SPEC-WM2 §5.5).
+        last = slice(None) if self.config.enable_depth_mask else slice(-1, None)
+        keep += [m for head in self.modules() if isinstance(head, DPTHead) for m in head.scratch.output_conv2[last]]
         keep += [m for m in self.modules() if isinstance(m, NormalizedRotaryEmbedding2D)]
         return keep + [m for name, m in self.named_modules() if isinstance(m, nn.LayerNorm)
                        and name.rsplit(".", 1)[-1] in ("norm", "norm1", "norm2")]

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict
 
 import numpy as np
+import torch
 
 from ..geometry import Similarity
 from ..inputs import ViewPlan, Views, load_priors, load_views, plan_views
@@ -87,8 +88,9 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
                       "rotation_residual_deg": sim.rotation_residual_deg, "centre_residual": sim.centre_residual},
         "options": {"mode": mode, "target_size": target_size, "pose_output": pose_output,
                     "intrinsics_output": intrinsics_output, "voxel_size": voxel_size, "filters": asdict(filters),
-                    "device": str(torch_device), "dtype": precision,
-                    "model": "default (small demo model)" if model is None else str(model)},
+                    "device": str(torch_device), "dtype": precision},
+        "model": {"version": net.version, "source": "default (small demo model)" if model is None else
+                  model.__class__.__name__ if isinstance(model, torch.nn.Module) else str(model)},
         "sources": [str(s) if s is not None else None for s in views.sources],
         "notes": [note] if precision == "bf16" and (note := emulation_note(torch_device)) else [],
     }

@@ -116,7 +116,7 @@ def _build(context, recon, name: str, options: ImportOptions):
         to_scene = np.eye(4) if (options.in_scene_frame and recon.frame == "prior") else OPENCV_TO_BLENDER_WORLD
         root.matrix_world = Matrix((to_scene @ np.diag([options.scale] * 3 + [1.0])).tolist())
         root[ROOT_TAG] = json.dumps({"frame": recon.frame, "names": recon.names, "alignment": recon.info.get("alignment"),
-                                     "priors_used": recon.info.get("priors_used"), "model": recon.info.get("options", {}).get("model"),
+                                     "priors_used": recon.info.get("priors_used"), "model": recon.info.get("model"),
                                      "dtype": recon.info.get("options", {}).get("dtype"),
                                      "num_gaussians": int(len(recon.gaussian_means))},
                                     default=float)
