@@ -12,6 +12,7 @@ import wm_core
 from golden import GOLDEN, SHARED, flags_of, hf_layout, load_case, views_of
 from wm_core.heads.gaussian_head import voxel_merge
 from wm_core.layers.rope import NormalizedRotaryEmbedding2D, patch_positions
+from wm_core.reconstruction.select import GAUSSIAN_KEYS, merge_gaussians
 
 WM2 = "wm2_public"
 WM2_CASES = [c["file"] for c in json.loads((GOLDEN / WM2 / "manifest.json").read_text())["cases"]]
@@ -88,11 +89,10 @@ def test_normalized_rope_tables(file):
 
 
 def _run_with_raw_outputs(case):
-    """The forward pass plus each head's ``scratch.output_conv2`` output and the Gaussian head's raw params."""
+    """The forward pass plus each head's ``scratch.output_conv2`` output."""
     m, raw = wm2_model(), {}
     hooks = [getattr(m, name).scratch.output_conv2.register_forward_hook(
         lambda _m, _i, out, name=name: raw.setdefault(name, []).append(out)) for name in ("depth_head", "gs_head")]
-    hooks.append(m.gs_renderer.register_forward_hook(lambda mod, args, _o: raw.update(gs=mod.raw_params(args[0]))))
     try:
         with torch.no_grad():
             out = m(views_of(case), flags_of(case))
@@ -113,12 +113,10 @@ def test_wm2_outputs_match_official(file):
     assert {"out_depth_mask", "out_gs_depth_mask_logits"} <= set(dense)
     for k in dense:
         np.testing.assert_allclose(out[k[4:]].numpy(), case[k], **tol, err_msg=k)
-    B, S, _, H, W = case["in_img"].shape
-    gs_feats = raw["gs"].unflatten(0, (B, S)).permute(0, 1, 3, 4, 2).reshape(B, S * H * W, -1)
     for b, splats in enumerate(out["splats"]):  # per pixel (2.0 does not merge in the model)
-        for key in ("means", "quats", "scales", "opacities", "sh", "weights"):
-            np.testing.assert_allclose(splats[key].numpy(), case[f"out_splats_b{b}_{key}"], **tol, err_msg=key)
-        np.testing.assert_allclose(gs_feats[b].numpy(), case[f"out_splats_b{b}_gs_feats"], **tol)
+        assert set(splats) == {k.split("_", 3)[3] for k in case if k.startswith(f"out_splats_b{b}_")}
+        for key, value in splats.items():
+            np.testing.assert_allclose(value.numpy(), case[f"out_splats_b{b}_{key}"], **tol, err_msg=key)
 
 
 @pytest.mark.parametrize("file", [f for f in WM2_CASES if "prune_v0p05_b0_means" in np.load(GOLDEN / WM2 / f).files])
@@ -134,6 +132,27 @@ def test_voxel_merge_reproduces_official_prune_gs(file, voxel):
         for k in ("means", "sh", "opacities", "scales", "quats"):
             np.testing.assert_allclose(merged[k].numpy(), case[f"prune_{tag}_b{b}_{k}"], rtol=1e-4, atol=1e-4,
                                        err_msg=k)
+        b += 1
+
+
+@pytest.mark.parametrize("file", [f for f in WM2_CASES if "pipeprune_v0p05_b0_means" in np.load(GOLDEN / WM2 / f).files])
+@pytest.mark.parametrize("voxel", [0.002, 0.05])
+def test_pipeline_merge_reproduces_official_pipeline(file, voxel):
+    """reconstruct's 2.0 merge (keep_unshared) is the official pipeline's: at 0.002 no voxel is shared in
+    the stored cases and the Gaussians come back unchanged (pixel order, predicted opacities: W6)."""
+    case, tag = load_case(WM2, file), f"v{voxel:g}".replace(".", "p")
+    b = 0
+    while f"pipeprune_{tag}_b{b}_means" in case:
+        splats = {k: torch.from_numpy(case[f"out_splats_b{b}_{k}"]) for k in (*GAUSSIAN_KEYS, "weights")}
+        n = len(splats["means"])
+        merged = merge_gaussians(splats, np.ones(n, bool), voxel, lambda *_: None, keep_unshared=True)
+        merged["colors"] = merged.pop("sh")[:, 0]
+        for k in ("means", "scales", "quats", "colors", "opacities"):
+            np.testing.assert_allclose(merged[k], case[f"pipeprune_{tag}_b{b}_{k}"], rtol=1e-4, atol=1e-4, err_msg=k)
+        if voxel == 0.002:
+            np.testing.assert_array_equal(merged["opacities"], case[f"out_splats_b{b}_opacities"])
+        else:
+            assert len(merged["means"]) < n
         b += 1
 
 

@@ -101,8 +101,10 @@ class GaussianHead(nn.Module):
 
     def forward(self, gs_feat, images, gs_depth, c2w, K, merge: bool = True) -> list[dict]:
         """gs_feat [B,S,C,H,W], images [B,S,3,H,W] in [0,1], gs_depth [B,S,H,W,1], c2w [B,S,4,4], K [B,S,3,3]
-        -> one dict per batch item: merged when ``enable_prune`` and ``merge``, else per pixel with
-        the merge ``weights``."""
+        -> one dict per batch item of ``means``, ``quats`` (w, x, y, z), ``scales``, ``opacities``,
+        ``sh``: merged when ``enable_prune`` and ``merge``, else per pixel (N = S*H*W in view, row,
+        column order) with the merge ``weights``, ``residual_sh`` and the raw head output ``gs_feats``
+        (the official 2.0 per-pixel keys, SPEC-WM2 §8.1)."""
         B, S, _, H, W = images.shape
         raw = self.raw_params(gs_feat).unflatten(0, (B, S)).permute(0, 1, 3, 4, 2).reshape(B, S * H * W, -1)
         q, s, o, res, w = raw.split([4, 3, 1, 3 * self.sh_coeffs, 1], dim=-1)
@@ -121,6 +123,7 @@ class GaussianHead(nn.Module):
             if self.enable_prune and merge:
                 item = voxel_merge(weights=weights[b], voxel_size=self.voxel_size, **item)
             else:
-                item["weights"] = weights[b]
+                item.update(weights=weights[b], residual_sh=res[b].reshape(S * H * W, self.sh_coeffs, 3),
+                            gs_feats=raw[b])
             splats.append(item)
         return splats

@@ -75,12 +75,18 @@ def keep_mask(depth, points_conf, normals, options: FilterOptions, inside=None) 
     return np.stack(masks)
 
 
-def merge_gaussians(splats: dict | None, mask: np.ndarray, voxel_size: float, progress) -> dict:
+GAUSSIAN_KEYS = ("means", "scales", "quats", "opacities", "sh")
+
+
+def merge_gaussians(splats: dict | None, mask: np.ndarray, voxel_size: float, progress,
+                    keep_unshared: bool = False) -> dict:
     """The per-pixel Gaussians (torch, [S*H*W, ...] in (view, row, column) order) of the kept pixels
     ``mask`` [S, H, W], merged per voxel of ``voxel_size`` model units (0: unmerged), as numpy
     ``means``, ``scales``, ``quats`` (w, x, y, z), ``opacities``, ``sh``; empty arrays without
-    Gaussians (``splats`` None: the Gaussian branch was skipped). ``progress(stage, fraction)``
-    reports "merging"."""
+    Gaussians (``splats`` None: the Gaussian branch was skipped). The merge is 1.0's in-model one
+    (``voxel_merge``: opacity = Σw²/Σw, voxel order); ``keep_unshared`` gives 2.0's pipeline rule
+    (SPEC-WM2 §10.3, W6): when no two Gaussians share a voxel they come back unchanged, in pixel
+    order with their predicted opacities. ``progress(stage, fraction)`` reports "merging"."""
     if splats is None:
         return {"means": np.zeros((0, 3), np.float32), "scales": np.zeros((0, 3), np.float32),
                 "quats": np.zeros((0, 4), np.float32), "opacities": np.zeros(0, np.float32),
@@ -91,7 +97,9 @@ def merge_gaussians(splats: dict | None, mask: np.ndarray, voxel_size: float, pr
 
     progress("merging", 0.5)
     keep = torch.from_numpy(mask.reshape(-1))
-    kept = {k: v[keep].float().cpu() for k, v in splats.items()}
+    kept = {k: splats[k][keep].float().cpu() for k in (*GAUSSIAN_KEYS, "weights")}
     merged = voxel_merge(voxel_size=voxel_size, **kept) if voxel_size > 0 else kept
+    if keep_unshared and len(merged["means"]) == len(kept["means"]):
+        merged = kept
     progress("merging", 1.0)
-    return {k: v.numpy() for k, v in merged.items()}
+    return {k: merged[k].numpy() for k in GAUSSIAN_KEYS}
