@@ -1,11 +1,12 @@
 """Command line: ``python -m wm_core <command> ...`` or ``worldmirror <command> ...`` (``reconstruct``,
-``serve``, ``train``, ``eval``, ``bench``). The Blender extension ships only the first two."""
+``serve``, ``download``, ``train``, ``eval``, ``bench``). The Blender extension ships only the first
+three."""
 
 import importlib.util
 import sys
 
-COMMANDS = {"reconstruct": "wm_core.cli", "serve": "wm_core.serve", "train": "wm_core.training.train",
-            "eval": "wm_core.evaluation.evaluate", "bench": "wm_core.bench"}
+COMMANDS = {"reconstruct": "wm_core.cli", "serve": "wm_core.serve", "download": "wm_core.weights",
+            "train": "wm_core.training.train", "eval": "wm_core.evaluation.evaluate", "bench": "wm_core.bench"}
 
 
 def main(argv=None) -> int:
@@ -16,8 +17,8 @@ def main(argv=None) -> int:
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     module = COMMANDS[argv[0]]
     if importlib.util.find_spec(module.rpartition(".")[0] if module.count(".") > 1 else module) is None:
-        print(f"error: '{argv[0]}' is not part of this installation (the Blender extension ships reconstruct and "
-              "serve only); use a checkout or 'pip install .'", file=sys.stderr)
+        print(f"error: '{argv[0]}' is not part of this installation (the Blender extension ships reconstruct, "
+              "serve and download only); use a checkout or 'pip install .'", file=sys.stderr)
         return 2
     return importlib.import_module(module).main(argv[1:])
 

@@ -21,14 +21,15 @@ import json
 import logging
 import math
 import os
+import sys
 from pathlib import Path
 
 import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
-from .config import (DEFAULT_MODEL_DIR, ConfigError, checkpoint_folder, config_file, hub_id, parse_config,
-                     read_checkpoint_config)
+from .config import (DEFAULT_MODEL_DIR, ConfigError, checkpoint_folder, config_file, declared_config, hub_id,
+                     parse_config, read_checkpoint_config)
 from .contract import OFFICIAL_MODELS
 from .formats import InputFileError, regular_file_size
 from .layers.rope import NormalizedRotaryEmbedding2D, rope_periods
@@ -240,29 +241,89 @@ def model_folder(name_or_path, offline: bool = False) -> Path:
     return checkpoint_folder(_download(repo, offline or os.environ.get("HF_HUB_OFFLINE", "") not in ("", "0")))
 
 
+def _checkpoint_patterns(subfolder: str | None) -> list[str]:
+    """The files of a hub repository that a checkpoint needs (``allow_patterns``): its configuration and
+    safetensors, in ``subfolder`` only when the checkpoint lives there."""
+    patterns = ["config.json", "config.yaml", "*.safetensors", "*.safetensors.index.json"]
+    return [f"{subfolder}/{p}" for p in patterns] if subfolder else patterns
+
+
+def _instructions(repo_id: str, subfolder: str | None) -> str:
+    page = f"https://huggingface.co/{repo_id}" + (f"/tree/main/{subfolder}" if subfolder else "")
+    return f"put {' and '.join(CHECKPOINT_FILES)} from {page} into one directory and pass that directory's path"
+
+
 def _download(repo_id: str, offline: bool) -> Path:
     """The local snapshot of ``repo_id``: only the files a checkpoint needs (an official repository's
     checkpoint subfolder only, ``contract.OFFICIAL_MODELS``)."""
     official = next((m for m in OFFICIAL_MODELS.values() if m.hub_id == repo_id), None)
     subfolder = official.subfolder if official else None
-    patterns = ["config.json", "config.yaml", "*.safetensors", "*.safetensors.index.json"]
-    page = f"https://huggingface.co/{repo_id}" + (f"/tree/main/{subfolder}" if subfolder else "")
-    instructions = (
-        f"put {' and '.join(CHECKPOINT_FILES)} from {page} into one directory and pass that directory's path"
-    )
+    instructions = _instructions(repo_id, subfolder)
     try:
         from huggingface_hub import snapshot_download
     except ImportError:
         raise CheckpointError(f"{repo_id!r} is no local folder and huggingface_hub is not installed; "
                               f"{instructions}") from None
     try:
-        return Path(snapshot_download(repo_id, local_files_only=offline,
-                                      allow_patterns=[f"{subfolder}/{p}" for p in patterns] if subfolder else patterns))
+        return Path(snapshot_download(repo_id, local_files_only=offline, allow_patterns=_checkpoint_patterns(subfolder)))
     except Exception as e:  # offline, unknown repo, gated, ...: the hub raises many types
         if offline:
             raise CheckpointError(f"{repo_id!r} is no local folder and not in the local Hugging Face cache, and "
                                   f"downloads are off (--offline / HF_HUB_OFFLINE); {instructions}") from None
         raise CheckpointError(f"could not download {repo_id!r} ({type(e).__name__}: {e}); {instructions}") from None
+
+
+def download_official(version: str, folder) -> Path:
+    """Download the official checkpoint ``version`` (a key of ``contract.OFFICIAL_MODELS``) from the
+    Hugging Face hub (``HF_ENDPOINT``) into ``folder``: only the checkpoint's files (2.0: its
+    ``HY-WorldMirror-2.0`` subfolder only), resumed where a previous download stopped. The result is
+    checked without loading the weights (:func:`verify_checkpoint`) and must declare ``version``.
+    Returns the checkpoint folder (``folder`` or its official subfolder); CheckpointError otherwise."""
+    if version not in OFFICIAL_MODELS:
+        raise CheckpointError(f"{version!r} is not an official model; expected one of {', '.join(OFFICIAL_MODELS)}")
+    official = OFFICIAL_MODELS[version]
+    folder = Path(folder).expanduser()
+    if folder.exists() and not folder.is_dir():
+        raise CheckpointError(f"{folder}: not a folder; the checkpoint is downloaded into a folder")
+    instructions = _instructions(official.hub_id, official.subfolder)
+    try:
+        from huggingface_hub import snapshot_download
+    except ImportError:
+        raise CheckpointError(f"downloading {official.hub_id} needs huggingface_hub (pip install huggingface_hub); "
+                              f"or {instructions}") from None
+    try:
+        snapshot_download(official.hub_id, local_dir=folder, allow_patterns=_checkpoint_patterns(official.subfolder))
+    except Exception as e:  # unreachable, unknown repo, gated, disk full, ...: the hub raises many types
+        said = " ".join(str(e).split())  # one line: the hub's messages span several
+        raise CheckpointError(f"could not download {official.hub_id!r} ({type(e).__name__}: {said}); or "
+                              f"{instructions}") from None
+    resolved = checkpoint_folder(folder)
+    verify_checkpoint(resolved)
+    declared = declared_config(resolved).version
+    if declared != version:
+        raise CheckpointError(f"{config_file(resolved)}: declares {declared}, but {official.hub_id} should hold "
+                              f"{version}")
+    return resolved
+
+
+def main(argv=None) -> int:
+    """``python -m wm_core download VERSION FOLDER``: :func:`download_official`; prints the checkpoint
+    folder on the last line of stdout (the add-on's Get model weights runs it in the worker Python)."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m wm_core download",
+                                description="Download an official checkpoint (its files only) and verify it")
+    p.add_argument("version", choices=list(OFFICIAL_MODELS))
+    p.add_argument("folder", type=Path, help="where to download it (created if needed)")
+    args = p.parse_args(argv)
+    try:
+        resolved = download_official(args.version, args.folder)
+    except CheckpointError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(f"{OFFICIAL_MODELS[args.version].label} verified in:", file=sys.stderr)
+    print(resolved, flush=True)
+    return 0
 
 
 def load_pretrained(name_or_path=None, device="cpu", dtype=torch.float32, offline: bool = False) -> WorldMirror:
