@@ -56,8 +56,9 @@ class FakeHub:
         path = unquote(urlsplit(handler.path).path)
         self.requests.append((handler.command, path))
         for repo, files in self.repos.items():
-            for prefix, route in ((f"/api/models/{repo}/revision/", self._info), (f"/api/models/{repo}/tree/", self._tree),
-                                  (f"/{repo}/resolve/", self._file)):
+            routes = ((f"/api/models/{repo}/revision/", self._info), (f"/api/models/{repo}/tree/", self._tree),
+                      (f"/{repo}/resolve/", self._file))
+            for prefix, route in routes:
                 if path.startswith(prefix):
                     found = route(repo, files, path[len(prefix):].partition("/")[2])
                     if found is not None:
@@ -67,8 +68,9 @@ class FakeHub:
                    status=404, body=body)
 
     def _info(self, repo, files, rest):
-        return json.dumps({"id": repo, "modelId": repo, "sha": COMMIT, "private": False,
-                           "siblings": [{"rfilename": p} for p in files]}).encode(), {"Content-Type": "application/json"}
+        info = {"id": repo, "modelId": repo, "sha": COMMIT, "private": False,
+                "siblings": [{"rfilename": p} for p in files]}
+        return json.dumps(info).encode(), {"Content-Type": "application/json"}
 
     def _tree(self, repo, files, rest):
         entries = [{"type": "file", "path": p, "size": len(data), "oid": hashlib.sha1(data).hexdigest()}

@@ -265,7 +265,8 @@ def _download(repo_id: str, offline: bool) -> Path:
         raise CheckpointError(f"{repo_id!r} is no local folder and huggingface_hub is not installed; "
                               f"{instructions}") from None
     try:
-        return Path(snapshot_download(repo_id, local_files_only=offline, allow_patterns=_checkpoint_patterns(subfolder)))
+        return Path(snapshot_download(repo_id, local_files_only=offline,
+                                      allow_patterns=_checkpoint_patterns(subfolder)))
     except Exception as e:  # offline, unknown repo, gated, ...: the hub raises many types
         if offline:
             raise CheckpointError(f"{repo_id!r} is no local folder and not in the local Hugging Face cache, and "

@@ -56,7 +56,8 @@ def download(hub, version, folder, tmp_path):
 @pytest.mark.parametrize("version, repo, files", [
     ("worldmirror-2.0", wm2_repo, {f"{SUB}/config.json": WM2 / "config.json",
                                    f"{SUB}/model.safetensors": WM2 / "weights.safetensors"}),
-    ("worldmirror-1.0", wm1_repo, {"config.json": WM1 / "config.json", "model.safetensors": WM1 / "weights.safetensors"}),
+    ("worldmirror-1.0", wm1_repo, {"config.json": WM1 / "config.json",
+                                   "model.safetensors": WM1 / "weights.safetensors"}),
 ])
 def test_download_fetches_only_the_checkpoint_files_and_verifies_them(serve, tmp_path, version, repo, files):
     hub = serve(repo())
