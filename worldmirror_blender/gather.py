@@ -9,7 +9,7 @@ from pathlib import Path
 
 import bpy
 
-from . import compat
+from . import compat, model_info
 from .build.cameras import animated_camera_priors, camera_priors
 from .core import config as config_module
 from .core import contract, exporters, formats
@@ -191,21 +191,16 @@ def reconstruct_request(context, job: Job, out: Path, cameras_json: Path | None)
 
 
 def model_input_size(prefs) -> int | None:
-    """The input size the chosen model declares (its config.json, read without torch), which the
-    worker uses; None where it cannot be known here (a hub id, an unreadable folder)."""
-    if prefs.model_source == "HUB":
+    """The input size the chosen model declares (its configuration, read without torch:
+    ``model_info.declared``), which the worker uses; None where it cannot be known here (a hub id, an
+    unreadable folder)."""
+    folder = model_info.model_folder(prefs)
+    if folder is None:
         return None
-    folder = (Path(bpy.path.abspath(prefs.checkpoint_path)) if prefs.model_source == "CHECKPOINT"
-              else config_module.DEFAULT_MODEL_DIR)
     try:
-        return _declared_size(folder, (folder / "config.json").stat().st_mtime_ns)
+        return model_info.declared(folder).pipeline.target_size
     except (OSError, config_module.ConfigError):
         return None
-
-
-@functools.lru_cache(maxsize=8)
-def _declared_size(folder: Path, mtime_ns: int) -> int:  # the panel redraws often: read each config once
-    return config_module.declared_config(folder).pipeline.target_size
 
 
 def resolved_precision(prefs) -> tuple[str | None, bool]:

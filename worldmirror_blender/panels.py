@@ -2,7 +2,7 @@
 
 import bpy
 
-from . import compat, gather, scene_model
+from . import compat, gather, model_info, scene_model
 from .operators import _RUNNING
 from .preferences import HUB_OFFLINE_NOTE, preferences
 
@@ -46,6 +46,7 @@ class WORLDMIRROR_PT_main(_Panel, bpy.types.Panel):
             layout.label(text=gather.estimate(len(job.names), prefs), icon="TIME")
         except gather.GatherError as e:
             layout.label(text=str(e), icon="INFO")
+        layout.label(text=f"Model: {model_info.model_label(preferences(context))}", icon="OUTLINER_DATA_LIGHTPROBE")
         if preferences(context).hub_offline:
             layout.label(text=HUB_OFFLINE_NOTE, icon="ERROR")
 
@@ -78,6 +79,7 @@ class WORLDMIRROR_PT_model(_Panel, bpy.types.Panel):
             self.layout.label(text="Small demo model: use the official checkpoint for real footage", icon="INFO")
         else:
             self.layout.prop(prefs, "checkpoint_path" if prefs.model_source == "CHECKPOINT" else "hub_id")
+        self.layout.label(text=f"Version: {model_info.model_label(prefs)}")
         self.layout.prop(prefs, "device")
         self.layout.label(text=f"Runtime: {prefs.runtime_status}")
 
@@ -125,6 +127,7 @@ class WORLDMIRROR_PT_live(_Panel, bpy.types.Panel):
         root = scene_model.root_of(context.active_object)
         layout = self.layout
         layout.label(text=root.name, icon="EMPTY_ARROWS")
+        layout.label(text=f"Made with {model_info.recorded_model_label(root)}")
         for obj in root.children_recursive:
             for md in obj.modifiers:
                 if md.type == "NODES" and md.node_group and md.node_group.name.startswith("WorldMirror"):

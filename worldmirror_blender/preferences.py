@@ -4,17 +4,15 @@ from __future__ import annotations
 
 import json
 import subprocess
+import textwrap
 from pathlib import Path
 
 import bpy
 
-from . import worker
+from . import model_info, worker
 from .core import config, contract
 
 ADDON_ID = __package__.rpartition(".")[0] or __package__  # the extension module (bl_ext.<repo>.worldmirror)
-OFFICIAL_MODEL_NOTE = ("~5 GB (1.26 B parameters, safetensors). Licence: Tencent Hunyuan Community License; it "
-                       "does not apply in the European Union, the United Kingdom and South Korea. Read it at "
-                       f"https://huggingface.co/{contract.OFFICIAL_HUB_ID} before downloading.")
 HUB_OFFLINE_NOTE = ("Online Access is off (Preferences > System > Network): a Hugging Face id can only be used "
                     "from the local cache; turn it on or choose a checkpoint folder")
 
@@ -29,6 +27,25 @@ def model_choice(text: str) -> tuple[str, str]:
     if not path.is_dir():
         raise ValueError(f"no such folder: {text}" if not path.exists() else f"not a folder: {text}")
     return "CHECKPOINT", str(path.resolve())
+
+
+def official_source(model: contract.OfficialModel) -> str:
+    """Where on the hub an official checkpoint lives: its id, and its subfolder where it has one."""
+    return model.hub_id + (f"/{model.subfolder}" if model.subfolder else "")
+
+
+def download_notice(model: contract.OfficialModel, width: int = 0) -> list[str]:
+    """What Get model weights shows before any download (all from ``contract.OFFICIAL_MODELS``):
+    the model, where it comes from, its size, its licence and where to read it; lines wrapped at
+    ``width`` characters for the dialog (0: one line per item)."""
+    items = (f"{model.label}: {official_source(model)}", f"Download: {model.download_size}",
+             f"Licence: {model.licence}", f"Read the licence at {model.url} before downloading")
+    return [line for item in items for line in (textwrap.wrap(item, width) if width else [item])]
+
+
+def download_folder(model: contract.OfficialModel) -> Path:
+    """Where Get model weights puts an official repository: the extension's models folder / repo name."""
+    return user_dir("models") / model.hub_id.split("/")[1]
 
 
 def preferences(context=None) -> "WorldMirrorPreferences":
@@ -112,6 +129,7 @@ class WorldMirrorPreferences(bpy.types.AddonPreferences):
             col.label(text="A small demo model: use the official checkpoint for real footage", icon="INFO")
         else:
             col.prop(self, "checkpoint_path" if self.model_source == "CHECKPOINT" else "hub_id")
+        col.label(text=f"Version: {model_info.model_label(self)}")
         if self.hub_offline:
             col.label(text=HUB_OFFLINE_NOTE, icon="ERROR")
         row = col.row()
@@ -188,47 +206,61 @@ class WORLDMIRROR_OT_setup_runtime(bpy.types.Operator):
         return bpy.ops.worldmirror.test_runtime()
 
 
+# The official models to download (2.0 first chosen: the newer model, and half the download of 1.0).
+OFFICIAL_ITEMS = [(key, m.label, f"{official_source(m)}: {m.download_size}")
+                  for key, m in contract.OFFICIAL_MODELS.items()]
+
+
 class WORLDMIRROR_OT_get_model_weights(bpy.types.Operator):
-    """Download the official checkpoint into the extension's user folder (shows size and licence first)"""
+    """Download an official checkpoint into the extension's user folder (shows size and licence first)"""
 
     bl_idname = "worldmirror.get_model_weights"
     bl_label = "Get model weights"
 
+    model: bpy.props.EnumProperty(name="Model", items=OFFICIAL_ITEMS, default="worldmirror-2.0")
     accept_licence: bpy.props.BoolProperty(name="I have read and accept the licence terms")
 
     def invoke(self, context, event):
-        return context.window_manager.invoke_props_dialog(self, width=600)
+        return context.window_manager.invoke_props_dialog(self, width=640)
 
     def draw(self, context):
-        for line in (contract.OFFICIAL_HUB_ID, *OFFICIAL_MODEL_NOTE.split(". ")):
-            self.layout.label(text=line)
-        self.layout.prop(self, "accept_licence")
+        model = contract.OFFICIAL_MODELS[self.model]
+        layout = self.layout
+        layout.prop(self, "model", expand=True)
+        col = layout.column(align=True)
+        for line in download_notice(model, width=100):
+            col.label(text=line)
+        col.label(text=f"Into: {download_folder(model)}")
+        layout.operator("wm.url_open", text="Open the model page and licence", icon="URL").url = model.url
+        layout.prop(self, "accept_licence")
 
     def execute(self, context):
-        print("WorldMirror:", OFFICIAL_MODEL_NOTE)
+        model = contract.OFFICIAL_MODELS[self.model]
+        notice = " ".join(download_notice(model))
+        print("WorldMirror:", notice)
         if not self.accept_licence:
-            self.report({"ERROR"}, "accept the licence terms first: " + OFFICIAL_MODEL_NOTE)
+            self.report({"ERROR"}, "accept the licence terms first: " + notice)
             return {"CANCELLED"}
         if not bpy.app.online_access:
             self.report({"ERROR"}, "online access is disabled in Blender's preferences (System > Network)")
             return {"CANCELLED"}
         prefs = preferences(context)
-        target = user_dir("models") / "HunyuanWorld-Mirror"
-        code = ("import sys; from huggingface_hub import snapshot_download; import wm_core; "
-                f"p = snapshot_download({contract.OFFICIAL_HUB_ID!r}, local_dir={str(target)!r}, "
-                "allow_patterns=['config.json', '*.safetensors', '*.safetensors.index.json']); "
-                "print(wm_core.verify_checkpoint(p))")  # every tensor name and shape, without loading
         try:
             python = worker.resolve_python(prefs.worker_python)
         except worker.WorkerError as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
-        done = subprocess.run([str(python), "-c", code], capture_output=True, text=True, env=worker.worker_env())
+        # The engine downloads the checkpoint's files only and verifies every tensor name and shape
+        # without loading them (wm_core.weights.download_official); the last stdout line is its folder.
+        target = download_folder(model)
+        done = subprocess.run([str(python), "-m", "wm_core", "download", model.version, str(target)],
+                              capture_output=True, text=True, env=worker.worker_env())
         if done.returncode != 0:
             self.report({"ERROR"}, f"download failed: {(done.stderr.strip().splitlines() or ['?'])[-1]}")
             return {"CANCELLED"}
-        prefs.model_source, prefs.checkpoint_path = "CHECKPOINT", str(target)
-        self.report({"INFO"}, f"model verified and stored in {target}")
+        folder = done.stdout.strip().splitlines()[-1]
+        prefs.model_source, prefs.checkpoint_path = "CHECKPOINT", folder
+        self.report({"INFO"}, f"{model.label} verified and stored in {folder}")
         return {"FINISHED"}
 
 
