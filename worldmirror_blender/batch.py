@@ -62,8 +62,8 @@ def parse(argv):
     priors.add_argument("--priors-from-cameras", metavar="A,B,...", help="one camera per image, in image order")
     p.add_argument("--use-poses", action=argparse.BooleanOptionalAction, default=True)
     p.add_argument("--use-lenses", action=argparse.BooleanOptionalAction, default=True)
-    p.add_argument("--model", help="checkpoint folder or Hugging Face id (default: the preference, by default "
-                                   "the bundled small demo model)")
+    p.add_argument("--model", help="checkpoint folder (or a downloaded repository holding HY-WorldMirror-2.0/) or "
+                                   "Hugging Face id (default: the preference, by default the bundled small demo model)")
     p.add_argument("--export-dir", type=Path, help="also write gaussians.ply, cameras.json and a COLMAP model here")
     p.add_argument("--python-exe", default="", help="the worker Python (a Python with torch)")
     return p.parse_args(argv)
