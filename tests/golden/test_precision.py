@@ -134,9 +134,63 @@ def test_bench_compares_both_precisions_in_one_run(tmp_path, capsys):
     assert fast["depth_rel_mean_all"][0] != fast["depth_rel_mean_all"][1]  # two different input sets
     printed = capsys.readouterr().out
     bf16 = "bf16" if precision.bf16_is_native(CPU) else "bf16 (emulated)"
-    assert f"| default | 1 | 70x56 | {bf16} |" in printed and "| default | official GPU recipe" in printed
+    assert f"| default | 1.0 | 1 | 70x56 | {bf16} |" in printed and "| default | 1.0 | official GPU recipe" in printed
+    assert "vs 1.0" not in printed and "bench: 2 timed rows" in printed  # one version: no 2.0-vs-1.0 column
     assert [r["fused_linear_gelu"] for r in sorted(times, key=lambda r: r["precision"])] == \
         [precision.fused_linear_gelu_runs(), False]
+
+
+@pytest.mark.slow  # tools/test.sh --fast leaves it out
+def test_bench_times_worldmirror_2_next_to_1_in_one_run(tmp_path, capsys, tiny_model_dir):
+    """--model-version 2.0: the 2.0 model at each size and the 1.0 baseline, fp32 and bf16, one table
+    (here the tiny golden 2.0 and 1.0 models at tiny sizes stand in for the full-size ones)."""
+    from wm_core.bench import main
+
+    wm2 = golden.hf_layout(tmp_path / "wm2", "wm2_public")
+    out = tmp_path / "bench.json"
+    assert main(["--model-version", "2.0", "--model", str(wm2), "--baseline", str(tiny_model_dir), "--sizes", "98x70",
+                 "56x42", "--width", "70", "--height", "56", "--views", "2", "1", "--repeats", "1", "--skip-after", "0",
+                 "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    assert all(r["kind"] == "time" for r in rows)  # no accuracy rows by default for 2.0
+    skipped = [r for r in rows if "skipped" in r]  # --skip-after 0: every 1-view row was slower than that
+    assert sorted((r["version"], r["width"], r["precision"], r["views"]) for r in skipped) == sorted(
+        (v, w, p, 2) for v, w in (("2.0", 98), ("2.0", 56), ("1.0", 70)) for p in ("fp32", "bf16"))
+    rows = [r for r in rows if "skipped" not in r]
+    assert all(r["views"] == 1 for r in rows)
+    grid = sorted((r["version"], r["width"], r["height"], r["precision"]) for r in rows)
+    assert grid == sorted((v, w, h, p) for v, w, h in (("2.0", 98, 70), ("2.0", 56, 42), ("1.0", 70, 56))
+                          for p in ("fp32", "bf16"))
+    params = {r["version"]: r["parameters"] for r in rows}
+    assert params == {"2.0": sum(p.numel() for p in golden.model("wm2_public").parameters()),
+                      "1.0": sum(p.numel() for p in golden.model("public").parameters())}
+    assert all(r["seconds"] > 0 and r["peak_gib"] > 0 and r["estimate_gib"] > 0 and not r["cold"] for r in rows)
+    printed = capsys.readouterr().out
+    assert "bench: 12 timed rows" in printed and "(at most 24 forwards in all)" in printed
+    assert f"| {wm2} | 2.0 | 2 | 98x70 | fp32 | cpu | - | skipped (" in printed
+    assert "| model | version | views | size |" in printed and "| vs 1.0 |" in printed
+    bf16 = "bf16" if precision.bf16_is_native(CPU) else "bf16 (emulated)"
+    for version, size in (("2.0", "98x70"), ("2.0", "56x42"), ("1.0", "70x56")):
+        assert f"| {wm2 if version == '2.0' else tiny_model_dir} | {version} | 1 | {size} | {bf16} |" in printed
+    # a 1.0 checkpoint given as the 2.0 model is refused, reported in the table, and the run says it failed
+    assert main(["--model-version", "2.0", "--model", str(tiny_model_dir), "--baseline", "none", "--sizes", "56x42",
+                 "--views", "1", "--precisions", "fp32", "--repeats", "0", "--json", str(out)]) == 1
+    (row,) = json.loads(out.read_text())
+    assert "a WorldMirror 1.0 model, not 2.0" in row["failed"] and "seconds" not in row
+    assert f"| {tiny_model_dir} | 2.0 | 1 | 56x42 | fp32 | cpu | - | failed: " in capsys.readouterr().out
+
+
+def test_bench_random_full_model_takes_the_version():
+    """The full-size architectures the bench times (built on the meta device: no weights allocated)."""
+    from wm_core.bench import random_full_model
+
+    wm1, wm2 = (random_full_model(torch.float32, "meta", v) for v in ("1.0", "2.0"))
+    assert (wm1.config.version, wm2.config.version) == ("worldmirror-1.0", "worldmirror-2.0")
+    assert sum(p.numel() for p in wm2.parameters()) == 1_263_337_068
+    assert sum(p.numel() for p in wm1.parameters()) == 1_263_337_002
+    assert wm2.config.aggregator.normalized_rope and not wm1.config.aggregator.normalized_rope
+    assert wm2.config.enable_depth_mask and not wm1.config.enable_depth_mask
+    assert random_full_model(torch.bfloat16, "meta", "2.0").compute_dtype == torch.bfloat16
 
 
 def test_fused_linear_gelu_matches_linear_then_gelu():
