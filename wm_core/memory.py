@@ -20,7 +20,10 @@ GIB = 2**30
 # storage precision; bytes per pixel per view of image, dense outputs and per-pixel Gaussians; bytes
 # per pixel per view of one dense-head chunk's working set; and a fixed allowance (kernel scratch,
 # cached position embeddings). Against the bench's peaks (full model, 518x378, 1-16 views) the
-# estimate is within -5 % .. +35 % of the measured activation memory.
+# estimate is within -5 % .. +35 % of the measured activation memory. The full-size 2.0, 1 view, fp32,
+# one cold forward: 952x714 predicted 6.92 GiB (weights + activations) against a peak RSS of 7.69 GiB,
+# 518x378 5.52 against 5.95 (-10 % / -7 %; the peaks include the ~0.35 GiB of Python and torch that
+# are resident before the check, so the run itself needed 7.34 / 5.60 GiB).
 FIXED_BYTES = GIB // 4
 TOKEN_BYTES = {"fp32": 40, "bf16": 24}
 PIXEL_BYTES = {"geometry": 64, "gaussians": 300}
