@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from .contract import MAX_INPUT_SIZE, MAX_VIEWS
+from .contract import MAX_INPUT_SIZE, MAX_VIEWS, PREPROCESS_MODES
 from .outdir import OutputFolder
 from .reconstruction.result import COLMAP_POINTS, DEFAULT_FORMATS, FORMATS
 from .reconstruction.select import FilterOptions
@@ -82,11 +82,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cameras written: predicted ones aligned to the priors (default), or the prior poses")
     p.add_argument("--intrinsics-output", choices=["prior", "predicted"], default="prior",
                    help="K written when intrinsics are given: the given K (default) or the predicted one")
-    p.add_argument("--mode", choices=["crop", "pad", "resize"], default="crop",
-                   help="fit to the model size: centre crop (official default), white pad, or resize")
+    p.add_argument("--mode", choices=PREPROCESS_MODES, default=None,
+                   help="fit to the model size: centre crop, white pad, or resize (default: the model's; crop for "
+                        "1.0, resize with the aspect kept for 2.0)")
     p.add_argument("--size", type=_number(14, high=MAX_INPUT_SIZE, whole=True), default=None,
-                   help="model input size, a multiple of 14 (default: the size the model declares; 518 for the "
-                        "official model, 154 for the bundled demo model)")
+                   help="model input size, a multiple of 14 (default: the model's; 518 for 1.0, 952 on the long "
+                        "side and never above the images' for 2.0, 154 for the bundled demo model)")
     p.add_argument("--fps", type=_number(0, False), help="video input: frames per second to sample")
     p.add_argument("--max-frames", type=_number(1, whole=True), help="video input: at most this many frames, evenly spread")
     p.add_argument("--frames", type=_frame_range, metavar="START:STOP[:STEP]",
@@ -102,13 +103,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "or auto (default: bf16 where the CPU has AMX/AVX512-BF16 or the GPU supports bf16, else "
                         "fp32; elsewhere bf16 is emulated, slower than fp32 but half the weight memory)")
     d = FilterOptions()
-    p.add_argument("--conf-percentile", type=_number(0, high=99.999), default=d.confidence_percentile,
-                   help=f"drop the lowest N %% point confidences per view (default {d.confidence_percentile})")
+    p.add_argument("--conf-percentile", type=_number(0, high=99.999), default=None,
+                   help="drop the lowest N %% point confidences per view (default: the model's; 10 for 1.0, 0 for 2.0)")
     p.add_argument("--no-edge-filter", action="store_true", help="keep depth/normal edge pixels")
     p.add_argument("--depth-edge", type=_number(0, False), default=d.depth_edge_threshold,
                    help=f"relative 3x3 depth range of an edge (default {d.depth_edge_threshold})")
-    p.add_argument("--normal-edge", type=_number(0, False), default=d.normal_edge_threshold_deg,
-                   help=f"normal angle of an edge in degrees (default {d.normal_edge_threshold_deg})")
+    p.add_argument("--normal-edge", type=_number(0, False), default=None,
+                   help="normal angle of an edge in degrees (default: the model's; 5 for 1.0, 1 for 2.0)")
+    p.add_argument("--no-depth-mask", action="store_true",
+                   help="keep the pixels a 2.0 model marks invalid or sky (its depth mask; 1.0 has none)")
+    p.add_argument("--depth-mask-threshold", type=_number(0, high=0.999), default=None,
+                   help="keep pixels whose depth-mask probability exceeds this (default: the model's, 0.45)")
     p.add_argument("--min-depth", type=_number(0), default=d.min_depth, help="drop pixels nearer than this (model units)")
     p.add_argument("--voxel-size", type=_number(0), default=0.002,
                    help="Gaussian merge voxel in model units (default 0.002, official; 0 = one per pixel)")
@@ -198,7 +203,7 @@ def main(argv=None) -> int:
         from .weights import DEFAULT_MODEL_NOTE
 
         filters = FilterOptions(args.conf_percentile, not args.no_edge_filter, args.depth_edge, args.normal_edge,
-                                args.min_depth)
+                                args.min_depth, not args.no_depth_mask, args.depth_mask_threshold)
         model_path = Path(args.model) if args.model is not None and Path(args.model).exists() else None
         protect = [*args.input, args.cameras, args.depth_dir, model_path]
         with OutputFolder(args.out, args.overwrite, protect, note=progress.note) as out:
@@ -209,7 +214,7 @@ def main(argv=None) -> int:
             checks = dict(model=args.model, mode=args.mode, max_views=args.max_views, device=args.device,
                           dtype=args.dtype, gaussians=not args.no_gaussians, memory_limit_gib=args.memory_limit,
                           offline=args.offline)
-            size = preflight(plan, target_size=args.size, **checks)
+            size, checks["mode"] = preflight(plan, target_size=args.size, **checks)
             priors = load_priors(plan, cameras=args.cameras, depth=args.depth_dir, depth_scale=args.depth_scale)
             views = load_views(plan)
             recon = reconstruct(

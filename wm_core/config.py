@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from .contract import MAX_INPUT_SIZE, OFFICIAL_MODELS
+from .contract import MAX_INPUT_SIZE, OFFICIAL_MODELS, PREPROCESS_MODES
 
 # The bundled small demo model (config.json + model.safetensors + MODEL_CARD.md).
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "assets" / "default_model"
@@ -125,11 +125,22 @@ class GSRendererConfig:
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    """Inference defaults a checkpoint declares (not part of the network): ``target_size`` is the
-    model input size (pixels, a multiple of the patch size) that reconstruct uses when the caller
-    sets none; the official 1.0 model runs at 518, the bundled demo model at its training size."""
+    """Inference defaults a checkpoint declares (not part of the network), used by reconstruct where
+    the caller sets none: ``target_size`` (pixels, a multiple of the patch size: the width in
+    ``crop`` mode, the longer side otherwise), ``mode`` (``preprocess``), ``upscale`` (False: the
+    default size never exceeds the images' own, ``preprocess.capped_target``), the filters'
+    ``confidence_percentile`` and ``normal_edge_threshold_deg`` and, for models with a depth-mask
+    channel, the probability above which a pixel is kept (``depth_mask_threshold``;
+    ``reconstruction.select``). 1.0: 518, crop, upscaled, 10 %, 5 degrees; 2.0 (SPEC-WM2 §3, §10.1):
+    952, resize (aspect kept), never upscaled, no confidence filter, 1 degree, 0.45. The bundled demo
+    model runs at its training size."""
 
     target_size: int = 518
+    mode: str = "crop"
+    upscale: bool = True
+    confidence_percentile: float = 10.0
+    normal_edge_threshold_deg: float = 5.0
+    depth_mask_threshold: float = 0.45
 
 
 @dataclass(frozen=True)
@@ -216,6 +227,9 @@ WM2_PRESETS = {
     "small": {"embed_dim": 384, "gs_dim": 128, "aggregator": {"depth": 12, "num_heads": 6, "mlp_ratio": 4.0,
               "num_register_tokens": 4, "intermediate_idxs": (2, 5, 8, 11)}},
 }
+# 2.0 pipeline defaults (SPEC-WM2 §3, §10.1): 952 px on the long side, aspect kept, never upscaled; 1° edges.
+WM2_PIPELINE = {"target_size": 952, "mode": "resize", "upscale": False, "confidence_percentile": 0.0,
+                "normal_edge_threshold_deg": 1.0}
 # 2.0 constructor defaults that differ from 1.0 (model_size "large" gives the 1.0 sizes).
 _WM2_DEFAULTS = {"model_size": "large", "enable_depth_mask": True, "normalized_rope": True}
 
@@ -312,7 +326,8 @@ def _wm2_kwargs(kwargs: dict, overrides: dict) -> tuple[dict, dict]:
         kwargs.update({k: v for k, v in preset.items() if k != "aggregator"})
         aggregator.update(preset["aggregator"])
     gs_renderer = {"merge_in_model": False, **(overrides.get("gs_renderer") or {})}
-    return kwargs, {**overrides, "aggregator": aggregator, "gs_renderer": gs_renderer}
+    pipeline = {**WM2_PIPELINE, **(overrides.get("pipeline") or {})}
+    return kwargs, {**overrides, "aggregator": aggregator, "gs_renderer": gs_renderer, "pipeline": pipeline}
 
 
 def parse_config(config: Mapping[str, Any] | None) -> WorldMirrorConfig:
@@ -373,10 +388,16 @@ def validate_config(cfg: WorldMirrorConfig) -> None:
             raise ConfigError(f"img_size {cfg.img_size} must be a multiple of patch_size {cfg.patch_size}")
     elif "conv" not in pe:
         raise ConfigError(f"unknown patch_embed {pe!r}; known: {sorted(DINOV2_VARIANTS)}, 'conv', 'conv+mlp'")
-    size = cfg.pipeline.target_size
-    if not isinstance(size, int) or size <= 0 or size % cfg.patch_size:
+    pipe = cfg.pipeline
+    if pipe.target_size % cfg.patch_size:
         raise ConfigError(f"overrides.pipeline.target_size must be a positive multiple of patch_size "
-                          f"{cfg.patch_size}, got {size!r}")
+                          f"{cfg.patch_size}, got {pipe.target_size!r}")
+    if pipe.mode not in PREPROCESS_MODES:
+        raise ConfigError(f"overrides.pipeline.mode must be one of {list(PREPROCESS_MODES)}, got {pipe.mode!r}")
+    for name, low, high in (("confidence_percentile", 0, 99), ("normal_edge_threshold_deg", 1e-6, 180),
+                            ("depth_mask_threshold", 0, 0.999)):
+        if not low <= getattr(pipe, name) <= high:
+            raise ConfigError(f"overrides.pipeline.{name} must be between {low} and {high}, got {getattr(pipe, name)!r}")
     agg = cfg.aggregator
     if cfg.embed_dim % agg.num_heads:
         raise ConfigError(f"embed_dim {cfg.embed_dim} is not divisible by aggregator.num_heads {agg.num_heads}")

@@ -24,6 +24,7 @@ RESULT_SCHEMA = 1  # version of result.json / result.npz (reconstruction.Reconst
 
 MAX_VIEWS = 1024  # views of one run, whatever --max-views says: global attention is quadratic in them
 MAX_INPUT_SIZE = 4088  # pixels, the largest model input size (a multiple of 14) a run accepts
+PREPROCESS_MODES = ("crop", "pad", "resize")  # how views fit the model input size (wm_core.preprocess)
 
 
 
@@ -58,6 +59,7 @@ OFFICIAL_MODELS = {
         "European Union, the United Kingdom and South Korea: check whether this one does)"),
 }
 OFFICIAL_HUB_ID = OFFICIAL_MODELS["worldmirror-1.0"].hub_id
+DEMO_MODEL_SOURCE = "default (small demo model)"  # result.json model.source of the bundled demo model
 
 # The stages of a run in order, each with the share of the whole run it spans: (start, end).
 STAGES = {

@@ -23,9 +23,9 @@ from collections import Counter
 import cv2
 import numpy as np
 
+from .contract import PREPROCESS_MODES as MODES
 from .geometry import ViewTransform
 
-MODES = ("crop", "pad", "resize")
 PATCH = 14
 PAD_VALUE = 1.0  # white, as the official pad mode
 
@@ -53,12 +53,25 @@ def check_mode(mode: str, target: int) -> None:
         raise ValueError(f"target size {target} must be a positive multiple of {PATCH}")
 
 
+def _reference(sizes: list[tuple[int, int]]) -> tuple[int, int]:
+    """The original (width, height) that sets the processed size: the most common (ties: the first)."""
+    counts = Counter(sizes)
+    return max(sizes, key=lambda s: (counts[s], -sizes.index(s)))
+
+
+def capped_target(sizes: list[tuple[int, int]], mode: str, target: int) -> int:
+    """``target`` without upscaling: at most the side of the reference view that ``target`` sets (the
+    width in ``crop``, the longer side otherwise), floored to a multiple of 14, at least 28 (the
+    WorldMirror 2.0 rule, SPEC-WM2 §3)."""
+    width, height = _reference(sizes)
+    side = width if mode == "crop" else max(width, height)
+    return min(target, max(2 * PATCH, side // PATCH * PATCH))
+
+
 def processed_size(sizes: list[tuple[int, int]], mode: str = "crop", target: int = 518) -> tuple[int, int]:
     """The one (W, H) all views go to: that of the most common original (width, height)."""
     check_mode(mode, target)
-    counts = Counter(sizes)
-    reference = max(sizes, key=lambda s: (counts[s], -sizes.index(s)))
-    return _own_layout(*reference, mode, target)[1]
+    return _own_layout(*_reference(sizes), mode, target)[1]
 
 
 def view_transform(width: int, height: int, size: tuple[int, int], mode: str = "crop",

@@ -17,7 +17,7 @@ from .core import config, contract
 
 DEMO = " (demo)"  # the bundled small demo model is a 1.0 model trained on synthetic scenes
 HUB_UNKNOWN = "version known after the first run"
-BUNDLED_SOURCE = "default (small demo model)"  # result.json model.source of the bundled model (pipeline.py)
+BUNDLED_SOURCE = contract.DEMO_MODEL_SOURCE  # result.json model.source of the bundled model
 
 
 def version_label(version: str) -> str:

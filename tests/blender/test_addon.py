@@ -296,7 +296,8 @@ def test_bundled_demo_model_is_the_default(scene):
     finally:
         prefs.model_source = saved
     root = bpy.data.objects[scene.worldmirror.status.removeprefix("done: ")]
-    assert json.loads(root["wm_reconstruction"])["model"] == "default (small demo model)"
+    assert json.loads(root["wm_reconstruction"])["model"] == {"version": "worldmirror-1.0",
+                                                               "source": "default (small demo model)"}
 
 
 def test_gaussians_off_skips_the_gaussian_branch(scene):

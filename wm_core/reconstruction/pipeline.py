@@ -7,6 +7,7 @@ from dataclasses import asdict
 import numpy as np
 import torch
 
+from ..contract import DEMO_MODEL_SOURCE
 from ..geometry import Similarity
 from ..inputs import ViewPlan, Views, load_priors, load_views, plan_views
 from ..precision import emulation_note, precision_name
@@ -16,13 +17,13 @@ from .prepare import ModelInputs, prepare
 from .result import Reconstruction
 from .run import (DEFAULT_MAX_VIEWS, Prediction, ReconstructionError, device_and_precision, get_model, preflight,
                   resolve_device, run_model)
-from .select import FilterOptions, keep_mask, merge_gaussians
+from .select import FilterOptions, keep_mask, mask_probability, merge_gaussians
 
 
 def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None, depth=None,
                 depth_scale: float = 0.001, use_poses: bool = True, use_intrinsics: bool = True,
-                use_depth: bool = True, mode: str = "crop", target_size: int | None = None, fps: float | None = None,
-                max_frames: int | None = None, max_views: int = DEFAULT_MAX_VIEWS, device: str = "cpu",
+                use_depth: bool = True, mode: str | None = None, target_size: int | None = None,
+                fps: float | None = None, max_frames: int | None = None, max_views: int = DEFAULT_MAX_VIEWS, device: str = "cpu",
                 dtype: str = "fp32", filters: FilterOptions = FilterOptions(), voxel_size: float = 0.002,
                 pose_output: str = "aligned", intrinsics_output: str = "prior", gaussians: bool = True,
                 memory_limit_gib: float | None = None, offline: bool = False, progress=None) -> Reconstruction:
@@ -42,8 +43,11 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     Gaussian branch (empty Gaussian arrays; less memory and time). Before the forward pass the
     memory it needs is compared with what is free (or ``memory_limit_gib``): a
     ``memory.MemoryBudgetError`` names the largest view count that fits.
-    ``target_size``: the model input size; None takes the one the model declares
-    (``config.pipeline.target_size``: 518 for the official model, 154 for the demo model). ``dtype``:
+    ``target_size``, ``mode``: the model input size and how views fit it (``preprocess``); None takes
+    the model's (``config.PipelineConfig``: 1.0 518 and crop, 2.0 952 on the long side, resize, never
+    above the images' size; 154 for the demo model). ``filters``: None fields take the model's values;
+    a 2.0 model's depth mask drops invalid and sky pixels from points, meshes and Gaussians
+    (``select``), and its Gaussians merge by the 2.0 pipeline rule. ``dtype``:
     "auto", "fp32" or "bf16" (``precision.resolve``; emulated bf16 is noted in ``info["notes"]``).
     ``progress(stage, fraction)`` reports "loading", "encoding", "heads", "merging".
     """
@@ -56,7 +60,7 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     plan = inputs if isinstance(inputs, (Views, ViewPlan)) else plan_views(inputs, fps=fps, max_frames=max_frames)
     checks = dict(model=model, mode=mode, max_views=max_views, device=device, dtype=dtype, gaussians=gaussians,
                   memory_limit_gib=memory_limit_gib, offline=offline)
-    target_size = preflight(plan, target_size=target_size, **checks)
+    target_size, mode = preflight(plan, target_size=target_size, **checks)
     priors = load_priors(plan, poses=poses if use_poses else None, intrinsics=intrinsics if use_intrinsics else None,
                          depth=depth if use_depth else None, cameras=cameras, depth_scale=depth_scale)
     if not use_poses:
@@ -75,9 +79,11 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     sim, frame = fit_frame(pred.c2w, priors.c2w, model_inputs.prior_depth, depth_pred)
     c2w, K = output_cameras(sim, pred.c2w, pred.arrays["camera_intrs"], priors, model_inputs.transforms,
                             pose_output, intrinsics_output)
-    mask = keep_mask(depth_pred, pred.arrays["pts3d_conf"], pred.arrays["normals"], filters,
-                     inside=np.stack([inside_image(tf, w, h) for tf, (w, h) in zip(model_inputs.transforms, views.sizes)]))
-    merged = merge_gaussians(pred.splats, mask, voxel_size, report)
+    filters = filters.for_model(net.config.pipeline)
+    inside = np.stack([inside_image(tf, w, h) for tf, (w, h) in zip(model_inputs.transforms, views.sizes)])
+    mask = keep_mask(depth_pred, pred.arrays["pts3d_conf"], pred.arrays["normals"], filters, inside=inside,
+                     valid=mask_probability(pred.arrays))
+    merged = merge_gaussians(pred.splats, mask, voxel_size, report, keep_unshared=not net.config.gs_renderer.merge_in_model)
 
     precision = precision_name(net)  # what really ran (a given model keeps its own precision)
     info = {
@@ -89,7 +95,7 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
         "options": {"mode": mode, "target_size": target_size, "pose_output": pose_output,
                     "intrinsics_output": intrinsics_output, "voxel_size": voxel_size, "filters": asdict(filters),
                     "device": str(torch_device), "dtype": precision},
-        "model": {"version": net.version, "source": "default (small demo model)" if model is None else
+        "model": {"version": net.version, "source": DEMO_MODEL_SOURCE if model is None else
                   model.__class__.__name__ if isinstance(model, torch.nn.Module) else str(model)},
         "sources": [str(s) if s is not None else None for s in views.sources],
         "notes": [note] if precision == "bf16" and (note := emulation_note(torch_device)) else [],

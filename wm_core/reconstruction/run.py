@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..config import DEFAULT_MODEL_DIR, ConfigError, parse_config
+from ..config import DEFAULT_MODEL_DIR, ConfigError, config_file, parse_config
 from ..contract import MAX_INPUT_SIZE, MAX_VIEWS
 from ..inputs import ViewPlan
 from ..memory import GIB, check_fits, head_chunk
 from ..models.cameras import camera_params_to_matrices
 from ..precision import DTYPES, PrecisionError, precision_name, resolve as resolve_precision
-from ..preprocess import processed_size
+from ..preprocess import capped_target, processed_size
 from ..weights import CheckpointError, load_pretrained, model_folder, read_config, stored_parameters
 from .prepare import ModelInputs
 
@@ -68,13 +68,15 @@ def device_and_precision(device: str, dtype: str) -> tuple[torch.device, str]:
         raise ReconstructionError(str(e)) from None
 
 
-def preflight(views, *, model=None, target_size: int | None = None, mode: str = "crop",
+def preflight(views, *, model=None, target_size: int | None = None, mode: str | None = None,
               max_views: int = DEFAULT_MAX_VIEWS, device: str = "cpu", dtype: str = "fp32", gaussians: bool = True,
-              memory_limit_gib: float | None = None, offline: bool = False) -> int:
+              memory_limit_gib: float | None = None, offline: bool = False) -> tuple[int, str]:
     """Every check that needs no decoded pixel and no loaded weight, before either: the view count, the
     model folder and its configuration, the input size, and the memory the whole run needs (weights,
     decoded images and activations) against what is free. ``views``: a :class:`ViewPlan` (headers
-    only) or decoded :class:`Views`. Returns the input size the run will use."""
+    only) or decoded :class:`Views`. Returns the input size and the preprocessing mode the run will
+    use: those given, else the model's (``config.PipelineConfig``: 1.0 518 crop; 2.0 952 resize,
+    never above the images' own size)."""
     if not 1 <= max_views <= MAX_VIEWS:
         raise ReconstructionError(f"max_views must be between 1 and {MAX_VIEWS}, got {max_views}")
     S = len(views.names)
@@ -90,10 +92,13 @@ def preflight(views, *, model=None, target_size: int | None = None, mode: str = 
         try:
             config = parse_config(read_config(folder))
         except ConfigError as e:
-            raise CheckpointError(f"{Path(folder) / 'config.json'}: {e}") from None
+            raise CheckpointError(f"{config_file(folder)}: {e}") from None
         if _cache_key(model, torch_device, precision) not in _MODEL_CACHE:
             weights = stored_parameters(folder) * DTYPES[precision].itemsize
+    mode = config.pipeline.mode if mode is None else mode
     size = config.pipeline.target_size if target_size is None else target_size
+    if target_size is None and not config.pipeline.upscale:
+        size = capped_target(views.sizes, mode, size)
     if isinstance(size, bool) or not isinstance(size, int) or not config.patch_size <= size <= MAX_INPUT_SIZE \
             or size % config.patch_size:
         raise ReconstructionError(f"input size {size!r} must be a multiple of {config.patch_size} between "
@@ -102,7 +107,7 @@ def preflight(views, *, model=None, target_size: int | None = None, mode: str = 
     images = views.decoded_bytes if isinstance(views, ViewPlan) else 0
     limit = None if memory_limit_gib is None else int(memory_limit_gib * GIB)
     check_fits(config, precision, S, H, W, torch_device, gaussians, limit=limit, weights=weights, images=images)
-    return size
+    return size, mode
 
 
 @dataclass

@@ -1,39 +1,65 @@
 """What a reconstruction keeps: the per-pixel filters shared by points, depth meshes and Gaussians
 (numpy + OpenCV), then the voxel merge of the kept per-pixel Gaussians (torch, imported on use).
 
-Official defaults (SPEC §10.2): drop the lowest 10 % point confidences of each view; drop pixels
-that are both a depth edge (3x3 relative depth range > 0.03) and a normal edge (largest angle to
-a 3x3 neighbour, max-pooled over 3x3, > 5 degrees). The official normal-edge code transposes its
-mask window (SPEC ODDITY-A7); here the window is the same for normals and mask.
+Official defaults (SPEC §10.2, SPEC-WM2 §10.2), taken from the model (``config.PipelineConfig``):
+drop the lowest 10 % point confidences of each view (1.0; the 2.0 pipeline leaves this off and uses
+its mask instead); drop pixels that are both a depth edge (3x3 relative depth range > 0.03) and a normal edge
+(largest angle to a 3x3 neighbour, max-pooled over 3x3, > the model's angle: 5 degrees for 1.0, 1 for
+2.0). The official normal-edge code transposes its mask window (SPEC ODDITY-A7); here the window is
+the same for normals and mask. A model with a depth-mask channel (2.0) also drops invalid and sky
+pixels: those whose mask probability is at most the model's threshold (0.45).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 _KERNEL = np.ones((3, 3), np.uint8)
 _OFFSETS = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)]
+# The mask outputs in the order the official pipeline reads them (first present; logits get a sigmoid).
+MASK_KEYS = ("gs_depth_mask_logits", "gs_depth_mask", "depth_mask_logits", "depth_mask")
 
 
 @dataclass(frozen=True)
 class FilterOptions:
-    confidence_percentile: float = 10.0  # per view, of the point confidence; 0 keeps all
+    """The per-pixel filters; None takes the model's value (``config.PipelineConfig``)."""
+
+    confidence_percentile: float | None = None  # per view, of the point confidence; 0 keeps all (1.0: 10, 2.0: 0)
     edge_filter: bool = True
     depth_edge_threshold: float = 0.03  # relative 3x3 depth range
-    normal_edge_threshold_deg: float = 5.0
+    normal_edge_threshold_deg: float | None = None  # 1.0: 5 degrees, 2.0: 1 degree
     min_depth: float = 0.0  # in model units (before any scale alignment)
+    depth_mask: bool = True  # models with a mask channel (2.0): drop invalid and sky pixels
+    depth_mask_threshold: float | None = None  # keep a mask probability above this (official 0.45)
 
     def __post_init__(self):
-        if not 0 <= self.confidence_percentile < 100:  # False for NaN too
+        if self.confidence_percentile is not None and not 0 <= self.confidence_percentile < 100:  # False for NaN
             raise ValueError(f"confidence percentile must be in [0, 100), got {self.confidence_percentile}")
         for name, value, low in (("min depth", self.min_depth, 0.0), ("depth edge threshold", self.depth_edge_threshold,
                                  None), ("normal edge threshold", self.normal_edge_threshold_deg, None)):
-            if not math.isfinite(value) or (value < low if low is not None else value <= 0):
+            if value is not None and (not math.isfinite(value) or (value < low if low is not None else value <= 0)):
                 raise ValueError(f"{name} must be a finite number {'>= 0' if low is not None else '> 0'}, got {value}")
+        if self.depth_mask_threshold is not None and not 0 <= self.depth_mask_threshold < 1:
+            raise ValueError(f"depth mask threshold must be in [0, 1), got {self.depth_mask_threshold}")
+
+    def for_model(self, pipeline) -> "FilterOptions":
+        """These options with every None replaced by the model's value (a ``config.PipelineConfig``)."""
+        names = ("confidence_percentile", "normal_edge_threshold_deg", "depth_mask_threshold")
+        return replace(self, **{n: getattr(pipeline, n) for n in names if getattr(self, n) is None})
+
+
+def mask_probability(arrays: dict) -> np.ndarray | None:
+    """[S, H, W] "valid, not sky" probability from a model's mask outputs (the first of MASK_KEYS
+    present, as the official pipeline), None for a model without a mask channel."""
+    key = next((k for k in MASK_KEYS if k in arrays), None)
+    if key is None:
+        return None
+    value = arrays[key].astype(np.float64)
+    return (1 / (1 + np.exp(-value)) if key.endswith("_logits") else value).astype(np.float32)
 
 
 def depth_edges(depth: np.ndarray, valid: np.ndarray, threshold: float) -> np.ndarray:
@@ -60,9 +86,13 @@ def normal_edges(normals: np.ndarray, valid: np.ndarray, threshold_deg: float) -
     return cv2.dilate(angle, _KERNEL, borderType=cv2.BORDER_REPLICATE) > threshold_deg
 
 
-def keep_mask(depth, points_conf, normals, options: FilterOptions, inside=None) -> np.ndarray:
+def keep_mask(depth, points_conf, normals, options: FilterOptions, inside=None, valid=None) -> np.ndarray:
     """[S, H, W] bool of the pixels kept, from depth [S,H,W], point confidence [S,H,W] and
-    camera-frame normals [S,H,W,3]; ``inside`` [S,H,W] marks pixels that show the image (not padding)."""
+    camera-frame normals [S,H,W,3]; ``inside`` [S,H,W] marks pixels that show the image (not padding);
+    ``valid`` [S,H,W] is the mask probability (:func:`mask_probability`; None: no mask channel).
+    ``options`` must be resolved (:meth:`FilterOptions.for_model`). The depth mask applies last, as
+    in the official pipeline: confidence quantiles and edges see the masked pixels too (an edge
+    against the sky still drops its flying pixels)."""
     masks = []
     inside = np.ones(depth.shape, bool) if inside is None else inside
     for d, conf, nrm, m in zip(depth, points_conf, normals, inside):
@@ -72,7 +102,8 @@ def keep_mask(depth, points_conf, normals, options: FilterOptions, inside=None) 
         if options.edge_filter:
             m &= ~(depth_edges(d, m, options.depth_edge_threshold) & normal_edges(nrm, m, options.normal_edge_threshold_deg))
         masks.append(m)
-    return np.stack(masks)
+    keep = np.stack(masks)
+    return keep & (valid > options.depth_mask_threshold) if valid is not None and options.depth_mask else keep
 
 
 GAUSSIAN_KEYS = ("means", "scales", "quats", "opacities", "sh")
