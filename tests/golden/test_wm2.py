@@ -200,3 +200,31 @@ def test_rope_coordinate_options():
         torch.testing.assert_close(coords[:, 0], expect_y.repeat_interleave(4))
         torch.testing.assert_close(coords[:, 1], expect_x.repeat(2))
         assert not torch.equal(rope.train().cell_coords(2, 4, torch.float32, "cpu"), coords)
+
+
+def test_wm2_bf16_keeps_the_official_fp32_islands_and_stays_close(tmp_path):
+    """2.0 in bf16 (SPEC-WM2 §5.5 on the precision module's terms): every dense head's whole output_conv2
+    (the mask logit is thresholded), the camera predictor and embeddings and the RoPE periods stay fp32;
+    the caller's views are not converted (W9); outputs fp32 and close to the official fp32 ones."""
+    fast = wm_core.load_pretrained(hf_layout(tmp_path / "m", WM2), dtype=torch.bfloat16)
+    assert fast.visual_geometry_transformer.global_blocks[0].attn.qkv.weight.dtype == torch.bfloat16
+    for head in ("depth_head", "gs_head", "pts_head", "norm_head"):
+        assert {p.dtype for p in getattr(fast, head).scratch.output_conv2.parameters()} == {torch.float32}, head
+        assert getattr(fast, head).scratch.output_conv1.weight.dtype == torch.bfloat16, head
+    assert {p.dtype for p in fast.cam_head.param_predictor.parameters()} == {torch.float32}
+    assert {p.dtype for p in fast.cam_head.param_embed.parameters()} == {torch.float32}
+    assert fast.visual_geometry_transformer.rope.periods.dtype == torch.float32
+    case = load_case(WM2, "cases_n3_all.npz")
+    views = views_of(case)
+    before = {k: v.clone() for k, v in views.items()}
+    with torch.no_grad():
+        out = fast(views, flags_of(case))
+    for k, v in views.items():
+        assert v.dtype == before[k].dtype and torch.equal(v, before[k]), k
+    for key in ("depth", "pts3d", "normals", "camera_params", "gs_depth", "depth_mask_logits", "gs_depth_mask_logits"):
+        ref = torch.from_numpy(case[f"out_{key}"])
+        assert out[key].dtype == torch.float32
+        rel = ((out[key] - ref).norm() / ref.norm()).item()
+        assert 0 < rel < (0.05 if "logits" in key else 0.02), (key, rel)  # close, and really computed in bf16
+    agree = ((out["gs_depth_mask"] > 0.45) == torch.from_numpy(case["out_gs_depth_mask"] > 0.45)).float().mean()
+    assert agree > 0.98
