@@ -68,8 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true",
                    help="replace a previous result in --out (only on success; a folder holding anything else is refused)")
     p.add_argument("--model", default=None,
-                   help="checkpoint folder (config.json + model.safetensors) or HuggingFace id, e.g. the official "
-                        "tencent/HunyuanWorld-Mirror (default: the bundled small demo model)")
+                   help="checkpoint folder (config.json or config.yaml + model.safetensors; a downloaded 2.0 "
+                        "repository folder holding HY-WorldMirror-2.0/ too) or HuggingFace id: the official "
+                        "tencent/HunyuanWorld-Mirror (1.0) or tencent/HY-World-2.0 (2.0) (default: the bundled small "
+                        "demo model)")
     p.add_argument("--offline", action="store_true",
                    help="never download: a Hugging Face id only from the local cache (as HF_HUB_OFFLINE=1)")
     p.add_argument("--cameras", type=Path, help="cameras.json with pose and K priors per image name")
