@@ -1,5 +1,6 @@
 """Helpers for the add-on tests: the built extension, installed into this test run's user profile."""
 
+import importlib
 import os
 import subprocess
 import sys
@@ -45,6 +46,19 @@ def configure(model_dir: Path):
     prefs.worker_python = os.environ.get("WORLDMIRROR_PYTHON", "")
     prefs.device = "cpu"
     return prefs
+
+
+def installed_addon(tmp_path_factory):
+    """The built extension installed and set to the golden tiny model (a module fixture's body)."""
+    assert os.environ.get("BLENDER_USER_RESOURCES"), "run through tests/test_blender_suite.py (isolated profile)"
+    module = install(built_zip(str(tmp_path_factory.mktemp("zip"))))
+    configure(tiny_model_dir(tmp_path_factory.mktemp("model")))
+    return module
+
+
+def addon_module(name: str):
+    """A module of the installed add-on (``worldmirror_blender.<name>``)."""
+    return importlib.import_module(f"{MODULE}.worldmirror_blender.{name}")
 
 
 def scene_state():

@@ -15,7 +15,7 @@ import pytest
 from bpy_extras.object_utils import world_to_camera_view
 from mathutils import Vector
 
-from addon import MODULE, REPO, built_zip, configure, install, scene_state, tiny_model_dir
+from addon import MODULE, REPO, installed_addon, scene_state
 from worldmirror_blender.compat import NATIVE_GAUSSIAN_SPLATS
 
 EXAMPLES = REPO / "examples" / "images"
@@ -24,10 +24,7 @@ CAMERAS = json.loads((REPO / "examples" / "cameras.json").read_text())
 
 @pytest.fixture(scope="module")
 def addon(tmp_path_factory):
-    assert os.environ.get("BLENDER_USER_RESOURCES"), "run through tests/test_blender_suite.py (isolated profile)"
-    module = install(built_zip(str(tmp_path_factory.mktemp("zip"))))
-    configure(tiny_model_dir(tmp_path_factory.mktemp("model")))
-    return module
+    return installed_addon(tmp_path_factory)
 
 
 @pytest.fixture

@@ -3,7 +3,6 @@ moved and broken reconstructions, degenerate floors, tampered result folders, th
 consent, bad batch targets and a dirty checkout's zip. Each failure is one line and leaves the
 scene, the temporary folder and the user's files as they were."""
 
-import importlib
 import json
 import os
 import re
@@ -17,7 +16,7 @@ import bpy
 import numpy as np
 import pytest
 
-from addon import MODULE, REPO, built_zip, configure, install, scene_state, tiny_model_dir
+from addon import MODULE, REPO, addon_module, installed_addon, scene_state
 from wm_core.reconstruction import Reconstruction
 
 EXAMPLES = REPO / "examples" / "images"
@@ -388,15 +387,9 @@ ROWS = [
 ]
 
 
-def addon_module(name):
-    return importlib.import_module(f"{MODULE}.worldmirror_blender.{name}")
-
-
 @pytest.fixture(scope="module")
 def addon(tmp_path_factory):
-    module = install(built_zip(str(tmp_path_factory.mktemp("zip"))))
-    configure(tiny_model_dir(tmp_path_factory.mktemp("model")))
-    return module
+    return installed_addon(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,6 @@
 checkpoint in the Hugging Face layout (the repository folder and its ``HY-WorldMirror-2.0``
 subfolder), built from the tiny 2.0 golden model."""
 
-import importlib
 import json
 import os
 import shutil
@@ -14,7 +13,7 @@ import bpy
 import numpy as np
 import pytest
 
-from addon import GOLDEN, MODULE, REPO, built_zip, configure, install, tiny_model_dir
+from addon import GOLDEN, MODULE, REPO, addon_module, installed_addon, tiny_model_dir
 from fake_hub import FakeHub
 
 EXAMPLES = REPO / "examples" / "images"
@@ -22,15 +21,9 @@ WM2 = GOLDEN.parent / "wm2_public"
 SUB = "HY-WorldMirror-2.0"
 
 
-def addon_module(name):
-    return importlib.import_module(f"{MODULE}.worldmirror_blender.{name}")
-
-
 @pytest.fixture(scope="module")
 def addon(tmp_path_factory):
-    module = install(built_zip(str(tmp_path_factory.mktemp("zip"))))
-    configure(tiny_model_dir(tmp_path_factory.mktemp("model")))
-    return module
+    return installed_addon(tmp_path_factory)
 
 
 @pytest.fixture

@@ -2,7 +2,6 @@
 that keeps the model loaded; Cancel ends it, a precision change replaces it, and with the
 preference off every Reconstruct has a process of its own. The worker is closed at the end."""
 
-import os
 import sys
 import threading
 import time
@@ -10,15 +9,12 @@ import time
 import bpy
 import pytest
 
-from addon import MODULE, REPO, built_zip, configure, install, scene_state, tiny_model_dir
+from addon import MODULE, REPO, installed_addon, scene_state
 
 
 @pytest.fixture(scope="module")
 def addon(tmp_path_factory):
-    assert os.environ.get("BLENDER_USER_RESOURCES"), "run through tests/test_blender_suite.py (isolated profile)"
-    module = install(built_zip(str(tmp_path_factory.mktemp("zip"))))
-    configure(tiny_model_dir(tmp_path_factory.mktemp("model")))
-    yield module
+    yield installed_addon(tmp_path_factory)
     resident().close()
 
 

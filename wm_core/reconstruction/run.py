@@ -6,7 +6,6 @@ whose outputs come back as numpy arrays with the cameras decoded in float64.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
