@@ -1,0 +1,124 @@
+"""wm_core.solve.bundle: bundle adjustment with COLMAP's solver on a synthetic orbit with exact cameras
+and a known radial lens: from a start off by degrees (as feed-forward cameras are) to sub-pixel."""
+
+import numpy as np
+import pytest
+
+from wm_core.geometry import fit_similarity, rotation_angle_deg
+from wm_core.solve.bundle import SolveError, Tracks, bundle_adjust
+
+W, H = 640, 360
+F, K1, K2 = 500.0, -0.08, 0.01
+NOISE_PX = 0.3
+
+
+def rotation(axis, degrees):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    a = np.radians(degrees)
+    cross = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(a) * cross + (1 - np.cos(a)) * cross @ cross
+
+
+def look_at(centre):
+    z = -centre / np.linalg.norm(centre)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    c2w[:3, 3] = centre
+    return c2w
+
+
+def project(points, c2w):
+    """The RADIAL lens (k1, k2) of the truth, written out: x_d = x (1 + k1 r^2 + k2 r^4)."""
+    w2c = np.linalg.inv(c2w)
+    cam = points @ w2c[:3, :3].T + w2c[:3, 3]
+    xy = cam[:, :2] / cam[:, 2:]
+    r2 = (xy ** 2).sum(1, keepdims=True)
+    xy = xy * (1 + K1 * r2 + K2 * r2 ** 2)
+    return F * xy + [W / 2, H / 2], cam[:, 2]
+
+
+@pytest.fixture(scope="module")
+def shot():
+    """16 frames orbiting 80 degrees around 600 points, observations with 0.3 px noise."""
+    rng = np.random.default_rng(0)
+    angles = np.radians(np.linspace(-40, 40, 16))
+    c2w = np.array([look_at(np.array([6 * np.sin(a), -0.5 + 0.3 * np.cos(3 * a), -6 * np.cos(a)])) for a in angles])
+    points = rng.uniform(-2, 2, (600, 3))
+    frame, track, xy = [], [], []
+    for i, pose in enumerate(c2w):
+        p, z = project(points, pose)
+        seen = np.flatnonzero((z > 0) & (p[:, 0] > 0) & (p[:, 0] < W) & (p[:, 1] > 0) & (p[:, 1] < H))
+        frame += [i] * len(seen)
+        track += list(seen)
+        xy.append(p[seen] + rng.normal(0, NOISE_PX, (len(seen), 2)))
+    start = c2w.copy()
+    for i in range(len(c2w)):  # off by 3 degrees and 0.2 units (the orbit radius is 6)
+        start[i, :3, :3] = rotation(rng.normal(size=3), 3.0) @ c2w[i, :3, :3]
+        start[i, :3, 3] += rng.normal(0, 0.2, 3)
+    K = np.tile(np.array([[F * 1.08, 0, W / 2], [0, F * 1.08, H / 2], [0, 0, 1]]), (len(c2w), 1, 1))  # 8 % off
+    return Tracks(np.array(frame), np.array(track), np.concatenate(xy)), c2w, start, K
+
+
+def rotation_errors(solved, truth):
+    aligned = fit_similarity(solved, truth).cameras(solved)
+    return rotation_angle_deg(np.einsum("sij,skj->sik", aligned[:, :3, :3], truth[:, :3, :3]))
+
+
+def test_refines_a_start_off_by_degrees_to_the_truth(shot):
+    tracks, truth, start, K = shot
+    assert rotation_errors(start, truth).max() > 2.5
+    solve = bundle_adjust(tracks, start, K, (W, H))
+    assert solve.lens.model == "RADIAL" and solve.solved.all()
+    assert rotation_errors(solve.c2w, truth).max() < 0.1
+    assert abs(solve.lens.params["f"] / F - 1) < 0.005
+    assert abs(solve.lens.distortion["k1"] - K1) < 0.01
+    assert solve.rms_px < 1.5 * NOISE_PX * np.sqrt(2)  # at the noise level
+    assert np.all(solve.frame_rms_px < 1.0) and solve.observations.min() > 0.9 * np.bincount(tracks.frame).min()
+    # The result stays in the start's frame (a similarity maps the solve's gauge back onto it).
+    assert np.abs(solve.c2w[:, :3, 3] - start[:, :3, 3]).max() < 1.0
+
+
+def test_given_poses_stay_fixed_and_the_lens_is_solved(shot):
+    tracks, truth, _, K = shot
+    solve = bundle_adjust(tracks, truth, K, (W, H), fixed_poses=np.ones(len(truth), bool))
+    np.testing.assert_array_equal(solve.c2w, truth)
+    assert abs(solve.lens.params["f"] / F - 1) < 0.002
+    assert abs(solve.lens.distortion["k1"] - K1) < 0.01
+
+
+def test_given_intrinsics_stay_fixed(shot):
+    tracks, truth, start, _ = shot
+    K = np.tile(np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]]), (len(truth), 1, 1))
+    solve = bundle_adjust(tracks, start, K, (W, H), fixed_intrinsics=True)
+    np.testing.assert_allclose(solve.lens.K, K[0])
+    assert rotation_errors(solve.c2w, truth).max() < 0.1
+
+
+def test_wrong_matches_are_rejected(shot):
+    tracks, truth, start, K = shot
+    rng = np.random.default_rng(1)
+    xy = tracks.xy.copy()
+    wrong = rng.random(len(xy)) < 0.1
+    xy[wrong] = rng.uniform([0, 0], [W, H], (wrong.sum(), 2))
+    solve = bundle_adjust(Tracks(tracks.frame, tracks.track, xy), start, K, (W, H))
+    assert solve.observations.sum() < (~wrong).sum() * 1.01  # the wrong ones are gone
+    assert solve.rms_px < 1.5 * NOISE_PX * np.sqrt(2)
+    assert rotation_errors(solve.c2w, truth).max() < 0.15
+    assert abs(solve.lens.params["f"] / F - 1) < 0.005
+
+
+def test_unsolvable_input_is_refused_with_the_reason(shot):
+    tracks, truth, start, K = shot
+    with pytest.raises(SolveError, match="unknown lens model 'FISHEYE'"):
+        bundle_adjust(tracks, start, K, (W, H), lens="FISHEYE")
+    with pytest.raises(SolveError, match="2 or more frames"):
+        bundle_adjust(tracks, start[:1], K[:1], (W, H))
+    with pytest.raises(SolveError, match="outside 0..1"):
+        bundle_adjust(tracks, start[:2], K[:2], (W, H))
+    single = Tracks(np.array([0, 1]), np.array([0, 1]), np.zeros((2, 2)))
+    with pytest.raises(SolveError, match="no track is seen in two or more frames"):
+        bundle_adjust(single, start[:2], K[:2], (W, H))
+    with pytest.raises(SolveError, match="describe the same observations"):
+        Tracks(np.array([0, 1]), np.array([0]), np.zeros((2, 2)))

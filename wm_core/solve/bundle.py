@@ -1,0 +1,322 @@
+"""Bundle adjustment of a shot's cameras from feature tracks, with COLMAP's solver (pycolmap; Ceres
+underneath): triangulate the tracks from the starting cameras, refine poses, one shared lens and
+points under a robust (Cauchy) loss, reject the observations that still disagree, re-triangulate,
+repeat with a tighter threshold.
+
+Conventions: ``c2w`` [S, 4, 4] camera-to-world, OpenCV axes (x right, y down, z forward), in the
+caller's frame and units, in and out (the solve's own gauge is mapped back onto the starting
+cameras by a similarity, ``geometry.fit_similarity``); pixels in original-image coordinates with
+COLMAP's pixel-centre convention (``geometry``: pixel (i, j) covers [i, i+1] x [j, j+1]).
+
+Lens models (one lens for the whole shot, COLMAP's camera models): ``RADIAL`` (default: f, cx, cy,
+k1, k2 — square pixels, as every camera body a matchmove sees, and the two radial terms that cover
+the barrel / pincushion of photographic lenses; Blender's Polynomial distortion has the same k1,
+k2), ``SIMPLE_RADIAL`` (k1 only, for short or low-texture shots), ``OPENCV`` (fx, fy, k1, k2, p1,
+p2: anamorphic squeeze or decentred lenses) and ``SIMPLE_PINHOLE`` (no distortion). The principal
+point stays at the starting value unless ``refine_principal_point`` (it trades off against
+rotation on narrow lenses).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..geometry import fit_similarity
+
+LENS_MODELS = {  # COLMAP model -> parameter names, in COLMAP's order
+    "SIMPLE_PINHOLE": ("f", "cx", "cy"),
+    "SIMPLE_RADIAL": ("f", "cx", "cy", "k1"),
+    "RADIAL": ("f", "cx", "cy", "k1", "k2"),
+    "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
+}
+ROUND_THRESHOLDS_PX = (8.0, 4.0, 2.0)  # reprojection error above which an observation is dropped, per round
+MIN_TRACK_LENGTH = 2
+START_RAY_ERROR_DEG = 4.0  # angle of an inlier ray when triangulating: feed-forward cameras are off by degrees
+
+
+class SolveError(ValueError):
+    """Tracks or starting cameras that cannot be solved, with the reason."""
+
+
+@dataclass(frozen=True)
+class Tracks:
+    """Feature tracks as flat observations: ``frame`` [M] (0-based), ``track`` [M] (track id), ``xy``
+    [M, 2] float64 original-image pixels (pixel-centre convention)."""
+
+    frame: np.ndarray
+    track: np.ndarray
+    xy: np.ndarray
+
+    def __post_init__(self):
+        M = len(self.frame)
+        if len(self.track) != M or np.shape(self.xy) != (M, 2):
+            raise SolveError(f"tracks: frame [{M}], track [{len(self.track)}] and xy {list(np.shape(self.xy))} must "
+                             "describe the same observations ([M], [M], [M, 2])")
+        if M and not np.isfinite(self.xy).all():
+            raise SolveError("tracks: xy holds non-finite pixel coordinates")
+
+
+@dataclass(frozen=True)
+class Lens:
+    """A solved lens: COLMAP ``model`` and its ``params`` (names in LENS_MODELS), for ``size`` (W, H)."""
+
+    model: str
+    params: dict
+    size: tuple
+
+    @property
+    def K(self) -> np.ndarray:
+        p = self.params
+        fx, fy = (p["fx"], p["fy"]) if "fx" in p else (p["f"], p["f"])
+        return np.array([[fx, 0.0, p["cx"]], [0.0, fy, p["cy"]], [0.0, 0.0, 1.0]])
+
+    @property
+    def distortion(self) -> dict:
+        """OpenCV-named coefficients (k1, k2, p1, p2; absent ones 0)."""
+        return {k: float(self.params.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2")}
+
+
+@dataclass
+class CameraSolve:
+    """A bundle adjustment's result: ``c2w`` [S, 4, 4] (caller's frame), ``lens``, ``points`` [P, 3]
+    (caller's frame), per-frame ``rms_px`` [S] (NaN without observations) and ``observations`` [S]
+    after the last round, the overall ``rms_px``, the ``rounds`` run and how each ended (``terminations``,
+    Ceres' words: CONVERGENCE, NO_CONVERGENCE, ...)."""
+
+    c2w: np.ndarray
+    lens: Lens
+    points: np.ndarray
+    frame_rms_px: np.ndarray
+    observations: np.ndarray
+    rms_px: float
+    rounds: int
+    terminations: list
+    notes: list = field(default_factory=list)
+
+    @property
+    def solved(self) -> np.ndarray:
+        """[S] bool: frames with enough observations left to be constrained (6 or more)."""
+        return self.observations >= 6
+
+
+def _initial_params(model: str, K: np.ndarray) -> list[float]:
+    fx, fy = float(np.median(K[:, 0, 0])), float(np.median(K[:, 1, 1]))
+    cx, cy = float(np.median(K[:, 0, 2])), float(np.median(K[:, 1, 2]))
+    start = {"f": (fx + fy) / 2, "fx": fx, "fy": fy, "cx": cx, "cy": cy}
+    return [start.get(name, 0.0) for name in LENS_MODELS[model]]
+
+
+def _rigid(c2w: np.ndarray):
+    import pycolmap
+
+    return pycolmap.Rigid3d(np.linalg.inv(c2w)[:3, :4])
+
+
+def _c2w(cam_from_world) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :4] = cam_from_world.matrix()
+    return np.linalg.inv(out)
+
+
+def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[int, int], *, lens: str = "RADIAL",
+                  fixed_poses=None, fixed_intrinsics: bool = False, refine_principal_point: bool = False,
+                  thresholds_px=ROUND_THRESHOLDS_PX, loss_scale_px: float = 1.0) -> CameraSolve:
+    """Refine the cameras ``c2w`` [S, 4, 4] and intrinsics ``K`` [S, 3, 3] (their medians start the one
+    shared lens) of frames of ``size`` (W, H) from ``tracks``. ``fixed_poses`` [S] bool keeps those
+    poses as given (user priors); ``fixed_intrinsics`` keeps focal and principal point (the distortion
+    is still solved unless ``lens`` has none). One round per entry of ``thresholds_px``: triangulate
+    the tracks that have no point, bundle-adjust, drop observations farther than the threshold."""
+    import pycolmap
+
+    if lens not in LENS_MODELS:
+        raise SolveError(f"unknown lens model {lens!r}; expected one of {list(LENS_MODELS)}")
+    c2w, K = np.asarray(c2w, np.float64), np.asarray(K, np.float64)
+    S = len(c2w)
+    if c2w.shape != (S, 4, 4) or K.shape != (S, 3, 3) or S < 2:
+        raise SolveError(f"bundle adjustment needs 2 or more frames with c2w [S,4,4] and K [S,3,3], got "
+                         f"{list(c2w.shape)} and {list(K.shape)}")
+    if len(tracks.frame) and (tracks.frame.min() < 0 or tracks.frame.max() >= S):
+        raise SolveError(f"tracks name frames outside 0..{S - 1}")
+    fixed = np.zeros(S, bool) if fixed_poses is None else np.asarray(fixed_poses, bool)
+    W, H = size
+
+    rec = pycolmap.Reconstruction()
+    camera = pycolmap.Camera(model=lens, width=int(W), height=int(H), params=_initial_params(lens, K), camera_id=1)
+    rec.add_camera_with_trivial_rig(camera)
+    order = np.lexsort((tracks.track, tracks.frame))
+    frame, track, xy = tracks.frame[order], tracks.track[order], np.asarray(tracks.xy, np.float64)[order]
+    starts = np.searchsorted(frame, np.arange(S + 1))
+    for i in range(S):
+        image = pycolmap.Image(name=f"frame_{i:06d}", keypoints=xy[starts[i]:starts[i + 1]], camera_id=1,
+                               image_id=i + 1)
+        rec.add_image_with_trivial_frame(image, _rigid(c2w[i]))
+    members: dict[int, list[tuple[int, int]]] = {}  # track id -> [(frame, point2D index)]
+    for k, (f, t) in enumerate(zip(frame, track)):
+        members.setdefault(int(t), []).append((int(f), k - starts[f]))
+    members = {t: m for t, m in members.items() if len({f for f, _ in m}) == len(m) >= MIN_TRACK_LENGTH}
+    if not members:
+        raise SolveError("no track is seen in two or more frames: nothing to triangulate")
+
+    options = pycolmap.BundleAdjustmentOptions()
+    options.print_summary = False
+    options.refine_focal_length = not fixed_intrinsics
+    options.refine_principal_point = refine_principal_point and not fixed_intrinsics
+    options.refine_extra_params = lens != "SIMPLE_PINHOLE"
+    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    options.ceres.loss_function_scale = loss_scale_px
+    options.ceres.solver_options.num_threads = -1
+    options.ceres.solver_options.max_num_iterations = 500
+    triangulation = pycolmap.EstimateTriangulationOptions()
+    triangulation.ransac.max_error = np.radians(START_RAY_ERROR_DEG)
+    triangulation.min_tri_angle = np.radians(0.5)
+    point_of: dict[int, int] = {}
+    terminations = []
+    for threshold in thresholds_px:
+        _triangulate(rec, members, point_of, triangulation)
+        _complete_tracks(rec, members, point_of, threshold)
+        if rec.num_points3D() < 3:
+            raise SolveError(f"only {rec.num_points3D()} tracks triangulate from the starting cameras (too little "
+                             "parallax or too few matches)")
+        terminations.append(_adjust(rec, options, fixed))
+        _drop_outliers(rec, threshold)
+        lost = _relocalize(rec, members, point_of, fixed, threshold)
+        if lost:  # frames that had lost their tracks are placed again by PnP: one more adjustment
+            _complete_tracks(rec, members, point_of, threshold)
+            terminations.append(_adjust(rec, options, fixed))
+            _drop_outliers(rec, threshold)
+
+    solved = np.array([_c2w(rec.images[i + 1].cam_from_world()) for i in range(S)])
+    sim = fit_similarity(solved, c2w) if fixed.sum() < 2 else None
+    out_c2w = sim.cameras(solved) if sim is not None else solved
+    out_c2w[fixed] = c2w[fixed]
+    points = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
+    frame_rms, counts = _frame_errors(rec, S)
+    cam = rec.cameras[1]
+    all_errors = np.concatenate([e for e in frame_rms.values()]) if frame_rms else np.zeros(0)
+    return CameraSolve(
+        c2w=out_c2w, lens=Lens(lens, dict(zip(LENS_MODELS[lens], map(float, cam.params))), (int(W), int(H))),
+        points=sim.points(points) if sim is not None else points,
+        frame_rms_px=np.array([np.sqrt(np.mean(frame_rms[i] ** 2)) if i in frame_rms else np.nan for i in range(S)]),
+        observations=counts, rms_px=float(np.sqrt(np.mean(all_errors ** 2))) if len(all_errors) else float("nan"),
+        rounds=len(thresholds_px), terminations=terminations)
+
+
+def _adjust(rec, options, fixed: np.ndarray) -> str:
+    """One bundle adjustment of every frame (the fixed ones constant; else three points fix the gauge)."""
+    import pycolmap
+
+    config = pycolmap.BundleAdjustmentConfig()
+    for i in range(len(fixed)):
+        config.add_image(i + 1)
+        if fixed[i]:
+            config.set_constant_rig_from_world_pose(i + 1)
+    if fixed.sum() < 2:
+        config.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)
+    return pycolmap.create_default_bundle_adjuster(options, config, rec).solve().termination_type.name
+
+
+def _relocalize(rec, members: dict, point_of: dict, fixed: np.ndarray, threshold: float) -> list[int]:
+    """Frames (not fixed) that keep under half of their observations of triangulated tracks are placed
+    again by robust PnP against those points (a start far off, or a solve that pulled the frame
+    away); returns the frames moved."""
+    import pycolmap
+
+    camera, moved = rec.cameras[1], []
+    seen: dict[int, list] = {}
+    for t, obs in members.items():
+        point_id = point_of.get(t)
+        if point_id is not None and rec.exists_point3D(point_id):
+            for f, k in obs:
+                seen.setdefault(f, []).append((k, point_id))
+    estimation = pycolmap.AbsolutePoseEstimationOptions()
+    estimation.ransac.max_error = threshold
+    for f, obs in seen.items():
+        image = rec.images[f + 1]
+        attached = sum(image.points2D[k].has_point3D() for k, _ in obs)
+        if fixed[f] or len(obs) < 6 or attached >= len(obs) / 2:
+            continue
+        found = pycolmap.estimate_and_refine_absolute_pose(
+            np.array([image.points2D[k].xy for k, _ in obs]), np.array([rec.points3D[i].xyz for _, i in obs]),
+            camera, estimation)
+        if found is not None and found["num_inliers"] > attached:
+            rec.frames[image.frame_id].set_cam_from_world(image.camera_id, found["cam_from_world"])
+            moved.append(f)
+    return moved
+
+
+def _triangulate(rec, members: dict, point_of: dict, options) -> None:
+    """Triangulate every track without a 3D point from the current cameras (robustly: LO-RANSAC on
+    the rays); its inlier observations become the point's track."""
+    import pycolmap
+
+    camera = rec.cameras[1]
+    for t, obs in members.items():
+        if t in point_of and rec.exists_point3D(point_of[t]):
+            continue
+        obs = [(f, k) for f, k in obs if not rec.images[f + 1].points2D[k].has_point3D()]
+        if len(obs) < MIN_TRACK_LENGTH:
+            continue
+        points = np.array([rec.images[f + 1].points2D[k].xy for f, k in obs])
+        poses = [rec.images[f + 1].cam_from_world() for f, _ in obs]
+        found = pycolmap.estimate_triangulation(points, poses, [camera] * len(obs), options)
+        if found is None:
+            continue
+        kept = pycolmap.Track()
+        for (f, k), inlier in zip(obs, found["inliers"]):
+            if inlier:
+                kept.add_element(f + 1, k)
+        if kept.length() >= MIN_TRACK_LENGTH:
+            point_of[t] = rec.add_point3D(found["xyz"], kept, np.zeros(3, np.uint8))
+
+
+def _reprojection_error(camera, pose, xyz, xy) -> float:
+    cam = pose * xyz
+    return np.inf if cam[2] <= 0 else float(np.linalg.norm(camera.img_from_cam(cam) - xy))
+
+
+def _complete_tracks(rec, members: dict, point_of: dict, threshold: float) -> None:
+    """Attach to each triangulated track its other observations that reproject within ``threshold``
+    px of the point (those rejected while the cameras were further off)."""
+    import pycolmap
+
+    camera = rec.cameras[1]
+    for t, obs in members.items():
+        point_id = point_of.get(t)
+        if point_id is None or not rec.exists_point3D(point_id):
+            continue
+        xyz = rec.points3D[point_id].xyz
+        for f, k in obs:
+            p2 = rec.images[f + 1].points2D[k]
+            if not p2.has_point3D() and \
+                    _reprojection_error(camera, rec.images[f + 1].cam_from_world(), xyz, p2.xy) <= threshold:
+                rec.add_observation(point_id, pycolmap.TrackElement(f + 1, k))
+
+
+def _observation_errors(rec):
+    """(image id, point2D index, point3D id, reprojection error px) of every observation."""
+    camera = rec.cameras[1]
+    for image_id, image in rec.images.items():
+        pose = image.cam_from_world()
+        for k, p2 in enumerate(image.points2D):
+            if p2.has_point3D():
+                yield image_id, k, p2.point3D_id, _reprojection_error(camera, pose, rec.points3D[p2.point3D_id].xyz,
+                                                                      p2.xy)
+
+
+def _drop_outliers(rec, threshold: float) -> None:
+    for image_id, k, point_id, error in list(_observation_errors(rec)):
+        if error > threshold and rec.exists_point3D(point_id):
+            if rec.points3D[point_id].track.length() <= MIN_TRACK_LENGTH:
+                rec.delete_point3D(point_id)
+            else:
+                rec.delete_observation(image_id, k)
+
+
+def _frame_errors(rec, S: int) -> tuple[dict, np.ndarray]:
+    errors: dict[int, list] = {}
+    for image_id, _, _, error in _observation_errors(rec):
+        errors.setdefault(image_id - 1, []).append(error)
+    counts = np.array([len(errors.get(i, [])) for i in range(S)])
+    return {i: np.array(e) for i, e in errors.items()}, counts
