@@ -1,0 +1,99 @@
+"""wm_core.solve.tracks on frames of a textured plane rendered through exact homographies: the tracks
+are geometrically right, and the predicted-geometry guide keeps them when the prediction is right and
+drops them when it is wrong."""
+
+import cv2
+import numpy as np
+import pytest
+
+from wm_core.solve.tracks import build_tracks
+
+W, H = 480, 270
+K = np.array([[420.0, 0, W / 2], [0, 420.0, H / 2], [0, 0, 1]])
+PLANE_Z = 5.0
+TEXTURE = 1200  # texture pixels over 6 x 6 units of the plane z = 5
+
+
+def rotation_y(degrees):
+    a = np.radians(degrees)
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+def homography(c2w):
+    """Texture pixel (OpenCV centres) -> image pixel (OpenCV centres) through K and the camera."""
+    scale = 6.0 / TEXTURE
+    plane = np.array([[scale, 0, -3.0], [0, scale, -3.0], [0, 0, PLANE_Z], [0, 0, 1]])
+    to_opencv = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1]])  # pixel-centre convention -> OpenCV
+    return to_opencv @ K @ np.linalg.inv(c2w)[:3, :4] @ plane
+
+
+def plane_depth(c2w):
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T  # z = 1 in the camera
+    world_z = rays @ c2w[2, :3]
+    return ((PLANE_Z - c2w[2, 3]) / world_z).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def shot():
+    rng = np.random.default_rng(0)
+    noise = sum(cv2.resize(rng.uniform(0, 255, (s, s, 3)).astype(np.float32), (TEXTURE, TEXTURE),
+                           interpolation=cv2.INTER_CUBIC) for s in (40, 150, 600))
+    texture = np.clip(noise / 3, 0, 255).astype(np.uint8)
+    c2w = np.tile(np.eye(4), (5, 1, 1))
+    for i in range(5):
+        c2w[i, :3, :3] = rotation_y(-6 + 3 * i)
+        c2w[i, :3, 3] = [0.25 * i - 0.5, 0.05 * i, 0.1 * i]
+    images = [cv2.warpPerspective(texture, homography(p), (W, H), flags=cv2.INTER_LINEAR) for p in c2w]
+    return images, c2w, np.stack([plane_depth(p) for p in c2w])
+
+
+def transfer_errors(tracks, c2w):
+    """|true position of each observation's plane point - observed position|, px: every observation's
+    point is carried onto the texture and back into the frame of its track's first observation."""
+    first = {}
+    for k, t in enumerate(tracks.track):
+        first.setdefault(t, k)
+    errors = []
+    for k, t in enumerate(tracks.track):
+        a = first[t]
+        if a != k:
+            to_a = homography(c2w[tracks.frame[a]]) @ np.linalg.inv(homography(c2w[tracks.frame[k]]))
+            mapped = cv2.perspectiveTransform((tracks.xy[k] - 0.5)[None, None], to_a)[0, 0] + 0.5
+            errors.append(np.linalg.norm(mapped - tracks.xy[a]))
+    return np.array(errors)
+
+
+@pytest.fixture(scope="module")
+def plain(shot):
+    return build_tracks(shot[0], window=3, max_features=1500)
+
+
+def test_tracks_are_geometrically_right(shot, plain):
+    images, c2w, _ = shot
+    tracks = plain
+    assert len(np.unique(tracks.track)) > 300
+    assert set(np.unique(tracks.frame)) == set(range(len(images)))
+    for t in np.unique(tracks.track)[:200]:  # one keypoint per frame and track
+        frames = tracks.frame[tracks.track == t]
+        assert len(frames) == len(set(frames)) >= 2
+    errors = transfer_errors(tracks, c2w)
+    assert np.percentile(errors, 95) < 1.0 and np.median(errors) < 0.3
+
+
+def test_the_predicted_geometry_guides_the_matches(shot, plain):
+    images, c2w, depth = shot
+    Ks = np.stack([K] * len(images))
+    right = build_tracks(images, window=3, c2w=c2w, K=Ks, depth=depth, guide_px=5.0, max_features=1500)
+    wrong_c2w = c2w.copy()
+    for i in range(1, len(images)):  # camera i off by 4 i degrees: every pair disagrees by 4 degrees or more
+        wrong_c2w[i, :3, :3] = rotation_y(4.0 * i) @ c2w[i, :3, :3]
+    wrong = build_tracks(images, window=3, c2w=wrong_c2w, K=Ks, depth=depth, guide_px=5.0, max_features=1500)
+    assert len(right.frame) > 0.9 * len(plain.frame)
+    assert len(wrong.frame) < 0.1 * len(plain.frame)
+
+
+def test_frames_of_different_sizes_are_refused(shot):
+    images, _, _ = shot
+    with pytest.raises(ValueError, match="one size"):
+        build_tracks([images[0], images[1][:100]])

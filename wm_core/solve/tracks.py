@@ -1,0 +1,135 @@
+"""Feature tracks across a shot's frames (OpenCV SIFT), verified geometrically and guided by the
+predicted geometry, for :func:`wm_core.solve.bundle.bundle_adjust`.
+
+Pairs: each frame with the next ``window`` frames. A match is a mutual nearest neighbour that passes
+Lowe's ratio test, an inlier of a RANSAC fundamental matrix, and, when predicted cameras and depth
+are given, lands within ``guide_px`` of where the predicted geometry moves its keypoint (lifted
+with the predicted depth, carried into the other frame by the predicted cameras). Matches chain
+into tracks (union-find); a track that would hold two keypoints of one frame is dropped.
+
+Conventions: images [H, W, 3] RGB (float in [0, 1] or uint8), all of one size; keypoints in
+COLMAP's pixel-centre convention (``geometry``: OpenCV's keypoint (0, 0) is the centre of the first
+pixel, here (0.5, 0.5)); ``c2w`` camera-to-world OpenCV, ``K`` in the same pixel convention,
+``depth`` z-depth [S, H, W] in the units of ``c2w`` (0 or non-finite = unknown).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .bundle import Tracks
+
+RATIO = 0.8  # Lowe's ratio test
+RANSAC_PX = 2.0  # fundamental-matrix inlier distance
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    image = np.asarray(image)
+    if image.dtype != np.uint8:
+        image = np.clip(np.round(image * 255), 0, 255).astype(np.uint8)
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+
+
+def detect(images, max_features: int = 4000) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(keypoints [N, 2] pixel-centre convention, SIFT descriptors [N, 128]) of each image."""
+    sift = cv2.SIFT_create(nfeatures=max_features)
+    out = []
+    for image in images:
+        kps, desc = sift.detectAndCompute(_grey(image), None)
+        xy = np.array([k.pt for k in kps], np.float64).reshape(-1, 2) + 0.5
+        out.append((xy, desc if desc is not None else np.zeros((0, 128), np.float32)))
+    return out
+
+
+def _mutual_ratio_matches(da: np.ndarray, db: np.ndarray) -> np.ndarray:
+    """[M, 2] index pairs: mutual nearest neighbours passing the ratio test."""
+    if len(da) < 2 or len(db) < 2:
+        return np.zeros((0, 2), int)
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    forward = matcher.knnMatch(da, db, k=2)
+    backward = {m.queryIdx: m.trainIdx for m in matcher.match(db, da)}
+    pairs = [(m.queryIdx, m.trainIdx) for m, n in forward if m.distance < RATIO * n.distance
+             and backward.get(m.trainIdx) == m.queryIdx]
+    return np.array(pairs, int).reshape(-1, 2)
+
+
+def predicted_positions(xy: np.ndarray, depth: np.ndarray, K_a: np.ndarray, c2w_a: np.ndarray, K_b: np.ndarray,
+                        c2w_b: np.ndarray) -> np.ndarray:
+    """Where keypoints ``xy`` [N, 2] of frame a land in frame b under the predicted geometry (NaN where
+    the depth is unknown or the point falls behind camera b)."""
+    H, W = depth.shape
+    cols = np.clip(np.floor(xy[:, 0]).astype(int), 0, W - 1)
+    rows = np.clip(np.floor(xy[:, 1]).astype(int), 0, H - 1)
+    z = depth[rows, cols].astype(np.float64)
+    z = np.where(np.isfinite(z) & (z > 0), z, np.nan)
+    rays = np.linalg.solve(K_a, np.column_stack([xy, np.ones(len(xy))]).T).T
+    world = (rays * z[:, None]) @ c2w_a[:3, :3].T + c2w_a[:3, 3]
+    w2c = np.linalg.inv(c2w_b)
+    cam = world @ w2c[:3, :3].T + w2c[:3, 3]
+    cam[cam[:, 2] <= 0] = np.nan
+    pix = cam @ K_b.T
+    return pix[:, :2] / pix[:, 2:]
+
+
+def match_pairs(features, window: int = 5, c2w=None, K=None, depth=None, guide_px: float | None = None) -> dict:
+    """{(a, b): [M, 2] keypoint index pairs} for each frame a and the next ``window`` frames b (see
+    the module docstring); the guide applies when ``c2w``, ``K``, ``depth`` and ``guide_px`` are given."""
+    guided = guide_px is not None and c2w is not None and K is not None and depth is not None
+    matches = {}
+    for a in range(len(features)):
+        for b in range(a + 1, min(len(features), a + 1 + window)):
+            (xa, da), (xb, db) = features[a], features[b]
+            pairs = _mutual_ratio_matches(da, db)
+            if len(pairs) >= 8:
+                _, inlier = cv2.findFundamentalMat(xa[pairs[:, 0]], xb[pairs[:, 1]], cv2.FM_RANSAC, RANSAC_PX, 0.999)
+                pairs = pairs[inlier.ravel().astype(bool)] if inlier is not None else pairs[:0]
+            else:
+                pairs = pairs[:0]
+            if guided and len(pairs):
+                moved = predicted_positions(xa[pairs[:, 0]], depth[a], K[a], c2w[a], K[b], c2w[b])
+                with np.errstate(invalid="ignore"):
+                    pairs = pairs[np.linalg.norm(moved - xb[pairs[:, 1]], axis=1) <= guide_px]
+            if len(pairs):
+                matches[(a, b)] = pairs
+    return matches
+
+
+def chain_tracks(features, matches: dict) -> Tracks:
+    """Union-find over the matched keypoints; tracks with two keypoints of one frame are dropped."""
+    offsets = np.cumsum([0] + [len(x) for x, _ in features])
+    parent = np.arange(offsets[-1])
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for (a, b), pairs in matches.items():
+        for i, j in pairs:
+            ra, rb = root(offsets[a] + i), root(offsets[b] + j)
+            if ra != rb:
+                parent[rb] = ra
+    roots = np.array([root(i) for i in range(offsets[-1])], int)
+    frame = np.repeat(np.arange(len(features)), np.diff(offsets))
+    ids, size = np.unique(roots, return_counts=True)
+    keep = np.isin(roots, ids[size >= 2])
+    frames_per_track = {}
+    for r, f in zip(roots[keep], frame[keep]):
+        frames_per_track.setdefault(r, []).append(f)
+    clean = {r for r, fs in frames_per_track.items() if len(fs) == len(set(fs))}
+    keep &= np.isin(roots, list(clean))
+    xy = np.concatenate([x for x, _ in features]) if offsets[-1] else np.zeros((0, 2))
+    _, track = np.unique(roots[keep], return_inverse=True)
+    return Tracks(frame[keep], track, xy[keep])
+
+
+def build_tracks(images, window: int = 5, c2w=None, K=None, depth=None, guide_px: float | None = None,
+                 max_features: int = 4000) -> Tracks:
+    """Feature tracks of ``images`` (the module docstring); frames of different sizes are refused."""
+    sizes = {np.shape(image)[:2] for image in images}
+    if len(sizes) != 1:
+        raise ValueError(f"all frames of a shot must have one size, got {sorted(sizes)}")
+    features = detect(images, max_features)
+    return chain_tracks(features, match_pairs(features, window, c2w, K, depth, guide_px))
