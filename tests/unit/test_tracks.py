@@ -97,3 +97,24 @@ def test_frames_of_different_sizes_are_refused(shot):
     images, _, _ = shot
     with pytest.raises(ValueError, match="one size"):
         build_tracks([images[0], images[1][:100]])
+
+
+def test_solve_shot_from_cameras_off_by_degrees(shot):
+    """Guided tracks + bundle adjustment + tighter guided tracks: the plane's frames solved to a tenth
+    of a degree from predicted cameras off by 2 degrees (the lens known: a plane alone fixes it poorly)."""
+    from wm_core.geometry import fit_similarity, rotation_angle_deg
+    from wm_core.solve.shot import solve_shot
+
+    images, c2w, depth = shot
+    rng = np.random.default_rng(3)
+    start = c2w.copy()
+    for i in range(1, len(images)):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        start[i, :3, :3] = cv2.Rodrigues(axis * np.radians(2.0))[0] @ c2w[i, :3, :3]
+    Ks = np.stack([K] * len(images))
+    solve = solve_shot(images, start, Ks, depth, window=3, lens="SIMPLE_PINHOLE", fixed_intrinsics=True,
+                       max_features=1500)
+    aligned = fit_similarity(solve.c2w, c2w).cameras(solve.c2w)
+    errors = rotation_angle_deg(np.einsum("sij,skj->sik", aligned[:, :3, :3], c2w[:, :3, :3]))
+    assert errors.max() < 0.1 and solve.solved.all() and solve.rms_px < 0.5, (errors, solve.rms_px)
