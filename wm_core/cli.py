@@ -21,6 +21,8 @@ from .contract import MAX_INPUT_SIZE, MAX_VIEWS, PREPROCESS_MODES
 from .outdir import OutputFolder
 from .reconstruction.result import COLMAP_POINTS, DEFAULT_FORMATS, FORMATS
 from .reconstruction.select import FilterOptions
+from .solve.bundle import LENS_MODELS
+from .solve.shot import SolveOptions
 
 
 EPILOG = """\
@@ -119,6 +121,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-depth", type=_number(0), default=d.min_depth, help="drop pixels nearer than this (model units)")
     p.add_argument("--voxel-size", type=_number(0), default=0.002,
                    help="Gaussian merge voxel in model units (default 0.002, official; 0 = one per pixel)")
+    p.add_argument("--refine-cameras", action="store_true",
+                   help="solve the cameras and one lens by bundle adjustment of feature tracks (frames of one size; "
+                        "given poses and intrinsics stay fixed); result.json gets a solve section")
+    p.add_argument("--solve-window", type=_number(1, high=64, whole=True), default=5, metavar="N",
+                   help="--refine-cameras: match each frame with the next N frames (default 5)")
+    p.add_argument("--lens", choices=list(LENS_MODELS), default="RADIAL",
+                   help="--refine-cameras: lens model (default RADIAL: f, cx, cy, k1, k2)")
+    p.add_argument("--fixed-focal", action="store_true", help="--refine-cameras: keep the focal length as started")
     p.add_argument("--formats", nargs="*", choices=FORMATS, default=list(DEFAULT_FORMATS), metavar="FORMAT",
                    help=f"files to write besides result.npz/json: {' '.join(FORMATS)} (default: all but "
                         "colmap-text; colmap is the binary COLMAP model, colmap-text adds its .txt files; none "
@@ -215,7 +225,7 @@ def main(argv=None) -> int:
             plan = plan_views(source, fps=args.fps, max_frames=args.max_frames, frames=args.frames)
             checks = dict(model=args.model, mode=args.mode, max_views=args.max_views, device=args.device,
                           dtype=args.dtype, gaussians=not args.no_gaussians, memory_limit_gib=args.memory_limit,
-                          offline=args.offline)
+                          offline=args.offline, refine_cameras=args.refine_cameras)
             size, checks["mode"] = preflight(plan, target_size=args.size, **checks)
             priors = load_priors(plan, cameras=args.cameras, depth=args.depth_dir, depth_scale=args.depth_scale)
             views = load_views(plan)
@@ -223,7 +233,8 @@ def main(argv=None) -> int:
                 views, poses=priors.c2w, intrinsics=priors.K, depth=priors.depth,
                 use_poses=not args.no_poses, use_intrinsics=not args.no_intrinsics, target_size=size,
                 filters=filters, voxel_size=args.voxel_size, pose_output=args.pose_output,
-                intrinsics_output=args.intrinsics_output, progress=progress, **checks)
+                intrinsics_output=args.intrinsics_output, progress=progress,
+                solve_options=SolveOptions(args.solve_window, args.lens, args.fixed_focal), **checks)
             for note in recon.info["notes"]:
                 progress.note(note)
             progress("writing", 0.0)

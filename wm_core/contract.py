@@ -66,7 +66,8 @@ STAGES = {
     "loading": (0.0, 0.2),  # inputs, priors, the model
     "encoding": (0.2, 0.5),  # encoder + aggregator
     "heads": (0.5, 0.8),  # camera and dense heads (fraction = heads done)
-    "merging": (0.8, 0.9),  # filters and the Gaussian voxel merge
+    "merging": (0.8, 0.85),  # filters and the Gaussian voxel merge
+    "solving": (0.85, 0.9),  # the camera solve (refine_cameras; skipped otherwise)
     "writing": (0.9, 1.0),  # the result folder
 }
 DONE = "done"

@@ -124,6 +124,16 @@ def resample_depth(depth: np.ndarray, tf: ViewTransform, width: int, height: int
     return _place(resized, tf, 0.0)
 
 
+def depth_to_original(depth: np.ndarray, tf: ViewTransform, width: int, height: int) -> np.ndarray:
+    """A processed-grid map [H, W] -> [height, width] on the original pixels: the processed pixel
+    under each original pixel centre (nearest), 0 where it falls outside the processed frame."""
+    H, W = depth.shape
+    cols = np.floor((np.arange(width) + 0.5) * tf.sx + tf.tx).astype(int)
+    rows = np.floor((np.arange(height) + 0.5) * tf.sy + tf.ty).astype(int)
+    inside = ((rows >= 0) & (rows < H))[:, None] & ((cols >= 0) & (cols < W))[None, :]
+    return np.where(inside, depth[np.clip(rows, 0, H - 1)][:, np.clip(cols, 0, W - 1)], 0).astype(np.float32)
+
+
 def inside_image(tf: ViewTransform, width: int, height: int) -> np.ndarray:
     """[H, W] bool: processed pixels whose centre maps inside the original ``width x height`` image
     (False on padding)."""

@@ -6,46 +6,12 @@ import cv2
 import numpy as np
 import pytest
 
+from plane_shot import K, homography, plane_shot, rotation_y
 from wm_core.solve.tracks import build_tracks
-
-W, H = 480, 270
-K = np.array([[420.0, 0, W / 2], [0, 420.0, H / 2], [0, 0, 1]])
-PLANE_Z = 5.0
-TEXTURE = 1200  # texture pixels over 6 x 6 units of the plane z = 5
-
-
-def rotation_y(degrees):
-    a = np.radians(degrees)
-    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
-
-
-def homography(c2w):
-    """Texture pixel (OpenCV centres) -> image pixel (OpenCV centres) through K and the camera."""
-    scale = 6.0 / TEXTURE
-    plane = np.array([[scale, 0, -3.0], [0, scale, -3.0], [0, 0, PLANE_Z], [0, 0, 1]])
-    to_opencv = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1]])  # pixel-centre convention -> OpenCV
-    return to_opencv @ K @ np.linalg.inv(c2w)[:3, :4] @ plane
-
-
-def plane_depth(c2w):
-    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T  # z = 1 in the camera
-    world_z = rays @ c2w[2, :3]
-    return ((PLANE_Z - c2w[2, 3]) / world_z).astype(np.float32)
-
 
 @pytest.fixture(scope="module")
 def shot():
-    rng = np.random.default_rng(0)
-    noise = sum(cv2.resize(rng.uniform(0, 255, (s, s, 3)).astype(np.float32), (TEXTURE, TEXTURE),
-                           interpolation=cv2.INTER_CUBIC) for s in (40, 150, 600))
-    texture = np.clip(noise / 3, 0, 255).astype(np.uint8)
-    c2w = np.tile(np.eye(4), (5, 1, 1))
-    for i in range(5):
-        c2w[i, :3, :3] = rotation_y(-6 + 3 * i)
-        c2w[i, :3, 3] = [0.25 * i - 0.5, 0.05 * i, 0.1 * i]
-    images = [cv2.warpPerspective(texture, homography(p), (W, H), flags=cv2.INTER_LINEAR) for p in c2w]
-    return images, c2w, np.stack([plane_depth(p) for p in c2w])
+    return plane_shot()
 
 
 def transfer_errors(tracks, c2w):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import asdict
 
+import cv2
 import numpy as np
 import torch
 
@@ -11,7 +12,9 @@ from ..contract import DEMO_MODEL_SOURCE
 from ..geometry import Similarity
 from ..inputs import ViewPlan, Views, load_priors, load_views, plan_views
 from ..precision import emulation_note, precision_name
-from ..preprocess import inside_image
+from ..preprocess import depth_to_original, inside_image
+from ..solve.bundle import SolveError
+from ..solve.shot import SolveOptions, solve_report, solve_shot
 from .frame import fit_frame, output_cameras
 from .prepare import ModelInputs, prepare
 from .result import Reconstruction
@@ -26,7 +29,8 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
                 fps: float | None = None, max_frames: int | None = None, max_views: int = DEFAULT_MAX_VIEWS, device: str = "cpu",
                 dtype: str = "fp32", filters: FilterOptions = FilterOptions(), voxel_size: float = 0.002,
                 pose_output: str = "aligned", intrinsics_output: str = "prior", gaussians: bool = True,
-                memory_limit_gib: float | None = None, offline: bool = False, progress=None) -> Reconstruction:
+                memory_limit_gib: float | None = None, offline: bool = False, refine_cameras: bool = False,
+                solve_options: SolveOptions | None = None, progress=None) -> Reconstruction:
     """Reconstruct a scene (see the package docstring).
 
     ``inputs``: folder, image paths, a video, arrays, or what ``inputs.plan_views`` / ``load_views``
@@ -49,8 +53,15 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     a 2.0 model's depth mask drops invalid and sky pixels from points, meshes and Gaussians
     (``select``), and its Gaussians merge by the 2.0 pipeline rule. ``dtype``:
     "auto", "fp32" or "bf16" (``precision.resolve``; emulated bf16 is noted in ``info["notes"]``).
-    ``progress(stage, fraction)`` reports "loading", "encoding", "heads", "merging".
+    ``refine_cameras``: solve the cameras and one shared lens from feature tracks by bundle
+    adjustment (``wm_core.solve``; ``solve_options``: window, lens model, fixed focal), starting
+    from the output cameras; given poses and intrinsics stay fixed; frames must share one size. The
+    cameras and K become the solve's, points and depth stay the network's; ``info["solve"]`` holds
+    the lens, its distortion and the per-frame errors (a solve that fails keeps the feed-forward
+    cameras, with the reason there and in ``info["notes"]``).
+    ``progress(stage, fraction)`` reports "loading", "encoding", "heads", "merging", "solving".
     """
+    solve_options = solve_options or SolveOptions()  # unknown options first, before the inputs
     if pose_output not in ("aligned", "prior") or intrinsics_output not in ("prior", "predicted"):
         raise ReconstructionError(f"pose_output must be aligned|prior and intrinsics_output prior|predicted, "
                                   f"got {pose_output!r}, {intrinsics_output!r}")
@@ -59,7 +70,7 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     report("loading", 0.0)
     plan = inputs if isinstance(inputs, (Views, ViewPlan)) else plan_views(inputs, fps=fps, max_frames=max_frames)
     checks = dict(model=model, mode=mode, max_views=max_views, device=device, dtype=dtype, gaussians=gaussians,
-                  memory_limit_gib=memory_limit_gib, offline=offline)
+                  memory_limit_gib=memory_limit_gib, offline=offline, refine_cameras=refine_cameras)
     target_size, mode = preflight(plan, target_size=target_size, **checks)
     priors = load_priors(plan, poses=poses if use_poses else None, intrinsics=intrinsics if use_intrinsics else None,
                          depth=depth if use_depth else None, cameras=cameras, depth_scale=depth_scale)
@@ -85,6 +96,10 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
                      valid=mask_probability(pred.arrays))
     merged = merge_gaussians(pred.splats, mask, voxel_size, report, keep_unshared=not net.config.gs_renderer.merge_in_model)
 
+    solve, notes = None, []
+    if refine_cameras:
+        c2w, K, solve, notes = _refine_cameras(views, model_inputs, depth_pred * sim.scale, c2w, K, priors,
+                                               solve_options, report)
     precision = precision_name(net)  # what really ran (a given model keeps its own precision)
     info = {
         "frame": frame,
@@ -98,9 +113,38 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
         "model": {"version": net.version, "source": DEMO_MODEL_SOURCE if model is None else
                   model.__class__.__name__ if isinstance(model, torch.nn.Module) else str(model)},
         "sources": [str(s) if s is not None else None for s in views.sources],
-        "notes": [note] if precision == "bf16" and (note := emulation_note(torch_device)) else [],
+        "notes": ([note] if precision == "bf16" and (note := emulation_note(torch_device)) else []) + notes,
     }
+    if solve is not None:
+        info["solve"] = solve
     return _result(views, model_inputs, pred, sim, c2w, K, mask, merged, info)
+
+
+def _refine_cameras(views: Views, model_inputs: ModelInputs, depth: np.ndarray, c2w: np.ndarray, K: np.ndarray,
+                    priors, options: SolveOptions, report) -> tuple:
+    """(c2w, K, solve report, notes) after the camera solve of the output cameras; given poses and
+    intrinsics are the start and stay fixed. ``depth`` [S, H, W]: the predicted z-depth on the
+    processed grid in the result frame; a depth prior guides the matches instead where given."""
+    report("solving", 0.0)
+    (width, height), S = views.sizes[0], len(views.names)
+    start_c2w = c2w if priors.c2w is None else priors.c2w
+    start_K = K if priors.K is None else priors.K
+    if priors.depth is not None:
+        original_depth = np.stack([cv2.resize(np.asarray(d, np.float32), (width, height),
+                                              interpolation=cv2.INTER_NEAREST_EXACT) for d in priors.depth])
+    else:
+        original_depth = np.stack([depth_to_original(d, tf, width, height)
+                                   for d, tf in zip(depth, model_inputs.transforms)])
+    try:
+        solve = solve_shot([np.round(im * 255).astype(np.uint8) for im in views.images], start_c2w, start_K,
+                           original_depth, window=options.window, lens=options.lens,
+                           fixed_poses=np.full(S, priors.c2w is not None),
+                           fixed_intrinsics=options.fixed_focal or priors.K is not None)
+    except SolveError as e:
+        report("solving", 1.0)
+        return c2w, K, {"error": str(e)}, [f"camera solve failed ({e}); the cameras are the feed-forward ones"]
+    report("solving", 1.0)
+    return solve.c2w, np.repeat(solve.lens.K[None], S, axis=0), solve_report(solve, options), []
 
 
 def _result(views: Views, model_inputs: ModelInputs, pred: Prediction, sim: Similarity, c2w: np.ndarray,

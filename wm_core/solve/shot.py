@@ -8,13 +8,42 @@ the solved cameras come back in that frame (``bundle.bundle_adjust``).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from .bundle import CameraSolve, bundle_adjust
+from .bundle import LENS_MODELS, CameraSolve, SolveError, bundle_adjust
 from .tracks import chain_tracks, detect, match_pairs
 
 FIRST_GUIDE = 0.05  # of the image diagonal: feed-forward cameras are off by degrees
 SECOND_GUIDE_PX = 4.0  # once the cameras are solved
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """The matchmover's knobs: frames matched with the next ``window`` frames, the ``lens`` model
+    (``bundle.LENS_MODELS``), ``fixed_focal`` (keep the focal and principal point as started)."""
+
+    window: int = 5
+    lens: str = "RADIAL"
+    fixed_focal: bool = False
+
+    def __post_init__(self):
+        if isinstance(self.window, bool) or not isinstance(self.window, int) or not 1 <= self.window <= 64:
+            raise SolveError(f"solve window must be a whole number of frames in 1..64, got {self.window!r}")
+        if self.lens not in LENS_MODELS:
+            raise SolveError(f"unknown lens model {self.lens!r}; expected one of {list(LENS_MODELS)}")
+
+
+def solve_report(solve: CameraSolve, options: SolveOptions) -> dict:
+    """The JSON-ready ``solve`` section of result.json."""
+    worst = np.argsort(np.nan_to_num(solve.frame_rms_px, nan=np.inf))[::-1][:5]
+    return {"lens": {"model": solve.lens.model, **solve.lens.params, "size": list(solve.lens.size)},
+            "distortion": solve.lens.distortion, "rms_px": solve.rms_px,
+            "frame_rms_px": [None if not np.isfinite(e) else float(e) for e in solve.frame_rms_px],
+            "observations": solve.observations.tolist(), "frames_solved": int(solve.solved.sum()),
+            "worst_frames": worst.tolist(), "rounds": solve.rounds, "terminations": solve.terminations,
+            "window": options.window, "fixed_focal": options.fixed_focal, "notes": solve.notes}
 
 
 def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, window: int = 5, lens: str = "RADIAL",
