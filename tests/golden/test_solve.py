@@ -29,7 +29,12 @@ def model(tiny_model_dir):
     return wm_core.load_pretrained(tiny_model_dir)
 
 
-def test_given_priors_stay_and_the_solve_is_reported(model, shot):
+def test_given_priors_stay_and_the_solve_is_reported(model, shot, tmp_path):
+    import pycolmap
+
+    from wm_core.exporters import read_cameras_json
+    from wm_core.reconstruction.result import write_outputs
+
     images, c2w, depth = shot
     Ks = np.stack([K] * len(images))
     r = reconstruct(images, model=model, poses=c2w, intrinsics=Ks, depth=list(depth), pose_output="prior",
@@ -42,6 +47,12 @@ def test_given_priors_stay_and_the_solve_is_reported(model, shot):
     assert solve["lens"]["model"] == "SIMPLE_RADIAL" and abs(solve["distortion"]["k1"]) < 0.01  # no distortion
     assert solve["lens"]["f"] == K[0, 0] and solve["lens"]["size"] == [480, 270]  # fixed: intrinsics were given
     assert len(solve["worst_frames"]) == min(5, len(images))
+    # The solved lens travels with the cameras: cameras.json and OPENCV COLMAP cameras.
+    files = write_outputs(r, tmp_path, ["cameras", "colmap"], original_images=images)
+    assert r.distortion == solve["distortion"] and r.distortion["k2"] == 0.0  # SIMPLE_RADIAL: k1 only
+    assert all(v["distortion"] == r.distortion for v in read_cameras_json(tmp_path / files["cameras"])["views"].values())
+    camera = pycolmap.Reconstruction(str(tmp_path / "colmap" / "sparse" / "0")).cameras[1]
+    assert camera.model == pycolmap.CameraModelId.OPENCV and camera.params[4] == r.distortion["k1"]
 
 
 def test_a_solve_that_cannot_run_keeps_the_feed_forward_cameras(model):

@@ -679,3 +679,31 @@ def test_write_outputs_colmap_budget_and_full_points_ply(tmp_path):
     for pid, pt in rec.points3D.items():  # point3D_id = row of points.ply + 1
         np.testing.assert_array_equal(pt.xyz, [ply["x"][pid - 1], ply["y"][pid - 1], ply["z"][pid - 1]])
     assert sum(len(img.points2D) for img in rec.images.values()) == 100
+
+
+def test_a_solved_distortion_goes_into_cameras_json_and_opencv_colmap_cameras(tmp_path, scene):
+    import pycolmap
+
+    lens = {"k1": -0.08, "k2": 0.011, "p1": 0.0005, "p2": -0.0002}
+    path = tmp_path / "cameras.json"
+    write_cameras_json(path, scene["names"], scene["sizes"], scene["K"], scene["c2w"], "prior", distortion=lens)
+    assert all(v["distortion"] == lens for v in read_cameras_json(path)["views"].values())
+    for sub in ("bin", "text"):
+        d = tmp_path / sub
+        write_colmap(d, **scene, distortion=lens, text=sub == "text")
+        if sub == "text":
+            for name in ("cameras.bin", "images.bin", "points3D.bin"):
+                (d / name).unlink()  # read the text files alone
+        rec = pycolmap.Reconstruction(str(d))
+        for i in range(3):
+            cam = rec.cameras[i + 1]
+            assert cam.model == pycolmap.CameraModelId.OPENCV
+            k = scene["K"][i]
+            np.testing.assert_array_equal(cam.params, [k[0, 0], k[1, 1], k[0, 2], k[1, 2], *lens.values()])
+    doc = json.loads(path.read_text())
+    doc["views"][0]["distortion"] = {"k1": "0.1", "k2": 0, "p1": 0, "p2": 0}
+    path.write_text(json.dumps(doc))
+    with pytest.raises(CamerasFileError, match="distortion must be"):
+        read_cameras_json(path)
+    with pytest.raises(ValueError, match="distortion coefficients must be finite"):
+        write_colmap(tmp_path / "nan", **scene, distortion={**lens, "k2": float("nan")})

@@ -2,7 +2,10 @@
 
 ``{"schema": 1, "frame": <name of the world frame>, "views": [{"name": <image file name>,
 "width": W, "height": H, "K": 3x3, "c2w": 4x4}, ...]}``; K in pixels (COLMAP's pixel convention,
-pixel (i, j) covers [i, i+1] x [j, j+1]); c2w camera-to-world with OpenCV camera axes.
+pixel (i, j) covers [i, i+1] x [j, j+1]); c2w camera-to-world with OpenCV camera axes. A view may
+carry ``"distortion": {"k1", "k2", "p1", "p2"}`` (OpenCV's coefficients on normalised coordinates,
+a solved lens: ``wm_core.solve``); read back, it is returned with the view (as a prior only the
+pinhole K is used).
 """
 
 import json
@@ -52,6 +55,16 @@ def checked_cameras(where, names, sizes, K, c2w):
     return names, K, c2w
 
 
+DISTORTION_KEYS = ("k1", "k2", "p1", "p2")
+
+
+def _checked_distortion(where, distortion) -> dict:
+    if not isinstance(distortion, dict) or set(distortion) != set(DISTORTION_KEYS) or not all(
+            type(distortion[k]) in (int, float) and np.isfinite(distortion[k]) for k in DISTORTION_KEYS):
+        raise CamerasFileError(f"{where}: distortion must be {{k1, k2, p1, p2}} of finite numbers, got {distortion!r}")
+    return {k: float(distortion[k]) for k in DISTORTION_KEYS}
+
+
 def check_names(where, names):
     """Image names: non-empty strings without control characters, no duplicates."""
     seen = set()
@@ -63,9 +76,10 @@ def check_names(where, names):
         seen.add(name)
 
 
-def write_cameras_json(path, names, sizes, K, c2w, frame):
+def write_cameras_json(path, names, sizes, K, c2w, frame, distortion: dict | None = None):
     """Write cameras.json: names [S] str, sizes [S] (width, height) of the original images,
-    K [S,3,3], c2w [S,4,4], frame = the world frame's name. Checked as read_cameras_json does."""
+    K [S,3,3], c2w [S,4,4], frame = the world frame's name, ``distortion`` {k1, k2, p1, p2} of every
+    view (None: pinhole). Checked as read_cameras_json does."""
     path = Path(path)
     names, K, c2w = checked_cameras(path, names, sizes, K, c2w)
     if not isinstance(frame, str) or not frame:
@@ -76,6 +90,8 @@ def write_cameras_json(path, names, sizes, K, c2w, frame):
         check_view(f"{path}: view {name!r}", w, h, k, m)
         views.append({"name": name, "width": int(w), "height": int(h),
                       "K": k.tolist(), "c2w": m.tolist()})
+        if distortion is not None:
+            views[-1]["distortion"] = _checked_distortion(f"{path}: view {name!r}", distortion)
     text = json.dumps({"schema": SCHEMA, "frame": frame, "views": views}, indent=1)
     with atomic_open(path) as f:
         f.write((text + "\n").encode("utf-8"))
@@ -130,4 +146,6 @@ def read_cameras_json(path):
             mats[key] = m.astype(np.float64)
         check_view(where, v["width"], v["height"], mats["K"], mats["c2w"])
         views[v["name"]] = {"width": v["width"], "height": v["height"], **mats}
+        if "distortion" in v:
+            views[v["name"]]["distortion"] = _checked_distortion(where, v["distortion"])
     return {"frame": doc["frame"], "views": views}

@@ -2,7 +2,8 @@
 in binary (``.bin``) and, when asked, text (``.txt``) side by side, describing the same model.
 
 One PINHOLE camera per image (fx fy cx cy at the original resolution; COLMAP's pixel convention is
-ours, so cx, cy are copied unchanged), camera_id = image_id = index + 1, image poses
+ours, so cx, cy are copied unchanged), or an OPENCV one (fx fy cx cy k1 k2 p1 p2) when a solved
+lens distortion is given (``wm_core.solve``), camera_id = image_id = index + 1, image poses
 world-to-camera (qw qx qy qz, tx ty tz). Input point i gets point3D_id i + 1 (also when the model
 keeps a subset), its colour, ERROR = 0 (not measured) and one track element: the pixel it came
 from, stored as a 2-D point of its image (POINTS2D in point order). No rigs/frames files: COLMAP
@@ -21,10 +22,17 @@ from . import atomic_open, checked_array
 from .cameras_json import check_names, check_view, checked_cameras
 
 PINHOLE = 1  # COLMAP camera model id (4 params: fx fy cx cy)
+OPENCV = 4  # (8 params: fx fy cx cy k1 k2 p1 p2)
+DISTORTION = ("k1", "k2", "p1", "p2")  # OpenCV's coefficients on normalised coordinates, COLMAP's order
 SEED = 0  # of the random subset kept under a point budget
 
-_CAMERA = np.dtype([("camera_id", "<u4"), ("model_id", "<i4"), ("width", "<u8"),
-                    ("height", "<u8"), ("params", "<f8", (4,))])
+
+
+def _camera_dtype(num_params: int) -> np.dtype:
+    return np.dtype([("camera_id", "<u4"), ("model_id", "<i4"), ("width", "<u8"), ("height", "<u8"),
+                     ("params", "<f8", (num_params,))])
+
+
 _IMAGE = np.dtype([("image_id", "<u4"), ("qvec", "<f8", (4,)), ("tvec", "<f8", (3,)),
                    ("camera_id", "<u4")])
 _POINT2D = np.dtype([("xy", "<f8", (2,)), ("point3D_id", "<u8")])
@@ -77,14 +85,15 @@ def projected_tracks(points_xyz, image_index, sizes, K, c2w):
 
 
 def write_colmap(model_dir, names, sizes, K, c2w, points_xyz, points_rgb, tracks, *,
-                 max_points=0, text=True):
+                 max_points=0, text=True, distortion: dict | None = None):
     """Write the model into ``model_dir`` (created if needed; e.g. ``<out>/colmap/sparse/0``).
 
     names [S] image file names (no whitespace: COLMAP's text format splits on spaces), sizes [S]
     (width, height) of the original images, K [S,3,3] without skew, c2w [S,4,4]; points_xyz
     [N,3], points_rgb [N,3] uint8, tracks = (image_index [N] int, x [N], y [N]) = the pixel of
     the original image each point came from. ``max_points``: keep at most this many points (a
-    seeded random subset, see ``decimate``; 0 = all); ``text``: also write the ``.txt`` files.
+    seeded random subset, see ``decimate``; 0 = all); ``text``: also write the ``.txt`` files;
+    ``distortion``: {k1, k2, p1, p2} of every camera (OPENCV cameras; None: PINHOLE).
     """
     model_dir = Path(model_dir)
     names, K, c2w = checked_cameras(model_dir, names, sizes, K, c2w)
@@ -134,10 +143,16 @@ def write_colmap(model_dir, names, sizes, K, c2w, points_xyz, points_rgb, tracks
     t_w2c = -np.einsum("sij,sj->si", R_w2c, c2w[:, :3, 3])
     qvec = rotmat_to_quat_wxyz(R_w2c)
     params = np.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], 1)
+    model = "PINHOLE"
+    if distortion is not None:
+        coefficients = np.array([float(distortion[k]) for k in DISTORTION])
+        if not np.isfinite(coefficients).all():
+            raise ValueError(f"{model_dir}: distortion coefficients must be finite, got {distortion}")
+        params, model = np.concatenate([params, np.tile(coefficients, (s, 1))], 1), "OPENCV"
 
-    cams = np.zeros(s, _CAMERA)
+    cams = np.zeros(s, _camera_dtype(params.shape[1]))
     cams["camera_id"] = np.arange(1, s + 1)
-    cams["model_id"] = PINHOLE
+    cams["model_id"] = OPENCV if model == "OPENCV" else PINHOLE
     cams["width"], cams["height"] = np.array(sizes, np.int64).reshape(s, 2).T
     cams["params"] = params
     imgs = np.zeros(s, _IMAGE)
@@ -160,20 +175,20 @@ def write_colmap(model_dir, names, sizes, K, c2w, points_xyz, points_rgb, tracks
         "points3D.bin": [_u64(m), pts3d],
     }
     if text:
-        files |= _text_files(names, sizes, params, qvec, t_w2c, p2d, counts, starts, pts3d)
+        files |= _text_files(names, sizes, model, params, qvec, t_w2c, p2d, counts, starts, pts3d)
     for file_name, chunks in files.items():  # everything is packed before the first write
         with atomic_open(model_dir / file_name) as f:
             for chunk in chunks:
                 f.write(chunk)
 
 
-def _text_files(names, sizes, params, qvec, t_w2c, p2d, counts, starts, pts3d):
+def _text_files(names, sizes, model, params, qvec, t_w2c, p2d, counts, starts, pts3d):
     """{file name: [bytes]} of cameras.txt, images.txt and points3D.txt for the packed model
     (values as Python's shortest round-trip repr, so the text holds the binary's numbers)."""
     s, m = len(names), len(pts3d)
     cam_txt = ["# Camera list with one line of data per camera:\n",
                "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n", f"# Number of cameras: {s}\n"]
-    cam_txt += [_line([i + 1, "PINHOLE", w, h, *p]) for i, ((w, h), p)
+    cam_txt += [_line([i + 1, model, w, h, *p]) for i, ((w, h), p)
                 in enumerate(zip(sizes, params.tolist()))]
     img_txt = ["# Image list with two lines of data per image:\n",
                "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n",

@@ -22,7 +22,7 @@ Result folder (``formats`` picks the optional parts; ``result.npz``/``result.jso
 | ``points.ply`` | kept points: x y z, red green blue (uint8), confidence, nx ny nz (world normals) |
 | ``gaussians.ply`` | standard 3DGS layout (opacity as a logit, log scales, rot = w x y z) |
 | ``cameras.json`` | schema 1: per image name, width, height, K (original pixels), c2w (OpenCV) |
-| ``colmap/sparse/0/*.bin`` + ``colmap/images/`` | COLMAP model (PINHOLE per image, at most ``colmap_points`` points) and its images |
+| ``colmap/sparse/0/*.bin`` + ``colmap/images/`` | COLMAP model (PINHOLE per image, OPENCV with a solved distortion; at most ``colmap_points`` points) and its images |
 | ``colmap/sparse/0/*.txt`` | ``colmap-text`` only (not a default): the same model as COLMAP text files |
 | ``depth/<stem>.npy``, ``depth/<stem>.png`` | z-depth float32, and 16-bit PNG (metres per unit in result.json) |
 | ``normals/<stem>.png`` | camera-frame normals as (n + 1) / 2 * 255 |
@@ -119,6 +119,15 @@ class Reconstruction:
     @property
     def frame(self) -> str:
         return self.info.get("frame", "first_camera")
+
+    @property
+    def distortion(self) -> dict | None:
+        """The solved lens distortion {k1, k2, p1, p2} (OpenCV's, on normalised coordinates; one lens for
+        every view) when the camera solve ran with a distorting lens model, else None (pinhole)."""
+        solve = self.info.get("solve") or {}
+        if "distortion" not in solve or solve.get("lens", {}).get("model") == "SIMPLE_PINHOLE":
+            return None
+        return solve["distortion"]
 
     def masked_points(self):
         """Kept points of all views: (xyz [N, 3], rgb uint8 [N, 3], confidence [N], world normals [N, 3],
@@ -224,7 +233,8 @@ def write_outputs(recon: Reconstruction, directory: Path, formats=DEFAULT_FORMAT
                             recon.gaussian_quats, recon.gaussian_opacities, recon.gaussian_sh_dc)
         files["gaussians"] = "gaussians.ply"
     if "cameras" in formats:
-        write_cameras_json(directory / "cameras.json", recon.names, sizes, recon.K, recon.c2w, recon.frame)
+        write_cameras_json(directory / "cameras.json", recon.names, sizes, recon.K, recon.c2w, recon.frame,
+                           recon.distortion)
         files["cameras"] = "cameras.json"
     stems = output_stems(recon.names)
     if "colmap" in formats or "colmap-text" in formats:
@@ -243,7 +253,7 @@ def write_outputs(recon: Reconstruction, directory: Path, formats=DEFAULT_FORMAT
         x = (col + 0.5 - tf[:, 2]) / tf[:, 0]
         y = (row + 0.5 - tf[:, 3]) / tf[:, 1]
         write_colmap(directory / "colmap" / "sparse" / "0", colmap_names, sizes, recon.K, recon.c2w, xyz, rgb,
-                     (view, x, y), max_points=colmap_points, text="colmap-text" in formats)
+                     (view, x, y), max_points=colmap_points, text="colmap-text" in formats, distortion=recon.distortion)
         files["colmap"] = "colmap"
     if "depth" in formats:
         (directory / "depth").mkdir(exist_ok=True)
