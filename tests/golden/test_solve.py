@@ -84,4 +84,5 @@ def test_cli_refine_cameras_with_the_demo_model(shot, tmp_path):
     solve = json.loads((out / "result.json").read_text())["solve"]
     assert solve["lens"]["model"] == "SIMPLE_PINHOLE" and solve["window"] == 2 and not solve["fixed_focal"]
     assert solve["frames_solved"] >= 2 and solve["rms_px"] < 1.0
+    assert solve["frames_solved"] == 3 or "keep their starting cameras" in done.stderr  # an unsolved frame is named
     assert abs(solve["lens"]["f"] / K[0, 0] - 1) < 0.05  # the demo model's start, solved to a few per cent

@@ -144,7 +144,10 @@ def _refine_cameras(views: Views, model_inputs: ModelInputs, depth: np.ndarray, 
         report("solving", 1.0)
         return c2w, K, {"error": str(e)}, [f"camera solve failed ({e}); the cameras are the feed-forward ones"]
     report("solving", 1.0)
-    return solve.c2w, np.repeat(solve.lens.K[None], S, axis=0), solve_report(solve, options), []
+    unsolved = [views.names[i] for i in np.flatnonzero(~solve.solved)]
+    notes = [f"camera solve: {len(unsolved)} frame(s) kept too few tracks and keep their starting cameras: "
+             f"{', '.join(unsolved[:5])}" + (" ..." if len(unsolved) > 5 else "")] if unsolved else []
+    return solve.c2w, np.repeat(solve.lens.K[None], S, axis=0), solve_report(solve, options), notes
 
 
 def _result(views: Views, model_inputs: ModelInputs, pred: Prediction, sim: Similarity, c2w: np.ndarray,
