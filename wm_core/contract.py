@@ -99,7 +99,8 @@ class Request:
 
     ``model``: a checkpoint folder or Hugging Face id (None: the bundled demo model). ``frames``: for one
     video input, the 0-based frame indices as a range. ``formats``: files besides result.npz/json
-    (None: the CLI's default set; [] writes only the result files).
+    (None: the CLI's default set; [] writes only the result files). ``refine_cameras``: the camera solve
+    (``--refine-cameras``; ``lens`` and ``solve_window``, None for the CLI's defaults, go with it only).
     """
 
     inputs: list
@@ -118,6 +119,9 @@ class Request:
     frames: range | None = None
     gaussians: bool = True
     formats: list | None = None
+    refine_cameras: bool = False
+    lens: str | None = None
+    solve_window: int | None = None
     extra: list = field(default_factory=list)  # further CLI options, as given
 
     def arguments(self) -> list[str]:
@@ -145,4 +149,10 @@ class Request:
             args.append("--no-gaussians")
         if self.frames is not None:
             args += ["--frames", f"{self.frames.start}:{self.frames.stop}:{self.frames.step}"]
+        if self.refine_cameras:
+            args.append("--refine-cameras")
+            if self.lens is not None:
+                args += ["--lens", self.lens]
+            if self.solve_window is not None:
+                args += ["--solve-window", str(self.solve_window)]
         return args + list(map(str, self.extra))
