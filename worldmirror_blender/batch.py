@@ -3,7 +3,7 @@
     blender -b [scene.blend] --python <extension dir>/worldmirror_blender/batch.py -- \\
         --input DIR_OR_VIDEO --out result.blend [--priors-from-camera NAME | --priors-from-cameras A,B,...] \\
         [--use-poses/--no-use-poses] [--use-lenses/--no-use-lenses] [--model PATH_OR_HUB_ID] \\
-        [--export-dir DIR] [--python-exe PYTHON]
+        [--refine-cameras [--lens MODEL] [--solve-window N]] [--export-dir DIR] [--python-exe PYTHON]
 
 --priors-from-camera takes one (animated) camera of the opened file over the frame range, one scene
 frame per input frame (from the scene's start frame); --priors-from-cameras takes one camera per
@@ -12,7 +12,9 @@ switched off. The add-on is enabled by this script. The worker Python comes from
 then the add-on preference, then $WORLDMIRROR_PYTHON. --model is a Hugging Face id only when it
 is unmistakably one (``owner/name`` that is no local path); anything else is a local folder. --out
 and --export-dir are checked before the job (a new or empty export folder, outside the input), and
-appear only once everything is written. The opened .blend and the inputs are never written.
+appear only once everything is written. --refine-cameras solves the cameras and one lens by bundle
+adjustment after the model (frames of one size; the root records the solve). The opened .blend and
+the inputs are never written.
 Exit code 0 on success, 1 with one line on stderr otherwise.
 """
 
@@ -31,6 +33,7 @@ import addon_utils
 import bpy
 
 EXTENSION_DIR = Path(__file__).resolve().parents[1]
+LENS_MODELS = ("RADIAL", "SIMPLE_RADIAL", "OPENCV", "SIMPLE_PINHOLE")  # the Lens model setting's choices
 
 
 def enable_addon():
@@ -64,6 +67,11 @@ def parse(argv):
     p.add_argument("--use-lenses", action=argparse.BooleanOptionalAction, default=True)
     p.add_argument("--model", help="checkpoint folder (or a downloaded repository holding HY-WorldMirror-2.0/) or "
                                    "Hugging Face id (default: the preference, by default the bundled small demo model)")
+    p.add_argument("--refine-cameras", action="store_true",
+                   help="solve the cameras and one lens by bundle adjustment (frames of one size)")
+    p.add_argument("--lens", choices=LENS_MODELS, default="RADIAL", help="--refine-cameras: the lens model")
+    p.add_argument("--solve-window", type=int, default=5, metavar="N",
+                   help="--refine-cameras: match each frame with the next N frames (1 to 64)")
     p.add_argument("--export-dir", type=Path, help="also write gaussians.ply, cameras.json and a COLMAP model here")
     p.add_argument("--python-exe", default="", help="the worker Python (a Python with torch)")
     return p.parse_args(argv)
@@ -144,6 +152,8 @@ def main(argv) -> int:
     args = parse(argv)
     if not args.input.exists():
         raise ValueError(f"--input {args.input}: no such file or folder")
+    if not 1 <= args.solve_window <= 64:
+        raise ValueError(f"--solve-window {args.solve_window}: expected 1 to 64 frames")
     check_targets(args)
     addon = enable_addon()
     model = addon.preferences.model_choice(args.model) if args.model else None
@@ -159,6 +169,7 @@ def main(argv) -> int:
     s.source = "FOLDER" if args.input.is_dir() else "VIDEO"
     s.folder, s.video = (str(args.input.resolve()), "") if args.input.is_dir() else ("", str(args.input.resolve()))
     s.use_poses, s.use_lenses = args.use_poses, args.use_lenses
+    s.refine_cameras, s.solve_lens, s.solve_window = args.refine_cameras, args.lens, args.solve_window
     cameras = ""
     if args.priors_from_camera:
         s.camera_priors, cameras = "SCENE_CAMERA", args.priors_from_camera

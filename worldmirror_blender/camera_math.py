@@ -10,6 +10,15 @@ AUTO with W*pixel_aspect_x >= H*pixel_aspect_y; else height. It spans the sensor
 sensor_height for VERTICAL and sensor_width otherwise (also for a vertical AUTO fit). With
 ycor = pixel_aspect_y / pixel_aspect_x and the fitted length in x pixels F = W or ycor*H:
 fx = lens*F/sensor, fy = fx/ycor, cx = W/2 - shift_x*F, cy = H/2 + shift_y*F/ycor.
+
+A Movie Clip's tracking camera (libmv, Blender's solver) works in frame pixels with y up from the
+bottom edge, pixel (i, j) covering [i, i+1] x [j, j+1]: its optical centre is (cx, H - cy). Its one
+focal length is fx, and ``pixel_aspect`` = fy / fx (libmv scales y by 1 / pixel_aspect). Its
+Polynomial and Brown distortion act, like COLMAP's / OpenCV's, on coordinates normalised by the
+focal length in pixels, radial terms alike (Polynomial k1, k2, k3 = RADIAL k1, k2 and 0). Brown's
+tangential terms are libmv's: x_d += P1 (r^2 + 2 x^2) + 2 P2 x y, y_d += P2 (r^2 + 2 y^2) + 2 P1 x y,
+in that y-up frame, so OpenCV's (p1, p2) are Brown P1 = p2, P2 = -p1 (the compositor's Movie
+Distortion node moves a point accordingly, tests/blender/test_camera_solve.py).
 """
 
 import numpy as np
@@ -77,3 +86,25 @@ def camera_settings_from_K(K, width, height, sensor_width=36.0):
         "pixel_aspect_x": pixel_aspect_x,
         "pixel_aspect_y": pixel_aspect_y,
     }
+
+
+def tracking_camera_from_solve(solve: dict) -> dict:
+    """A Movie Clip tracking camera's settings (``MovieTrackingCamera`` property names) for the
+    solved lens of a result's ``solve`` section (see the module docstring): focal_length_pixels,
+    pixel_aspect, principal_point_pixels, distortion_model and its coefficients (the others of the
+    model zero). ValueError for a solve that did not run or an unknown lens model."""
+    if "error" in solve:
+        raise ValueError(f"the camera solve did not run ({solve['error']})")
+    lens, distortion = solve["lens"], solve["distortion"]
+    width, height = lens["size"]
+    fx, fy = (lens["fx"], lens["fy"]) if "fx" in lens else (lens["f"], lens["f"])
+    settings = {"focal_length_pixels": float(fx), "pixel_aspect": float(fy / fx),
+                "principal_point_pixels": (float(lens["cx"]), float(height - lens["cy"]))}
+    if lens["model"] in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+        return {**settings, "distortion_model": "POLYNOMIAL", "k1": float(distortion["k1"]),
+                "k2": float(distortion["k2"]), "k3": 0.0}
+    if lens["model"] == "OPENCV":
+        return {**settings, "distortion_model": "BROWN", "brown_k1": float(distortion["k1"]),
+                "brown_k2": float(distortion["k2"]), "brown_k3": 0.0, "brown_k4": 0.0,
+                "brown_p1": float(distortion["p2"]), "brown_p2": -float(distortion["p1"])}
+    raise ValueError(f"lens model {lens['model']!r} has no Movie Clip tracking camera counterpart here")

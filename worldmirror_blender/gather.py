@@ -29,6 +29,7 @@ class Job:
     scene_frames: list
     video_frames: range | None = None
     clip_path: str | None = None
+    clip_name: str | None = None  # the Movie Clip source (its tracking camera gets a camera solve's lens)
     camera_objects: list = field(default_factory=list)
 
 
@@ -111,6 +112,7 @@ def gather_job(context, cached: bool = False) -> Job:
             job = _sequence_job(_image_files(path.parent, cached), clip.frame_start, s, clip_path=str(path))
         else:
             job = _video_job(str(path), clip.frame_start, clip.frame_duration, s)
+        job.clip_name = clip.name
     else:
         job = _strips_job(context, s)
     if len(job.inputs) == 0 or len(job.names) == 0:
@@ -187,7 +189,9 @@ def reconstruct_request(context, job: Job, out: Path, cameras_json: Path | None)
         depth_dir=bpy.path.abspath(settings.depth_folder) if settings.depth_folder else None,
         depth_scale=settings.depth_scale,
         gaussians=settings.import_gaussians,  # nothing will show them: skip the Gaussian branch (time, memory)
-        frames=job.video_frames)
+        frames=job.video_frames, refine_cameras=settings.refine_cameras,
+        lens=settings.solve_lens if settings.refine_cameras else None,
+        solve_window=settings.solve_window if settings.refine_cameras else None)
 
 
 def model_input_size(prefs) -> int | None:
@@ -238,8 +242,11 @@ def estimate(num_views: int, prefs) -> str:
     return f"~{seconds:.0f} s on a 2-core CPU (full model, {precision}), ~{memory:.1f} GB RAM"
 
 
-def clip_distortion_warning(clip) -> str | None:
-    """A warning when a Movie Clip's tracking camera has lens distortion (the model assumes a pinhole)."""
+def clip_distortion_warning(clip, refine_cameras: bool = False) -> str | None:
+    """A warning when a Movie Clip's tracking camera has lens distortion (the model assumes a pinhole);
+    None with ``refine_cameras``: the camera solve fits the lens distortion itself (and sets it there)."""
+    if refine_cameras:
+        return None
     cam = clip.tracking.camera
     coefficients = [getattr(cam, k, 0.0) for k in ("k1", "k2", "k3", "k4", "brown_k1", "brown_k2", "brown_k3")]
     if any(abs(c) > 1e-9 for c in coefficients):

@@ -14,7 +14,7 @@ from mathutils import Matrix
 
 from . import gather, scene_model, worker
 from .build import scene as scene_build
-from .build.cameras import apply_camera_to_scene
+from .build.cameras import apply_camera_to_scene, set_tracking_camera
 from .build.export import FORMATS, export_reconstruction
 from .build.floor import levelling
 from .build.gaussians import import_gaussian_ply
@@ -31,6 +31,7 @@ class _Run:
         settings = context.scene.worldmirror
         prefs = preferences(context)
         self.job = job
+        self.notes = []
         priors = gather.camera_priors_of(context, job)
         self.in_scene_frame = priors is not None and settings.use_poses
         interpreter = worker.resolve_python(python or prefs.worker_python)
@@ -61,9 +62,28 @@ class _Run:
             def build():
                 return scene_build.import_reconstruction(context, Path(done["out"]), name, options)
 
-            return build() if selected is None else scene_model.replace(selected, context.scene, build)
+            root = build() if selected is None else scene_model.replace(selected, context.scene, build)
         finally:
             self.cleanup()
+        self.notes = self._solve_notes(root)
+        return root
+
+    def _solve_notes(self, root) -> list[tuple[str, str]]:
+        """After the import: (report type, message) on the camera solve; a Movie Clip source gets the
+        solved lens on its tracking camera."""
+        solve = scene_model.metadata(root).get("solve")
+        if not isinstance(solve, dict):
+            return []
+        if "error" in solve:
+            return [("WARNING", f"camera solve failed ({solve['error']}); the cameras are the model's")]
+        clip = bpy.data.movieclips.get(self.job.clip_name) if self.job.clip_name else None
+        if clip is None:
+            return []
+        try:
+            set_tracking_camera(clip, solve)
+        except ValueError as e:
+            return [("WARNING", str(e))]
+        return [("INFO", f"clip {clip.name!r}: tracking camera set to the solved lens")]
 
     def cleanup(self):
         shutil.rmtree(self.workdir, ignore_errors=True)
@@ -146,6 +166,8 @@ class WORLDMIRROR_OT_reconstruct(bpy.types.Operator):
             return {"CANCELLED"}
         settings.status, settings.progress, settings.result = f"done: {root.name}", 1.0, root
         self.report({"INFO"}, f"WorldMirror: imported {root.name}")
+        for kind, message in run.notes:
+            self.report({kind}, f"WorldMirror: {message}")
         return {"FINISHED"}
 
     def execute(self, context):  # background mode (and INVOKE without a window): synchronous

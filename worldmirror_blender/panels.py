@@ -26,7 +26,7 @@ class WORLDMIRROR_PT_main(_Panel, bpy.types.Panel):
             layout.prop(s, "video")
         elif s.source == "CLIP":
             layout.prop(s, "clip")
-            warning = s.clip and gather.clip_distortion_warning(s.clip)
+            warning = s.clip and gather.clip_distortion_warning(s.clip, s.refine_cameras)
             if warning:
                 layout.label(text=warning, icon="ERROR")
         row = layout.row(align=True)
@@ -111,6 +111,11 @@ class WORLDMIRROR_PT_outputs(_Panel, bpy.types.Panel):
             col.prop(s, prop)
         self.layout.prop(s, "scale")
         self.layout.prop(s, "replace_selected")
+        self.layout.prop(s, "refine_cameras")
+        if s.refine_cameras:
+            col = self.layout.column(align=True)
+            col.prop(s, "solve_lens")
+            col.prop(s, "solve_window")
 
 
 class WORLDMIRROR_PT_live(_Panel, bpy.types.Panel):
@@ -128,6 +133,13 @@ class WORLDMIRROR_PT_live(_Panel, bpy.types.Panel):
         layout = self.layout
         layout.label(text=root.name, icon="EMPTY_ARROWS")
         layout.label(text=f"Made with {model_info.recorded_model_label(root)}")
+        solve = scene_model.solve_summary(root)
+        if solve:
+            box = layout.box()
+            failed = "error" in scene_model.metadata(root)["solve"]
+            box.label(text=solve[0], icon="ERROR" if failed else "CON_CAMERASOLVER")
+            for line in solve[1:]:
+                box.label(text=line)
         for obj in root.children_recursive:
             for md in obj.modifiers:
                 if md.type == "NODES" and md.node_group and md.node_group.name.startswith("WorldMirror"):

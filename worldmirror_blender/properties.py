@@ -46,6 +46,21 @@ class WorldMirrorSettings(bpy.types.PropertyGroup):
     import_depth_meshes: bpy.props.BoolProperty(name="Depth meshes", default=False)
     scale: bpy.props.FloatProperty(name="Scale", default=1.0, min=1e-6, description="Scale of results without poses")
     replace_selected: bpy.props.BoolProperty(name="Replace selected", description="Replace the selected reconstruction")
+    refine_cameras: bpy.props.BoolProperty(
+        name="Refine cameras", default=False,
+        description="After the model, solve the cameras and one shared lens by bundle adjustment of feature tracks "
+                    "(slower; needs 2 or more frames of one size; given poses and lenses stay fixed). A Movie Clip "
+                    "source gets the solved focal length, optical centre and distortion")
+    solve_lens: bpy.props.EnumProperty(
+        name="Lens model", default="RADIAL",
+        description="The lens the camera solve fits (COLMAP's camera models)",
+        items=[("RADIAL", "Radial", "Focal length, optical centre, k1 and k2: most photographic lenses"),
+               ("SIMPLE_RADIAL", "Simple radial", "Focal length, optical centre and k1: short or low-texture shots"),
+               ("OPENCV", "OpenCV", "Separate x and y focal lengths, k1, k2 and tangential p1, p2: anamorphic "
+                                    "or decentred lenses"),
+               ("SIMPLE_PINHOLE", "Pinhole", "Focal length and optical centre, no distortion")])
+    solve_window: bpy.props.IntProperty(name="Match window", default=5, min=1, max=64,
+                                        description="The camera solve matches each frame with the next N frames")
 
     status: bpy.props.StringProperty(name="Status", default="")
     progress: bpy.props.FloatProperty(name="Progress", subtype="FACTOR", min=0, max=1)

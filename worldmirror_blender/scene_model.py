@@ -1,9 +1,12 @@
 """A reconstruction in the scene: its root, its parts found by their role (``contract.ROLE`` on
-every object the importer builds, see build/scene.py), removing it and replacing it."""
+every object the importer builds, see build/scene.py), what its root records, removing it and
+replacing it."""
+
+import json
 
 import bpy
 
-from .build.scene import RECONSTRUCTION_ID, all_or_nothing
+from .build.scene import RECONSTRUCTION_ID, ROOT_TAG, all_or_nothing
 from .core import contract
 
 CAMERA_ROLES = ("view_camera", "shot_camera")
@@ -26,6 +29,36 @@ def children_with_role(root, *roles) -> list:
 def view_cameras(root) -> list:
     """The view cameras under ``root`` in view order."""
     return sorted(children_with_role(root, "view_camera"), key=lambda o: o["wm_view_index"])
+
+
+def metadata(root) -> dict:
+    """The result's metadata the root records (``ROOT_TAG``), {} when there is none readable."""
+    try:
+        info = json.loads(root.get(ROOT_TAG, "{}"))
+    except (TypeError, ValueError):
+        return {}
+    return info if isinstance(info, dict) else {}
+
+
+def solve_summary(root, worst: int = 3) -> list[str]:
+    """Lines on the camera solve of the reconstruction under ``root``: its error over the frames it
+    solved and its lens, then its ``worst`` frames (names and RMS), or why it failed; [] without one."""
+    info = metadata(root)
+    solve, names = info.get("solve"), info.get("names") or []
+    if not isinstance(solve, dict):
+        return []
+    if "error" in solve:
+        return [f"camera solve failed: {solve['error']}", "the cameras are the model's"]
+    lens = solve["lens"]
+    focal = f"f {lens['f']:.1f} px" if "f" in lens else f"fx {lens['fx']:.1f} fy {lens['fy']:.1f} px"
+    lines = [f"solve {solve['rms_px']:.2f} px RMS, {solve['frames_solved']}/{len(solve['frame_rms_px'])} frames",
+             f"{lens['model']} {focal}"]
+    rms = solve["frame_rms_px"]
+    frames = [f"{names[i] if i < len(names) else i} " + ("unsolved" if rms[i] is None else f"{rms[i]:.2f} px")
+              for i in solve["worst_frames"][:worst]]
+    if frames:
+        lines.append("worst: " + ", ".join(frames))
+    return lines
 
 
 def first_with_role(root, role, what: str):

@@ -14,7 +14,7 @@ from mathutils import Euler, Matrix
 from .. import compat
 from .points import new_object
 from ..camera_math import (K_from_camera_settings, blender_from_cv, camera_settings_from_K,
-                           cv_from_blender)
+                           cv_from_blender, tracking_camera_from_solve)
 
 LENS_FIELDS = ("lens", "sensor_width", "sensor_height", "sensor_fit", "shift_x", "shift_y")
 PROJECTION_NAMES = {"ORTHO": "orthographic", "PANO": "panoramic"}
@@ -159,3 +159,19 @@ def animated_camera_priors(camera_object, scene, frames):
     finally:
         scene.frame_set(frame_current, subframe=subframe)
     return cv_from_blender(np.array(c2w)), np.array(K), _render_size(scene)
+
+
+def set_tracking_camera(clip, solve: dict) -> dict:
+    """Give ``clip``'s tracking camera the lens a camera solve found (a result's ``solve`` section):
+    focal length in pixels, pixel aspect, optical centre and distortion (camera_math); returns the
+    settings made. ValueError, before anything is set, for a solve that did not run or whose frames
+    are not the clip's size."""
+    settings = tracking_camera_from_solve(solve)
+    width, height = solve["lens"]["size"]
+    if list(clip.size) != [width, height]:
+        raise ValueError(f"clip {clip.name!r} is {clip.size[0]}x{clip.size[1]} but the solved frames are "
+                         f"{width}x{height}: its tracking camera is left as it was")
+    camera = clip.tracking.camera
+    for name, value in settings.items():
+        setattr(camera, name, value)
+    return settings

@@ -11,7 +11,8 @@ result's own frame; the root maps it into the scene:
   into Blender's (x, y, z) -> (x, z, −y): upright, Z up, looking along +Y, times a user scale.
 
 Every object has its role (``contract.ROLE``: "root", "points", "gaussians", "view_camera",
-"shot_camera", "depth"); the root also holds the result's metadata as JSON (``ROOT_TAG``). The root
+"shot_camera", "depth"); the root also holds the result's metadata as JSON (``ROOT_TAG``; with the
+camera solve its ``solve`` section, or its error). The root
 and every object and collection made for it carry the same ``RECONSTRUCTION_ID``, so a
 reconstruction's parts are found however the user renames or moves them (scene_model.py). A result folder that does
 not hold what ``reconstruction.Reconstruction`` describes raises ResultError naming the folder
@@ -118,7 +119,8 @@ def _build(context, recon, name: str, options: ImportOptions):
         root[ROOT_TAG] = json.dumps({"frame": recon.frame, "names": recon.names, "alignment": recon.info.get("alignment"),
                                      "priors_used": recon.info.get("priors_used"), "model": recon.info.get("model"),
                                      "dtype": recon.info.get("options", {}).get("dtype"),
-                                     "num_gaussians": int(len(recon.gaussian_means))},
+                                     "num_gaussians": int(len(recon.gaussian_means)),
+                                     "solve": recon.info.get("solve")},
                                     default=float)
         if options.points:
             xyz, rgb, conf, normals, index = recon.masked_points()
