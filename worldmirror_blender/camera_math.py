@@ -17,8 +17,9 @@ focal length is fx, and ``pixel_aspect`` = fy / fx (libmv scales y by 1 / pixel_
 Polynomial and Brown distortion act, like COLMAP's / OpenCV's, on coordinates normalised by the
 focal length in pixels, radial terms alike (Polynomial k1, k2, k3 = RADIAL k1, k2 and 0). Brown's
 tangential terms are libmv's: x_d += P1 (r^2 + 2 x^2) + 2 P2 x y, y_d += P2 (r^2 + 2 y^2) + 2 P1 x y,
-in that y-up frame, so OpenCV's (p1, p2) are Brown P1 = p2, P2 = -p1 (the compositor's Movie
-Distortion node moves a point accordingly, tests/blender/test_camera_solve.py).
+in that y-up frame, so OpenCV's (p1, p2) are Brown P1 = p2, P2 = -p1 (libmv's distortion_models.h
+and Blender's tracking_util.cc; Blender 4.2's Movie Distortion compositor node moves a dot
+accordingly, to 0.06 px).
 """
 
 import numpy as np
