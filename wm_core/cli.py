@@ -17,11 +17,10 @@ import sys
 import time
 from pathlib import Path
 
-from .contract import MAX_INPUT_SIZE, MAX_VIEWS, PREPROCESS_MODES
+from .contract import LENS_MODELS, MAX_INPUT_SIZE, MAX_VIEWS, PREPROCESS_MODES
 from .outdir import OutputFolder
 from .reconstruction.result import COLMAP_POINTS, DEFAULT_FORMATS, FORMATS
 from .reconstruction.select import FilterOptions
-from .solve.bundle import LENS_MODELS
 from .solve.shot import SolveOptions
 
 

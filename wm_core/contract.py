@@ -25,6 +25,14 @@ RESULT_SCHEMA = 1  # version of result.json / result.npz (reconstruction.Reconst
 MAX_VIEWS = 1024  # views of one run, whatever --max-views says: global attention is quadratic in them
 MAX_INPUT_SIZE = 4088  # pixels, the largest model input size (a multiple of 14) a run accepts
 PREPROCESS_MODES = ("crop", "pad", "resize")  # how views fit the model input size (wm_core.preprocess)
+# Lens models of the camera solve (COLMAP's camera models) -> their parameters in COLMAP's order;
+# the first is the default (wm_core.solve.bundle explains the choice).
+LENS_MODELS = {
+    "RADIAL": ("f", "cx", "cy", "k1", "k2"),
+    "SIMPLE_RADIAL": ("f", "cx", "cy", "k1"),
+    "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
+    "SIMPLE_PINHOLE": ("f", "cx", "cy"),
+}
 
 
 

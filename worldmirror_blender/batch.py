@@ -33,7 +33,19 @@ import addon_utils
 import bpy
 
 EXTENSION_DIR = Path(__file__).resolve().parents[1]
-LENS_MODELS = ("RADIAL", "SIMPLE_RADIAL", "OPENCV", "SIMPLE_PINHOLE")  # the Lens model setting's choices
+
+
+def _contract():
+    """The engine's contract module read straight from the extension (pure Python), before the add-on
+    is enabled: the options below are parsed first."""
+    spec = importlib.util.spec_from_file_location("worldmirror_batch_contract", EXTENSION_DIR / "wm_core" / "contract.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+LENS_MODELS = tuple(_contract().LENS_MODELS)  # the Lens model setting's choices
 
 
 def enable_addon():

@@ -23,14 +23,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..contract import LENS_MODELS
 from ..geometry import fit_similarity
 
-LENS_MODELS = {  # COLMAP model -> parameter names, in COLMAP's order
-    "SIMPLE_PINHOLE": ("f", "cx", "cy"),
-    "SIMPLE_RADIAL": ("f", "cx", "cy", "k1"),
-    "RADIAL": ("f", "cx", "cy", "k1", "k2"),
-    "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
-}
 ROUND_THRESHOLDS_PX = (8.0, 4.0, 2.0)  # reprojection error above which an observation is dropped, per round
 MIN_TRACK_LENGTH = 2
 START_RAY_ERROR_DEG = 4.0  # angle of an inlier ray when triangulating: feed-forward cameras are off by degrees
@@ -60,7 +55,7 @@ class Tracks:
 
 @dataclass(frozen=True)
 class Lens:
-    """A solved lens: COLMAP ``model`` and its ``params`` (names in LENS_MODELS), for ``size`` (W, H)."""
+    """A solved lens: COLMAP ``model`` and its ``params`` (names in ``contract.LENS_MODELS``), for ``size`` (W, H)."""
 
     model: str
     params: dict

@@ -12,7 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .bundle import LENS_MODELS, CameraSolve, SolveError, bundle_adjust
+from ..contract import LENS_MODELS
+from .bundle import CameraSolve, SolveError, bundle_adjust
 from .tracks import chain_tracks, detect, match_pairs
 
 FIRST_GUIDE = 0.05  # of the image diagonal: feed-forward cameras are off by degrees
@@ -22,7 +23,7 @@ SECOND_GUIDE_PX = 4.0  # once the cameras are solved
 @dataclass(frozen=True)
 class SolveOptions:
     """The matchmover's knobs: frames matched with the next ``window`` frames, the ``lens`` model
-    (``bundle.LENS_MODELS``), ``fixed_focal`` (keep the focal and principal point as started)."""
+    (``contract.LENS_MODELS``), ``fixed_focal`` (keep the focal and principal point as started)."""
 
     window: int = 5
     lens: str = "RADIAL"
