@@ -15,16 +15,11 @@ import pytest
 from bpy_extras.object_utils import world_to_camera_view
 from mathutils import Vector
 
-from addon import MODULE, REPO, installed_addon, scene_state
+from addon import MODULE, REPO, scene_state
 from worldmirror_blender.compat import NATIVE_GAUSSIAN_SPLATS
 
 EXAMPLES = REPO / "examples" / "images"
 CAMERAS = json.loads((REPO / "examples" / "cameras.json").read_text())
-
-
-@pytest.fixture(scope="module")
-def addon(tmp_path_factory):
-    return installed_addon(tmp_path_factory)
 
 
 @pytest.fixture

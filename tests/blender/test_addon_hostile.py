@@ -16,7 +16,7 @@ import bpy
 import numpy as np
 import pytest
 
-from addon import MODULE, REPO, addon_module, installed_addon, scene_state
+from addon import MODULE, REPO, addon_module, scene_state
 from wm_core.reconstruction import Reconstruction
 
 EXAMPLES = REPO / "examples" / "images"
@@ -385,11 +385,6 @@ ROWS = [
      'a zip with worldmirror_blender/build/ and none of those',
      'test_zip_of_a_checkout_ships_no_build_artefacts'),
 ]
-
-
-@pytest.fixture(scope="module")
-def addon(tmp_path_factory):
-    return installed_addon(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ import bpy
 import numpy as np
 import pytest
 
-from addon import MODULE, REPO, addon_module, installed_addon
+from addon import MODULE, REPO, addon_module
 
 WORKER = os.environ.get("WORLDMIRROR_PYTHON", "")
 WRITE_FRAMES = """
@@ -34,11 +34,6 @@ lens = next(a for a in parser._actions if a.dest == "lens")
 print(json.dumps({"refine_cameras": args.refine_cameras, "lens": args.lens, "solve_window": args.solve_window,
                   "lens_choices": list(lens.choices)}))
 """
-
-
-@pytest.fixture(scope="module")
-def addon(tmp_path_factory):
-    return installed_addon(tmp_path_factory)
 
 
 @pytest.fixture

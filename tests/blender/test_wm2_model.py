@@ -13,17 +13,12 @@ import bpy
 import numpy as np
 import pytest
 
-from addon import GOLDEN, MODULE, REPO, addon_module, installed_addon, tiny_model_dir
+from addon import GOLDEN, MODULE, REPO, addon_module, tiny_model_dir
 from fake_hub import FakeHub
 
 EXAMPLES = REPO / "examples" / "images"
 WM2 = GOLDEN.parent / "wm2_public"
 SUB = "HY-WorldMirror-2.0"
-
-
-@pytest.fixture(scope="module")
-def addon(tmp_path_factory):
-    return installed_addon(tmp_path_factory)
 
 
 @pytest.fixture
