@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from .contract import LENS_MODELS, MAX_INPUT_SIZE, MAX_VIEWS, PREPROCESS_MODES
+from .contract import LENS_MODELS, MAX_INPUT_SIZE, MAX_VIEWS, PREPROCESS_MODES, WINDOW_OVERLAP
 from .outdir import OutputFolder
 from .reconstruction.result import COLMAP_POINTS, DEFAULT_FORMATS, FORMATS
 from .reconstruction.select import FilterOptions
@@ -120,6 +120,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-depth", type=_number(0), default=d.min_depth, help="drop pixels nearer than this (model units)")
     p.add_argument("--voxel-size", type=_number(0), default=0.002,
                    help="Gaussian merge voxel in model units (default 0.002, official; 0 = one per pixel)")
+    p.add_argument("--window", type=_number(3, high=MAX_VIEWS, whole=True), metavar="N",
+                   help="at most N views per forward pass: longer inputs run as overlapping windows chained into one "
+                        "frame (memory of one window, time linear in the views; at most --max-views)")
+    p.add_argument("--window-overlap", type=_number(2, high=MAX_VIEWS, whole=True), default=WINDOW_OVERLAP, metavar="K",
+                   help=f"--window: views shared by consecutive windows (default {WINDOW_OVERLAP})")
     p.add_argument("--refine-cameras", action="store_true",
                    help="solve the cameras and one lens by bundle adjustment of feature tracks (frames of one size; "
                         "given poses and intrinsics stay fixed); result.json gets a solve section")
@@ -224,7 +229,7 @@ def main(argv=None) -> int:
             plan = plan_views(source, fps=args.fps, max_frames=args.max_frames, frames=args.frames)
             checks = dict(model=args.model, mode=args.mode, max_views=args.max_views, device=args.device,
                           dtype=args.dtype, gaussians=not args.no_gaussians, memory_limit_gib=args.memory_limit,
-                          offline=args.offline, refine_cameras=args.refine_cameras)
+                          offline=args.offline, refine_cameras=args.refine_cameras, window=args.window)
             size, checks["mode"] = preflight(plan, target_size=args.size, **checks)
             priors = load_priors(plan, cameras=args.cameras, depth=args.depth_dir, depth_scale=args.depth_scale)
             views = load_views(plan)
@@ -233,7 +238,8 @@ def main(argv=None) -> int:
                 use_poses=not args.no_poses, use_intrinsics=not args.no_intrinsics, target_size=size,
                 filters=filters, voxel_size=args.voxel_size, pose_output=args.pose_output,
                 intrinsics_output=args.intrinsics_output, progress=progress,
-                solve_options=SolveOptions(args.solve_window, args.lens, args.fixed_focal), **checks)
+                solve_options=SolveOptions(args.solve_window, args.lens, args.fixed_focal),
+                window_overlap=args.window_overlap, **checks)
             for note in recon.info["notes"]:
                 progress.note(note)
             progress("writing", 0.0)

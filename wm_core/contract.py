@@ -24,6 +24,7 @@ RESULT_SCHEMA = 1  # version of result.json / result.npz (reconstruction.Reconst
 
 MAX_VIEWS = 1024  # views of one run, whatever --max-views says: global attention is quadratic in them
 MAX_INPUT_SIZE = 4088  # pixels, the largest model input size (a multiple of 14) a run accepts
+WINDOW_OVERLAP = 8  # views shared by consecutive windows of a long input (--window), by default
 PREPROCESS_MODES = ("crop", "pad", "resize")  # how views fit the model input size (wm_core.preprocess)
 # Lens models of the camera solve (COLMAP's camera models) -> their parameters in COLMAP's order;
 # the first is the default (wm_core.solve.bundle explains the choice).
@@ -109,6 +110,8 @@ class Request:
     video input, the 0-based frame indices as a range. ``formats``: files besides result.npz/json
     (None: the CLI's default set; [] writes only the result files). ``refine_cameras``: the camera solve
     (``--refine-cameras``; ``lens`` and ``solve_window``, None for the CLI's defaults, go with it only).
+    ``window``: at most this many views per forward pass (``--window``: overlapping windows chained
+    into one shot).
     """
 
     inputs: list
@@ -130,6 +133,7 @@ class Request:
     refine_cameras: bool = False
     lens: str | None = None
     solve_window: int | None = None
+    window: int | None = None
     extra: list = field(default_factory=list)  # further CLI options, as given
 
     def arguments(self) -> list[str]:
@@ -157,6 +161,8 @@ class Request:
             args.append("--no-gaussians")
         if self.frames is not None:
             args += ["--frames", f"{self.frames.start}:{self.frames.stop}:{self.frames.step}"]
+        if self.window is not None:
+            args += ["--window", str(self.window)]
         if self.refine_cameras:
             args.append("--refine-cameras")
             if self.lens is not None:

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..contract import DEMO_MODEL_SOURCE
+from ..contract import DEMO_MODEL_SOURCE, WINDOW_OVERLAP
 from ..geometry import Similarity
 from ..inputs import ViewPlan, Views, load_priors, load_views, plan_views
 from ..precision import emulation_note, precision_name
@@ -21,6 +21,7 @@ from .result import Reconstruction
 from .run import (DEFAULT_MAX_VIEWS, Prediction, ReconstructionError, device_and_precision, get_model, preflight,
                   resolve_device, run_model)
 from .select import FilterOptions, keep_mask, mask_probability, merge_gaussians
+from .windows import check_window, run_windows
 
 
 def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None, depth=None,
@@ -29,8 +30,9 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
                 fps: float | None = None, max_frames: int | None = None, max_views: int = DEFAULT_MAX_VIEWS, device: str = "cpu",
                 dtype: str = "fp32", filters: FilterOptions = FilterOptions(), voxel_size: float = 0.002,
                 pose_output: str = "aligned", intrinsics_output: str = "prior", gaussians: bool = True,
-                memory_limit_gib: float | None = None, offline: bool = False, refine_cameras: bool = False,
-                solve_options: SolveOptions | None = None, progress=None) -> Reconstruction:
+                memory_limit_gib: float | None = None, offline: bool = False, window: int | None = None,
+                window_overlap: int = WINDOW_OVERLAP, refine_cameras: bool = False, solve_options: SolveOptions | None = None,
+                progress=None) -> Reconstruction:
     """Reconstruct a scene (see the package docstring).
 
     ``inputs``: folder, image paths, a video, arrays, or what ``inputs.plan_views`` / ``load_views``
@@ -53,6 +55,8 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     a 2.0 model's depth mask drops invalid and sky pixels from points, meshes and Gaussians
     (``select``), and its Gaussians merge by the 2.0 pipeline rule. ``dtype``:
     "auto", "fp32" or "bf16" (``precision.resolve``; emulated bf16 is noted in ``info["notes"]``).
+    ``window``: at most this many views per forward pass; longer inputs run as overlapping windows
+    (``window_overlap`` shared views) chained into one frame (``windows``; ``info["windows"]``).
     ``refine_cameras``: solve the cameras and one shared lens from feature tracks by bundle
     adjustment (``wm_core.solve``; ``solve_options``: window, lens model, fixed focal), starting
     from the output cameras; given poses and intrinsics stay fixed; frames must share one size. The
@@ -66,11 +70,13 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
         raise ReconstructionError(f"pose_output must be aligned|prior and intrinsics_output prior|predicted, "
                                   f"got {pose_output!r}, {intrinsics_output!r}")
     device_and_precision(device, dtype)  # unknown options first, before the inputs
+    if window is not None:
+        check_window(window, window_overlap)
     report = progress or (lambda stage, fraction: None)
     report("loading", 0.0)
     plan = inputs if isinstance(inputs, (Views, ViewPlan)) else plan_views(inputs, fps=fps, max_frames=max_frames)
     checks = dict(model=model, mode=mode, max_views=max_views, device=device, dtype=dtype, gaussians=gaussians,
-                  memory_limit_gib=memory_limit_gib, offline=offline, refine_cameras=refine_cameras)
+                  memory_limit_gib=memory_limit_gib, offline=offline, refine_cameras=refine_cameras, window=window)
     target_size, mode = preflight(plan, target_size=target_size, **checks)
     priors = load_priors(plan, poses=poses if use_poses else None, intrinsics=intrinsics if use_intrinsics else None,
                          depth=depth if use_depth else None, cameras=cameras, depth_scale=depth_scale)
@@ -85,7 +91,12 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     model_inputs = prepare(views, priors, mode, target_size)
     report("loading", 1.0)
 
-    pred = run_model(net, model_inputs, torch_device, gaussians, memory_limit_gib, report)
+    windows = None
+    if window is not None and len(views.names) > window:
+        pred, windows = run_windows(net, model_inputs, torch_device, gaussians, memory_limit_gib, report, window,
+                                    window_overlap)
+    else:
+        pred = run_model(net, model_inputs, torch_device, gaussians, memory_limit_gib, report)
     depth_pred = pred.arrays["depth"][..., 0]
     sim, frame = fit_frame(pred.c2w, priors.c2w, model_inputs.prior_depth, depth_pred)
     c2w, K = output_cameras(sim, pred.c2w, pred.arrays["camera_intrs"], priors, model_inputs.transforms,
@@ -117,6 +128,8 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     }
     if solve is not None:
         info["solve"] = solve
+    if windows is not None:
+        info["windows"] = windows
     return _result(views, model_inputs, pred, sim, c2w, K, mask, merged, info)
 
 

@@ -70,20 +70,27 @@ def device_and_precision(device: str, dtype: str) -> tuple[torch.device, str]:
 def preflight(views, *, model=None, target_size: int | None = None, mode: str | None = None,
               max_views: int = DEFAULT_MAX_VIEWS, device: str = "cpu", dtype: str = "fp32", gaussians: bool = True,
               memory_limit_gib: float | None = None, offline: bool = False,
-              refine_cameras: bool = False) -> tuple[int, str]:
+              refine_cameras: bool = False, window: int | None = None) -> tuple[int, str]:
     """Every check that needs no decoded pixel and no loaded weight, before either: the view count, the
     model folder and its configuration, the input size, one frame size for ``refine_cameras``, and the
     memory the whole run needs (weights,
     decoded images and activations) against what is free. ``views``: a :class:`ViewPlan` (headers
     only) or decoded :class:`Views`. Returns the input size and the preprocessing mode the run will
     use: those given, else the model's (``config.PipelineConfig``: 1.0 518 crop; 2.0 952 resize,
-    never above the images' own size)."""
+    never above the images' own size). With ``window`` (views per forward pass, ``windows``) the
+    view limit and the activations are those of one window."""
     if not 1 <= max_views <= MAX_VIEWS:
         raise ReconstructionError(f"max_views must be between 1 and {MAX_VIEWS}, got {max_views}")
     S = len(views.names)
-    if S > max_views:
-        raise ReconstructionError(f"{S} views exceed the maximum of {max_views}; raise --max-views (memory grows "
-                                  "with the number of views) or subsample the input (a video: --max-frames, --fps)")
+    if window is not None and (isinstance(window, bool) or not isinstance(window, int) or not 3 <= window <= max_views):
+        raise ReconstructionError(f"window must be a whole number of views between 3 and max_views ({max_views}), "
+                                  f"got {window!r}")
+    per_pass = S if window is None else min(S, window)
+    if S > MAX_VIEWS or per_pass > max_views:
+        raise ReconstructionError(f"{S} views exceed the maximum of {max_views if window is None else MAX_VIEWS}; "
+                                  + ("raise --max-views (memory grows with the number of views), run overlapping "
+                                     "--window passes" if window is None else "split the shot")
+                                  + " or subsample the input (a video: --max-frames, --fps)")
     if refine_cameras and (S < 2 or len(set(views.sizes)) != 1):
         raise ReconstructionError(f"refine_cameras needs 2 or more frames of one size (one lens), got {S} frame(s) "
                                   f"of sizes {sorted(set(views.sizes))}")
@@ -110,7 +117,7 @@ def preflight(views, *, model=None, target_size: int | None = None, mode: str | 
     W, H = processed_size(views.sizes, mode, size)
     images = views.decoded_bytes if isinstance(views, ViewPlan) else 0
     limit = None if memory_limit_gib is None else int(memory_limit_gib * GIB)
-    check_fits(config, precision, S, H, W, torch_device, gaussians, limit=limit, weights=weights, images=images)
+    check_fits(config, precision, per_pass, H, W, torch_device, gaussians, limit=limit, weights=weights, images=images)
     return size, mode
 
 
