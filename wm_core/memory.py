@@ -20,13 +20,14 @@ GIB = 2**30
 # storage precision; bytes per pixel per view of image, dense outputs and per-pixel Gaussians; bytes
 # per pixel per view of one dense-head chunk's working set; and a fixed allowance (kernel scratch,
 # cached position embeddings). Against the bench's peaks (full model, 518x378, 1-16 views) the
-# estimate is within -5 % .. +35 % of the measured activation memory. The full-size 2.0, 1 view, fp32,
-# one cold forward: 952x714 predicted 6.92 GiB (weights + activations) against a peak RSS of 7.69 GiB,
-# 518x378 5.52 against 5.95 (-10 % / -7 %; the peaks include the ~0.35 GiB of Python and torch that
-# are resident before the check, so the run itself needed 7.34 / 5.60 GiB).
+# estimate was within -5 % .. +35 % of the measured activation memory. At 952x714 (2.0's input size)
+# an fp32 run holds about 1.6 kB more per pixel and view than at 518x378 predicted (peaks, weights
+# included: 4 views 10.12 GiB against 7.89 predicted with 300 B; bf16 runs matched): the fp32
+# per-pixel figure is set from that run (4 views 952x714 fp32 now 10.1 GiB, 2 views 8.4 against 7.94
+# measured; at 518x378 2 / 4 views 6.4 / 7.9 against 6.1 / 6.75: over, on the safe side).
 FIXED_BYTES = GIB // 4
 TOKEN_BYTES = {"fp32": 40, "bf16": 24}
-PIXEL_BYTES = {"geometry": 64, "gaussians": 300}
+PIXEL_BYTES = {"fp32": {"geometry": 64, "gaussians": 1180}, "bf16": {"geometry": 64, "gaussians": 300}}
 HEAD_PIXEL_BYTES = {"fp32": 2600, "bf16": 1500}
 HEAD_BUDGET = 2 * GIB  # the dense heads take as many views at once as fit in this
 SAFETY = 0.9  # plan for at most this share of the free memory
@@ -80,7 +81,7 @@ def activation_bytes(config, precision: str, views: int, height: int, width: int
     tokens = (height // p) * (width // p) + config.patch_start_idx
     chunk = chunk or head_chunk(precision, height, width, views)
     per_view = (TOKEN_BYTES[precision] * tokens * config.embed_dim
-                + PIXEL_BYTES["gaussians" if gaussians and config.enable_gs else "geometry"] * height * width)
+                + PIXEL_BYTES[precision]["gaussians" if gaussians and config.enable_gs else "geometry"] * height * width)
     return FIXED_BYTES + views * per_view + min(chunk, views) * HEAD_PIXEL_BYTES[precision] * height * width
 
 
