@@ -117,9 +117,17 @@ def gather_job(context, cached: bool = False) -> Job:
         job = _strips_job(context, s)
     if len(job.inputs) == 0 or len(job.names) == 0:
         raise GatherError("the inputs select no frame")
-    if len(job.names) > s.max_views:
-        raise GatherError(f"{len(job.names)} views exceed Max views ({s.max_views}); raise it or use a stride")
+    if len(job.names) > s.max_views and not windowed(s, len(job.names)):
+        raise GatherError(f"{len(job.names)} views exceed Max views ({s.max_views}); raise it, use a stride"
+                          + ("" if s.use_windows else " or turn Windows on"))
     return job
+
+
+def windowed(settings, views: int) -> bool:
+    """Whether ``views`` run as overlapping windows of Max views (Windows on, more views than Max views,
+    at most contract.MAX_VIEWS, and windows of 9 or more: 8 views are shared)."""
+    return settings.use_windows and settings.max_views > contract.WINDOW_OVERLAP and settings.max_views < views <= \
+        contract.MAX_VIEWS
 
 
 def _strips_job(context, settings) -> Job:
@@ -191,7 +199,8 @@ def reconstruct_request(context, job: Job, out: Path, cameras_json: Path | None)
         gaussians=settings.import_gaussians,  # nothing will show them: skip the Gaussian branch (time, memory)
         frames=job.video_frames, refine_cameras=settings.refine_cameras,
         lens=settings.solve_lens if settings.refine_cameras else None,
-        solve_window=settings.solve_window if settings.refine_cameras else None)
+        solve_window=settings.solve_window if settings.refine_cameras else None,
+        window=settings.max_views if windowed(settings, len(job.names)) else None)
 
 
 def model_input_size(prefs) -> int | None:

@@ -36,7 +36,9 @@ class WORLDMIRROR_PT_main(_Panel, bpy.types.Panel):
         sub.prop(s, "frame_start")
         sub.prop(s, "frame_end")
         layout.prop(s, "frame_step")
-        layout.prop(s, "max_views")
+        row = layout.row(align=True)
+        row.prop(s, "max_views")
+        row.prop(s, "use_windows")
         try:
             job = gather.gather_job(context, cached=True)
             prefs = preferences(context)

@@ -24,7 +24,12 @@ class WorldMirrorSettings(bpy.types.PropertyGroup):
     frame_start: bpy.props.IntProperty(name="Start", default=1)
     frame_end: bpy.props.IntProperty(name="End", default=250)
     frame_step: bpy.props.IntProperty(name="Stride", default=1, min=1)
-    max_views: bpy.props.IntProperty(name="Max views", default=32, min=1, max=1024)
+    max_views: bpy.props.IntProperty(name="Max views", default=32, min=1, max=1024,
+                                     description="Views per forward pass of the model (memory grows with them)")
+    use_windows: bpy.props.BoolProperty(
+        name="Windows", default=True,
+        description="Longer inputs run as overlapping windows of Max views (8 shared), chained into one shot: "
+                    "the memory of one window, the time linear in the frames")
 
     camera_priors: bpy.props.EnumProperty(
         name="Camera priors",
