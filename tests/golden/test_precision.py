@@ -200,11 +200,11 @@ def test_fused_linear_gelu_matches_linear_then_gelu():
 
     torch.manual_seed(0)
     lin = torch.nn.Linear(64, 256).to(torch.bfloat16)
-    x = torch.randn(2, 10, 64)
+    x = torch.randn(2, 10, 64).to(torch.bfloat16)  # a bf16 model's activations are bf16
     with torch.no_grad():
         assert uses_fused_linear_gelu(lin) == precision.fused_linear_gelu_runs()
         fused = linear_gelu(x, lin)
-        exact = torch.nn.functional.gelu(torch.nn.functional.linear(x.to(torch.bfloat16), lin.weight, lin.bias).float())
+        exact = torch.nn.functional.gelu(torch.nn.functional.linear(x, lin.weight, lin.bias).float())
         assert not uses_fused_linear_gelu(torch.nn.Linear(64, 256))  # fp32: the reference ops
     assert fused.dtype == torch.bfloat16 and fused.shape == (2, 10, 256)
     assert ((fused.float() - exact).abs() <= 0.01 * exact.abs() + 1e-2).all()

@@ -52,8 +52,11 @@ class Aggregator(nn.Module):
         block = lambda: Block(D, agg.num_heads, agg.mlp_ratio, agg.init_values, qk_norm=agg.qk_norm, rope=self.rope)
         self.frame_blocks = nn.ModuleList(block() for _ in range(agg.depth))
         self.global_blocks = nn.ModuleList(block() for _ in range(agg.depth))
-        self.cam_token = nn.Parameter(torch.randn(1, 2, 1, D) * 1e-6)
-        self.reg_token = nn.Parameter(torch.randn(1, 2, agg.num_register_tokens, D) * 1e-6)
+        self.cam_token = nn.Parameter(torch.empty(1, 2, 1, D))
+        self.reg_token = nn.Parameter(torch.empty(1, 2, agg.num_register_tokens, D))
+        if not self.cam_token.is_meta:  # random ops on meta load torch's Python meta kernels (~2 s a process)
+            nn.init.normal_(self.cam_token, std=1e-6)
+            nn.init.normal_(self.reg_token, std=1e-6)
 
     def prior_tokens(self, priors: dict, B: int, S: int, H: int, W: int, dtype):
         """Pose and intrinsics tokens [B*S, 1, D] and the additive depth map [B*S, P, D].
