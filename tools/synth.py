@@ -3,27 +3,43 @@ with exact z-depth, camera-frame normals and cameras per view.
 
 Run:  tools/blender -b --python-exit-code 1 --python tools/synth.py -- --out DATA_DIR
           --scenes N --views V --seed S [--split train|test] [--width 256 --height 192 --samples 4]
+          [--trajectory orbit|walk|handheld|forward|nodal] [--k1 K1 --k2 K2]
 
 Seed spaces: scene k (0 <= k < 1000) of a run with --seed S (0 <= S < 10**6) is built from the
 integer seed S*1000 + k for --split train and TEST_SEED_OFFSET + S*1000 + k (TEST_SEED_OFFSET =
 10**9) for --split test, so the held-out split never shares a scene with training data. One
 numpy Generator per scene seed decides everything (scene, lights, lens, trajectory), and the
-scene seed is also Cycles' sampling seed: the same seed gives the same files.
+scene seed is also Cycles' sampling seed: the same seed gives the same files. A scene's trajectory
+kind is drawn from TRAJECTORIES unless --trajectory forces one of SHOT_KINDS (which adds "nodal",
+a pan and tilt about a fixed camera centre); neither option changes what other seeds produce.
 
 Layout, under DATA_DIR/<split>/:
   index.json                     {"split", "seed", "width", "height", "views", "scenes": [...]}
-  <scene_id>/scene.json          seed, kind (room|open), trajectory, size, view count, lens
+  <scene_id>/scene.json          seed, kind (room|open), trajectory, size, view count, lens,
+                                 distortion {"model": "RADIAL", "k1", "k2"}
   <scene_id>/{i:06d}_rgb.png     8-bit sRGB ("Standard" view transform, no tone curve)
   <scene_id>/{i:06d}_depth.npy   float32 [H,W] z-depth along the optical axis (metres), 0 = sky
   <scene_id>/{i:06d}_normal.npy  float32 [H,W,3] unit normals, camera frame, OpenCV axes (x
                                  right, y down, z forward); zeros where invalid (sky, and pixels
                                  whose antialiased normal mixes surfaces, |mean| < 0.99)
-  <scene_id>/{i:06d}_cam.npz     intrinsics (3x3 K, pixels, pixel (i,j) covers [i,i+1]x[j,j+1])
-                                 and pose (4x4 camera-to-world, OpenCV axes)
+  <scene_id>/{i:06d}_cam.npz     intrinsics (3x3 K, pixels, pixel (i,j) covers [i,i+1]x[j,j+1]),
+                                 pose (4x4 camera-to-world, OpenCV axes) and distortion ([k1, k2])
 
 Depth is Cycles' Depth pass, which is the distance to the camera plane (checked against a plane
 at a known distance) taken from the first sample, which lies at the pixel centre (not averaged).
 The Normal pass is world space and averaged over the pixel filter like colour.
+
+Lens distortion (--k1, --k2; 0 = pinhole): COLMAP's RADIAL model, OpenCV's k1, k2. A camera-frame
+point (X, Y, Z) has normalised coordinates (x, y) = (X/Z, Y/Z); it appears at
+(x, y) * (1 + k1 r^2 + k2 r^4), r^2 = x^2 + y^2, and its pixel is K @ (that, 1), in the pixel
+convention of wm_core/geometry.py and COLMAP (pixel (i, j) covers [i, i+1] x [j, j+1], its centre
+is (i + 0.5, j + 0.5); OpenCV's pixel centres are integers: subtract 0.5 from cx, cy for it).
+A distorted view is rendered undistorted with overscan (a margin added on every side, the same
+focal in pixels, the principal point moved by the margin) so that every output pixel centre,
+undistorted (``wm_core.geometry.undistort_radial``), lands inside the render; the render is resampled
+there: colour bilinearly (in 8-bit sRGB values), depth and normals from the render pixel holding
+that point (nearest), so each is one surface's value, seen at most half a pixel from the output
+pixel's ray.
 """
 
 import argparse
@@ -40,12 +56,14 @@ from mathutils import Euler, Matrix, Vector
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo root, for the add-on
 from worldmirror_blender.camera_math import K_from_camera_settings, cv_from_blender  # noqa: E402
+from wm_core.geometry import undistort_radial  # noqa: E402  (numpy only)
 
 TEST_SEED_OFFSET = 10**9
 SCENES_PER_SEED = 1000
 TEXTURES = ("Noise", "Voronoi", "Checker", "Wave", "Brick", "Magic")
 SHAPES = ("cube", "sphere", "cylinder", "cone", "torus", "monkey")
-TRAJECTORIES = ("orbit", "walk", "handheld", "forward")
+TRAJECTORIES = ("orbit", "walk", "handheld", "forward")  # random draws: fixed, or seeds change
+SHOT_KINDS = TRAJECTORIES + ("nodal",)  # the kinds --trajectory accepts
 SKY_DEPTH = 1e9  # Cycles writes 1e10 where a ray hits nothing
 CAMERA_MARGIN = 0.3  # metres between a camera and any object's bounding box or a room wall
 
@@ -239,7 +257,8 @@ def smooth_noise(rng, t, amplitude):
 
 
 def sample_trajectory(rng, kind, scene, views):
-    """Blender camera matrices (world) of one trajectory of a kind around the scene centre."""
+    """Blender camera matrices (world) of one trajectory of a kind (SHOT_KINDS) around the scene
+    centre."""
     t = np.linspace(0.0, 1.0, views)
     target = scene["centre"]
     reach, room = scene["reach"], scene["kind"] == "room"
@@ -274,6 +293,19 @@ def sample_trajectory(rng, kind, scene, views):
         path = anchor + np.outer(t - 0.5, drift) + smooth_noise(rng, t, [0.2, 0.2, 0.1])
         jitter = smooth_noise(rng, t, [math.radians(4)] * 3)
         return [look_at(p, target) @ Euler(j).to_matrix().to_4x4() for p, j in zip(path, jitter)]
+    if kind == "nodal":  # a tripod shot: constant pan and tilt rates about a fixed camera centre
+        position = Vector(target + rng.uniform(0.6, 1.0) * reach * direction)
+        position.z = height
+        to_target = Vector(target) - position
+        heading = math.atan2(to_target.y, to_target.x)
+        down = math.atan2(-to_target.z, to_target.xy.length)
+        pan = math.radians(rng.uniform(20, 40)) * rng.choice([-1, 1])
+        tilt = math.radians(rng.uniform(2, 6)) * rng.choice([-1, 1])
+        poses = []
+        for s in t - 0.5:
+            rotation = Euler((math.pi / 2 - down - tilt * s, 0.0, heading + pan * s - math.pi / 2))
+            poses.append(Matrix.Translation(position) @ rotation.to_matrix().to_4x4())
+        return poses
     start = target + rng.uniform(0.8, 1.0) * reach * direction  # forward: dolly in
     start[2] = height
     length = np.linalg.norm(target - start) * rng.uniform(0.25, 0.5)
@@ -314,15 +346,48 @@ def views_ok(scene_info, poses, K, width, height):
     return True
 
 
-def valid_trajectory(rng, scene_info, K, width, height, views, tries=100):
-    """(kind, poses) of the first trajectory passing views_ok: of a random kind, or if that kind
-    fails `tries` times, of the other kinds in random order."""
-    for kind in rng.permutation(TRAJECTORIES):
+def valid_trajectory(rng, scene_info, K, width, height, views, kind=None, tries=100):
+    """(kind, poses) of the first trajectory passing views_ok in `tries` tries of the given kind
+    or, with kind None, of a random kind of TRAJECTORIES, then of the others in random order."""
+    for candidate in rng.permutation(TRAJECTORIES) if kind is None else [kind]:
         for _ in range(tries):
-            poses = sample_trajectory(rng, kind, scene_info, views)
+            poses = sample_trajectory(rng, candidate, scene_info, views)
             if views_ok(scene_info, poses, K, width, height):
-                return str(kind), poses
-    raise RuntimeError(f"no valid trajectory in {tries} tries of each kind")
+                return str(candidate), poses
+    raise RuntimeError(f"no valid trajectory in {tries} tries of each kind" if kind is None
+                       else f"no valid {kind} trajectory in {tries} tries")
+
+
+def distortion_sources(K, width, height, k1, k2):
+    """Where each output pixel centre of a distorted width x height view of intrinsics K looks:
+    the undistorted normalised coordinates (x, y), each [H, W], and the overscan margin (pixels,
+    x and y, added on each side) that puts every K @ (x, y, 1) at least half a pixel inside."""
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    try:
+        x, y = np.moveaxis(undistort_radial(np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]], -1), k1, k2),
+                           -1, 0)
+    except ValueError as error:
+        raise RuntimeError(str(error)) from error
+    px, py = K[0, 0] * x + K[0, 2], K[1, 1] * y + K[1, 2]
+    margin = [max(0, math.ceil(max(0.5 - p.min(), p.max() - (size - 0.5))))
+              for p, size in ((px, width), (py, height))]
+    return x, y, margin
+
+
+def resample(image, x, y, bilinear):
+    """image [H', W', ...] at pixel coordinates x, y (each [H, W]): interpolated between the four
+    nearest pixel centres, or the value of the pixel containing the point."""
+    height, width = image.shape[:2]
+    if not bilinear:
+        return image[np.clip(np.floor(y).astype(int), 0, height - 1),
+                     np.clip(np.floor(x).astype(int), 0, width - 1)]
+    x, y = x - 0.5, y - 0.5  # in units of pixel centres
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
+    x0, x1 = np.clip(x0, 0, width - 1), np.clip(x0 + 1, 0, width - 1)
+    y0, y1 = np.clip(y0, 0, height - 1), np.clip(y0 + 1, 0, height - 1)
+    return ((1 - fy) * ((1 - fx) * image[y0, x0] + fx * image[y0, x1])
+            + fy * ((1 - fx) * image[y1, x0] + fx * image[y1, x1]))
 
 
 def configure_render(scene, width, height, samples, seed, exr_dir):
@@ -361,8 +426,9 @@ def configure_render(scene, width, height, samples, seed, exr_dir):
         tree.links.new(passes.outputs[socket], output.inputs[name])
 
 
-def read_exr(path, channels):
-    """The first `channels` channels of a float EXR as float32 [H, W, channels], top row first."""
+def read_image(path, channels):
+    """The first `channels` channels of an image file as float32 [H, W, channels], top row first,
+    values as stored (an EXR's floats, a PNG's bytes / 255)."""
     image = bpy.data.images.load(str(path))
     image.colorspace_settings.is_data = True
     width, height = image.size
@@ -372,21 +438,33 @@ def read_exr(path, channels):
     return pixels.reshape(height, width, -1)[::-1, :, :channels]
 
 
-def render_view(scene, pose, stem, exr_dir):
-    """Render one view: write stem_rgb.png and return (z-depth [H,W], camera-frame normals)."""
+def write_png(path, rgb):
+    """Write uint8 [H, W, 3] (top row first) as an 8-bit RGB PNG."""
+    height, width = rgb.shape[:2]
+    image = bpy.data.images.new("rgb", width, height, alpha=False)
+    rgba = np.concatenate([rgb, np.full((height, width, 1), 255, np.uint8)], -1)
+    image.pixels.foreach_set((rgba[::-1] / np.float32(255)).ravel())
+    image.filepath_raw, image.file_format = str(path), "PNG"
+    image.save()
+    bpy.data.images.remove(image)
+
+
+def render_view(scene, pose, rgb_path, exr_dir):
+    """Render one view: write rgb_path (PNG) and return (z-depth [H,W], camera-frame normals)."""
     scene.camera.matrix_world = pose
-    scene.render.filepath = f"{stem}_rgb.png"
+    scene.render.filepath = str(rgb_path)
     bpy.ops.render.render(write_still=True)
-    depth = read_exr(exr_dir / "depth.exr", 1)[..., 0]
+    depth = read_image(exr_dir / "depth.exr", 1)[..., 0]
     depth[depth >= SKY_DEPTH] = 0.0
-    normal = read_exr(exr_dir / "normal.exr", 3) @ cv_from_blender(pose)[:3, :3]  # R^T n
+    normal = read_image(exr_dir / "normal.exr", 3) @ cv_from_blender(pose)[:3, :3]  # R^T n
     length = np.linalg.norm(normal, axis=-1, keepdims=True)
     valid = (length > 0.99) & (depth[..., None] > 0)
     return depth, np.where(valid, normal / np.maximum(length, 1e-12), 0.0).astype(np.float32)
 
 
-def generate_scene(seed, views, width, height, samples, out_dir):
-    """Build, check and render one scene into out_dir; return its scene.json record."""
+def generate_scene(seed, views, width, height, samples, out_dir, trajectory=None, k1=0.0, k2=0.0):
+    """Build, check and render one scene into out_dir, with a random trajectory kind or the given
+    one, distorted by k1, k2 (see the module docstring); return its scene.json record."""
     rng = np.random.default_rng(seed)
     info = build_scene(rng)
     bpy.ops.object.camera_add()
@@ -398,23 +476,43 @@ def generate_scene(seed, views, width, height, samples, out_dir):
     c = camera.data
     K = K_from_camera_settings(c.lens, c.sensor_width, c.sensor_height, c.sensor_fit,
                                c.shift_x, c.shift_y, width, height)
-    trajectory, poses = valid_trajectory(rng, info, K, width, height, views)
+    trajectory, poses = valid_trajectory(rng, info, K, width, height, views, trajectory)
+    render_size, distorted = (width, height), k1 != 0 or k2 != 0
+    if distorted:  # overscan: the same focal in pixels over a frame grown by the margin
+        x, y, margin = distortion_sources(K, width, height, k1, k2)
+        render_size = (width + 2 * margin[0], height + 2 * margin[1])
+        c.sensor_fit, c.sensor_width = "HORIZONTAL", c.lens * render_size[0] / K[0, 0]
+        K_render = K_from_camera_settings(c.lens, c.sensor_width, c.sensor_height, c.sensor_fit,
+                                          c.shift_x, c.shift_y, *render_size)
+        source_x = K_render[0, 0] * x + K_render[0, 2]  # render pixel coordinates, [H, W]
+        source_y = K_render[1, 1] * y + K_render[1, 2]
 
     out_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as exr_dir:
-        configure_render(scene, width, height, samples, seed, Path(exr_dir))
+        exr_dir = Path(exr_dir)
+        configure_render(scene, *render_size, samples, seed, exr_dir)
         for index, pose in enumerate(poses):
             stem = out_dir / f"{index:06d}"
-            depth, normal = render_view(scene, pose, str(stem), Path(exr_dir))
+            if distorted:
+                depth, normal = render_view(scene, pose, exr_dir / "overscan.png", exr_dir)
+                rgb = resample(read_image(exr_dir / "overscan.png", 3) * 255, source_x, source_y,
+                               bilinear=True)
+                write_png(f"{stem}_rgb.png", np.clip(np.rint(rgb), 0, 255).astype(np.uint8))
+                depth, normal = (resample(image, source_x, source_y, bilinear=False)
+                                 for image in (depth, normal))
+            else:
+                depth, normal = render_view(scene, pose, f"{stem}_rgb.png", exr_dir)
             if np.mean(depth > 0) < 0.5:
                 raise RuntimeError(f"view {index} is mostly sky")
             np.save(f"{stem}_depth.npy", depth)
             np.save(f"{stem}_normal.npy", normal)
-            np.savez(f"{stem}_cam.npz", intrinsics=K, pose=cv_from_blender(pose))
+            np.savez(f"{stem}_cam.npz", intrinsics=K, pose=cv_from_blender(pose),
+                     distortion=np.array([k1, k2], dtype=np.float64))
     record = {"seed": int(seed), "kind": info["kind"], "trajectory": trajectory,
               "size": [round(float(s), 4) for s in info["size"]], "views": views,
-              "width": width, "height": height, "lens": c.lens, "objects": len(info["objects"])}
+              "width": width, "height": height, "lens": c.lens, "objects": len(info["objects"]),
+              "distortion": {"model": "RADIAL", "k1": k1, "k2": k2}}
     (out_dir / "scene.json").write_text(json.dumps(record, indent=1) + "\n")
     print(f"{out_dir.name}: seed {seed}, {info['kind']}/{trajectory}, {views} views, "
           f"{(time.perf_counter() - start) / views:.3f} s per view (render and write)")
@@ -432,6 +530,10 @@ def main(argv):
     parser.add_argument("--width", type=int, default=256)
     parser.add_argument("--height", type=int, default=192)
     parser.add_argument("--samples", type=int, default=4, help="Cycles samples per pixel")
+    parser.add_argument("--trajectory", choices=SHOT_KINDS,
+                        help="the trajectory kind of every scene (default: random per scene)")
+    parser.add_argument("--k1", type=float, default=0.0, help="RADIAL lens distortion k1")
+    parser.add_argument("--k2", type=float, default=0.0, help="RADIAL lens distortion k2")
     args = parser.parse_args(argv)
     if not (1 <= args.scenes <= SCENES_PER_SEED and 0 <= args.seed < 10**6 and args.views >= 1):
         parser.error(f"need 1 <= --scenes <= {SCENES_PER_SEED}, 0 <= --seed < 10**6, --views >= 1")
@@ -442,7 +544,8 @@ def main(argv):
         seed = scene_seed(args.split, args.seed, index)
         try:
             record = generate_scene(seed, args.views, args.width, args.height, args.samples,
-                                    split_dir / f"scene_{index:04d}")
+                                    split_dir / f"scene_{index:04d}", args.trajectory, args.k1,
+                                    args.k2)
         except RuntimeError as error:
             raise RuntimeError(f"scene_{index:04d} (seed {seed}): {error}") from error
         records.append({"id": f"scene_{index:04d}", **record})

@@ -1,12 +1,13 @@
 """Command line: ``python -m wm_core <command> ...`` or ``worldmirror <command> ...`` (``reconstruct``,
-``serve``, ``download``, ``train``, ``eval``, ``bench``). The Blender extension ships only the first
+``serve``, ``download``, ``train``, ``eval``, ``eval-solve``, ``bench``). The Blender extension ships only the first
 three."""
 
 import importlib.util
 import sys
 
 COMMANDS = {"reconstruct": "wm_core.cli", "serve": "wm_core.serve", "download": "wm_core.weights",
-            "train": "wm_core.training.train", "eval": "wm_core.evaluation.evaluate", "bench": "wm_core.bench"}
+            "train": "wm_core.training.train", "eval": "wm_core.evaluation.evaluate",
+            "eval-solve": "wm_core.evaluation.camera_solve", "bench": "wm_core.bench"}
 
 
 def main(argv=None) -> int:

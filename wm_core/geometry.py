@@ -84,6 +84,34 @@ def project(points: np.ndarray, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
     return uvw[:, :2] / uvw[:, 2:3], cam[:, 2]
 
 
+def distort_radial(xy: np.ndarray, k1: float, k2: float) -> np.ndarray:
+    """Normalised pinhole coordinates [..., 2] -> where a radial lens puts them (COLMAP's RADIAL,
+    OpenCV's k1, k2; Blender's Polynomial k1, k2): ``xy * (1 + k1 r^2 + k2 r^4)``, r = |xy|."""
+    xy = np.asarray(xy, dtype=np.float64)
+    r2 = (xy ** 2).sum(axis=-1, keepdims=True)
+    return xy * (1 + k1 * r2 + k2 * r2 ** 2)
+
+
+def undistort_radial(xy: np.ndarray, k1: float, k2: float) -> np.ndarray:
+    """The inverse of :func:`distort_radial` (Newton's method on the radius, to 1e-12); ValueError
+    where the lens is not one-to-one out to the largest radius asked for (it folds over)."""
+    xy = np.asarray(xy, dtype=np.float64)
+    distorted = np.linalg.norm(xy, axis=-1)
+    radius = distorted.copy()
+    for _ in range(50):
+        r2 = radius ** 2
+        step = (radius * (1 + k1 * r2 + k2 * r2 ** 2) - distorted) / (1 + 3 * k1 * r2 + 5 * k2 * r2 ** 2)
+        radius -= step
+        if np.all(np.abs(step) < 1e-12):
+            break
+    r2 = np.linspace(0.0, float(np.max(np.abs(radius), initial=0.0)), 1000) ** 2
+    if not np.all(radius >= 0) or np.any(1 + 3 * k1 * r2 + 5 * k2 * r2 ** 2 <= 0) or not np.allclose(
+            radius * (1 + k1 * radius ** 2 + k2 * radius ** 4), distorted, rtol=0, atol=1e-9):
+        raise ValueError(f"radial distortion k1={k1}, k2={k2} folds over within radius {np.max(distorted):.3f}")
+    scale = np.divide(radius, distorted, out=np.ones_like(radius), where=distorted > 0)
+    return xy * scale[..., None]
+
+
 def quat_wxyz_to_rotmat(q: np.ndarray) -> np.ndarray:
     """[..., 4] (w, x, y, z) -> [..., 3, 3] (normalised first)."""
     q = np.asarray(q, dtype=np.float64)

@@ -1,7 +1,9 @@
 """Tests of tools/synth.py, the procedural dataset generator: one 3-view scene at 64x48 pixels
 rendered twice (through tools/blender, one process each) and checked for layout, determinism,
 multi-view geometric consistency and normal conventions, and one held-out scene. With SEED = 1
-the train scene is an open one (sky) and the test scene a room, so both kinds are checked."""
+the train scene is an open one (sky) and the test scene a room, so both kinds are checked.
+A forced nodal shot of 2 views at 96x64 is rendered as a pinhole and with RADIAL distortion:
+a fixed camera centre, and distorted pixels that show what the distortion model says."""
 
 import json
 import os
@@ -16,14 +18,14 @@ from paths import REPO
 WIDTH, HEIGHT, VIEWS, SEED = 64, 48, 3, 1
 
 
-def synth(out, split="train"):
+def synth(out, split="train", views=VIEWS, size=(WIDTH, HEIGHT), samples=2, options=()):
     """Run the generator for one scene and return its folder."""
     env = {key: value for key, value in os.environ.items() if key != "BLENDER"}
     result = subprocess.run(
         [str(REPO / "tools" / "blender"), "-b", "--python-exit-code", "1", "--python",
          str(REPO / "tools" / "synth.py"), "--", "--out", str(out), "--scenes", "1",
-         "--views", str(VIEWS), "--seed", str(SEED), "--split", split, "--width", str(WIDTH),
-         "--height", str(HEIGHT), "--samples", "2"],
+         "--views", str(views), "--seed", str(SEED), "--split", split, "--width", str(size[0]),
+         "--height", str(size[1]), "--samples", str(samples), *options],
         env=env, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-3000:]
     return out / split / "scene_0000"
@@ -57,6 +59,8 @@ def test_files_shapes_and_index(scene_dir):
     assert record["kind"] in ("room", "open")
     assert record["trajectory"] in ("orbit", "walk", "handheld", "forward")
     assert record["views"] == VIEWS
+    assert record["distortion"] == {"model": "RADIAL", "k1": 0.0, "k2": 0.0}
+    np.testing.assert_array_equal(np.load(scene_dir / "000000_cam.npz")["distortion"], [0, 0])
     for i in range(VIEWS):
         rgb, depth, normal, K, c2w = load_view(scene_dir, i)
         assert rgb.shape == (HEIGHT, WIDTH, 3) and rgb.dtype == np.uint8
@@ -132,3 +136,88 @@ def test_normals_are_unit_and_face_the_camera(scene_dir):
                          np.ones_like(u, dtype=float)], -1)
         facing = np.einsum("ij,ij->i", normal[v, u], rays)
         assert np.mean(facing < 0) > 0.99  # smooth shading may tilt a silhouette normal
+
+
+K1, K2 = -0.1, 0.01
+NODAL_SIZE = (96, 64)
+
+
+@pytest.fixture(scope="module")
+def nodal_runs(tmp_path_factory):
+    """The same forced nodal shot (2 views at 96x64, 1 sample) as a pinhole and distorted."""
+    root = tmp_path_factory.mktemp("nodal")
+    shot = dict(views=2, size=NODAL_SIZE, samples=1)
+    return (synth(root / "pinhole", options=["--trajectory", "nodal"], **shot),
+            synth(root / "distorted", options=["--trajectory", "nodal", "--k1", str(K1),
+                                               "--k2", str(K2)], **shot))
+
+
+def test_nodal_shot_turns_about_a_fixed_centre(nodal_runs):
+    pinhole, distorted = nodal_runs
+    assert json.loads((pinhole / "scene.json").read_text())["trajectory"] == "nodal"
+    (*_, c2w_first), (*_, c2w_last) = load_view(pinhole, 0), load_view(pinhole, 1)
+    np.testing.assert_array_equal(c2w_first[:3, 3], c2w_last[:3, 3])
+    turn = np.arccos((np.trace(c2w_first[:3, :3].T @ c2w_last[:3, :3]) - 1) / 2)
+    assert 15 < np.degrees(turn) < 45  # the whole pan (20-40 degrees) and tilt, first to last view
+    for i in range(2):  # the distortion draws nothing from the scene's random generator
+        np.testing.assert_array_equal(load_view(distorted, i)[4], load_view(pinhole, i)[4])
+
+
+def undistort_by_fixed_point(x, y):
+    """Normalised coordinates whose RADIAL (K1, K2) distortion is (x, y), checked to 1e-9."""
+    ux, uy = x, y
+    for _ in range(100):
+        factor = 1 + K1 * (ux**2 + uy**2) + K2 * (ux**2 + uy**2) ** 2
+        ux, uy = x / factor, y / factor
+    factor = 1 + K1 * (ux**2 + uy**2) + K2 * (ux**2 + uy**2) ** 2
+    assert np.abs(ux * factor - x).max() < 1e-9 and np.abs(uy * factor - y).max() < 1e-9
+    return ux, uy
+
+
+def bilinear(image, x, y):
+    """image [H, W, C] at pixel coordinates x, y, between the four nearest pixel centres."""
+    x, y = x - 0.5, y - 0.5
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
+    height, width = image.shape[:2]
+    x1, y1 = np.clip(x0 + 1, 0, width - 1), np.clip(y0 + 1, 0, height - 1)
+    x0, y0 = np.clip(x0, 0, width - 1), np.clip(y0, 0, height - 1)
+    image = image.astype(float)
+    return ((1 - fy) * ((1 - fx) * image[y0, x0] + fx * image[y0, x1])
+            + fy * ((1 - fx) * image[y1, x0] + fx * image[y1, x1]))
+
+
+def test_distorted_view_shows_the_radial_model(nodal_runs):
+    """Each distorted pixel p, undistorted and seen by the pinhole render of the same camera in
+    its pixel q, has q's depth and normal; q's centre ray, projected with the distortion formula,
+    lands in p (within the half pixel of q's extent); colours match better there than at p's
+    own position in the pinhole render."""
+    pinhole, distorted = nodal_runs
+    record = json.loads((distorted / "scene.json").read_text())
+    assert record["distortion"] == {"model": "RADIAL", "k1": K1, "k2": K2}
+    width, height = NODAL_SIZE
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    for i in range(2):
+        rgb_p, depth_p, normal_p, K, _ = load_view(pinhole, i)
+        rgb_d, depth_d, normal_d, K_d, _ = load_view(distorted, i)
+        np.testing.assert_array_equal(K_d, K)
+        np.testing.assert_array_equal(np.load(distorted / f"{i:06d}_cam.npz")["distortion"],
+                                      [K1, K2])
+        x, y = undistort_by_fixed_point((u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1])
+        qx, qy = K[0, 0] * x + K[0, 2], K[1, 1] * y + K[1, 2]
+        inside = (qx >= 1) & (qx < width - 1) & (qy >= 1) & (qy < height - 1)
+        assert inside.mean() > 0.8
+        qi, qj = np.floor(qx[inside]).astype(int), np.floor(qy[inside]).astype(int)
+        assert np.mean(np.isclose(depth_d[inside], depth_p[qj, qi], rtol=1e-5, atol=0)) > 0.99
+        assert np.mean(np.abs(normal_d[inside] - normal_p[qj, qi]).max(-1) < 1e-5) > 0.99
+
+        x, y = (qi + 0.5 - K[0, 2]) / K[0, 0], (qj + 0.5 - K[1, 2]) / K[1, 1]  # q's centre
+        factor = 1 + K1 * (x**2 + y**2) + K2 * (x**2 + y**2) ** 2
+        landed = np.stack([K[0, 0] * x * factor + K[0, 2] - u[inside],
+                           K[1, 1] * y * factor + K[1, 2] - v[inside]])
+        assert np.abs(landed).max() < 0.55
+
+        error = np.abs(bilinear(rgb_p, qx, qy) - rgb_d).mean(-1)[inside].mean()
+        pinhole_error = np.abs(rgb_p.astype(float) - rgb_d).mean(-1)[inside].mean()
+        assert error < 0.9 * pinhole_error  # noisy (1 sample, different per-pixel noise)
+

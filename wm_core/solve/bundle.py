@@ -13,8 +13,8 @@ k1, k2 — square pixels, as every camera body a matchmove sees, and the two rad
 the barrel / pincushion of photographic lenses; Blender's Polynomial distortion has the same k1,
 k2), ``SIMPLE_RADIAL`` (k1 only, for short or low-texture shots), ``OPENCV`` (fx, fy, k1, k2, p1,
 p2: anamorphic squeeze or decentred lenses) and ``SIMPLE_PINHOLE`` (no distortion). The principal
-point stays at the starting value unless ``refine_principal_point`` (it trades off against
-rotation on narrow lenses).
+point starts at the image centre (given intrinsics: at theirs) and stays there unless
+``refine_principal_point`` (it trades off against rotation on narrow lenses).
 """
 
 from __future__ import annotations
@@ -96,9 +96,12 @@ class CameraSolve:
         return self.observations >= 6
 
 
-def _initial_params(model: str, K: np.ndarray) -> list[float]:
+def _initial_params(model: str, K: np.ndarray, centre: tuple[float, float] | None) -> list[float]:
+    """The lens's starting parameters: focal lengths the median of ``K``'s, the principal point
+    ``centre`` where given (the image centre: the network's is off by pixels, a lens's rarely is) or
+    ``K``'s median."""
     fx, fy = float(np.median(K[:, 0, 0])), float(np.median(K[:, 1, 1]))
-    cx, cy = float(np.median(K[:, 0, 2])), float(np.median(K[:, 1, 2]))
+    cx, cy = centre if centre is not None else (float(np.median(K[:, 0, 2])), float(np.median(K[:, 1, 2])))
     start = {"f": (fx + fy) / 2, "fx": fx, "fy": fy, "cx": cx, "cy": cy}
     return [start.get(name, 0.0) for name in LENS_MODELS[model]]
 
@@ -117,12 +120,15 @@ def _c2w(cam_from_world) -> np.ndarray:
 
 def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[int, int], *, lens: str = "RADIAL",
                   fixed_poses=None, fixed_intrinsics: bool = False, refine_principal_point: bool = False,
-                  thresholds_px=ROUND_THRESHOLDS_PX, loss_scale_px: float = 1.0) -> CameraSolve:
+                  refine_distortion: bool = True, thresholds_px=ROUND_THRESHOLDS_PX,
+                  loss_scale_px: float = 1.0) -> CameraSolve:
     """Refine the cameras ``c2w`` [S, 4, 4] and intrinsics ``K`` [S, 3, 3] (their medians start the one
     shared lens) of frames of ``size`` (W, H) from ``tracks``. ``fixed_poses`` [S] bool keeps those
     poses as given (user priors); ``fixed_intrinsics`` keeps focal and principal point (the distortion
-    is still solved unless ``lens`` has none). One round per entry of ``thresholds_px``: triangulate
-    the tracks that have no point, bundle-adjust, drop observations farther than the threshold."""
+    is still solved unless ``lens`` has none or ``refine_distortion`` is off: then it stays 0, as a
+    start whose focal is far off needs, or the distortion soaks up the focal's error). One round per
+    entry of ``thresholds_px``: triangulate the tracks that have no point, bundle-adjust, drop
+    observations farther than the threshold."""
     import pycolmap
 
     if lens not in LENS_MODELS:
@@ -138,7 +144,9 @@ def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[in
     W, H = size
 
     rec = pycolmap.Reconstruction()
-    camera = pycolmap.Camera(model=lens, width=int(W), height=int(H), params=_initial_params(lens, K), camera_id=1)
+    centre = None if fixed_intrinsics else (W / 2, H / 2)
+    camera = pycolmap.Camera(model=lens, width=int(W), height=int(H), params=_initial_params(lens, K, centre),
+                             camera_id=1)
     rec.add_camera_with_trivial_rig(camera)
     order = np.lexsort((tracks.track, tracks.frame))
     frame, track, xy = tracks.frame[order], tracks.track[order], np.asarray(tracks.xy, np.float64)[order]
@@ -158,7 +166,7 @@ def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[in
     options.print_summary = False
     options.refine_focal_length = not fixed_intrinsics
     options.refine_principal_point = refine_principal_point and not fixed_intrinsics
-    options.refine_extra_params = lens != "SIMPLE_PINHOLE"
+    options.refine_extra_params = refine_distortion and lens != "SIMPLE_PINHOLE"
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     options.ceres.loss_function_scale = loss_scale_px
     options.ceres.solver_options.num_threads = -1
@@ -268,7 +276,8 @@ def _triangulate(rec, members: dict, point_of: dict, options) -> None:
 
 def _reprojection_error(camera, pose, xyz, xy) -> float:
     cam = pose * xyz
-    return np.inf if cam[2] <= 0 else float(np.linalg.norm(camera.img_from_cam(cam) - xy))
+    pixel = camera.img_from_cam(cam) if cam[2] > 0 else None  # None also where the distortion cannot map it
+    return np.inf if pixel is None else float(np.linalg.norm(pixel - xy))
 
 
 def _complete_tracks(rec, members: dict, point_of: dict, threshold: float) -> None:

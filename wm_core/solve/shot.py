@@ -1,5 +1,6 @@
 """A shot's camera solve: tracks guided by the predicted geometry, bundle adjustment, then tracks
-guided again by the solved cameras with a tighter tolerance and a final adjustment.
+guided again by the solved cameras (their epipolar lines) with a tighter tolerance and a final
+adjustment.
 
 Inputs are a reconstruction's frames in one frame of reference (``c2w`` OpenCV camera-to-world,
 ``K`` and pixels in the pixel-centre convention of ``geometry``, z-depth in the units of ``c2w``);
@@ -14,7 +15,7 @@ import numpy as np
 
 from ..contract import LENS_MODELS
 from .bundle import CameraSolve, SolveError, bundle_adjust
-from .tracks import chain_tracks, detect, match_pairs
+from .tracks import align_tracks, chain_tracks, detect, match_pairs
 
 FIRST_GUIDE = 0.05  # of the image diagonal: feed-forward cameras are off by degrees
 SECOND_GUIDE_PX = 4.0  # once the cameras are solved
@@ -54,13 +55,15 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
     H, W = np.shape(images[0])[:2]
     features = detect(images, max_features)
     guide = FIRST_GUIDE * float(np.hypot(W, H))
-    tracks = chain_tracks(features, match_pairs(features, window, c2w, K, depth, guide))
+    tracks = align_tracks(images, chain_tracks(features, match_pairs(features, window, c2w, K, depth, guide)))
+    # From the network's start (focal off by tens of per cent) the distortion waits for the second solve.
     first = bundle_adjust(tracks, c2w, K, (W, H), lens=lens, fixed_poses=fixed_poses,
-                          fixed_intrinsics=fixed_intrinsics)
-    # Guided again by the solved cameras (pinhole part; the distortion is small within the tolerance).
+                          fixed_intrinsics=fixed_intrinsics, refine_distortion=False)
+    # Guided again by the solved cameras' epipolar lines (pinhole part; the distortion's displacement
+    # widens the tolerance), not by the network's depth: the solve knows the geometry better.
     solved_K = np.repeat(first.lens.K[None], len(c2w), axis=0)
-    tracks = chain_tracks(features, match_pairs(features, window, first.c2w, solved_K, depth, SECOND_GUIDE_PX +
-                                                _distortion_px(first, W, H)))
+    tracks = align_tracks(images, chain_tracks(features, match_pairs(
+        features, window, first.c2w, solved_K, None, SECOND_GUIDE_PX + _distortion_px(first, W, H))))
     final = bundle_adjust(tracks, first.c2w, solved_K, (W, H), lens=lens, fixed_poses=fixed_poses,
                           fixed_intrinsics=fixed_intrinsics)
     final.notes.append(f"tracks: {len(np.unique(tracks.track))} over {len(c2w)} frames (window {window})")

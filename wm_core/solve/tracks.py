@@ -4,8 +4,14 @@ predicted geometry, for :func:`wm_core.solve.bundle.bundle_adjust`.
 Pairs: each frame with the next ``window`` frames. A match is a mutual nearest neighbour that passes
 Lowe's ratio test, an inlier of a RANSAC fundamental matrix, and, when predicted cameras and depth
 are given, lands within ``guide_px`` of where the predicted geometry moves its keypoint (lifted
-with the predicted depth, carried into the other frame by the predicted cameras). Matches chain
-into tracks (union-find); a track that would hold two keypoints of one frame is dropped.
+with the predicted depth, carried into the other frame by the predicted cameras); with cameras and
+no depth (solved cameras: their own depth is better than the network's), within ``guide_px`` of
+the epipolar line the cameras draw. Matches chain
+into tracks (union-find); a track that would hold two keypoints of one frame is dropped. Then each
+observation is aligned to its track's first one to a fraction of a pixel (pyramidal Lucas-Kanade
+from the first frame's patch, started at the SIFT position, kept if the way back lands within
+``LK_BACK_PX`` and the SIFT position within ``LK_MAX_SHIFT_PX``): SIFT positions from coarse scales
+are off by a pixel or more, which a matchmove cannot afford.
 
 Conventions: images [H, W, 3] RGB (float in [0, 1] or uint8), all of one size; keypoints in
 COLMAP's pixel-centre convention (``geometry``: OpenCV's keypoint (0, 0) is the centre of the first
@@ -22,6 +28,9 @@ from .bundle import Tracks
 
 RATIO = 0.8  # Lowe's ratio test
 RANSAC_PX = 2.0  # fundamental-matrix inlier distance
+LK_WINDOW = 21  # px, the patch aligned by Lucas-Kanade
+LK_BACK_PX = 0.1  # forward-backward agreement an aligned observation must reach
+LK_MAX_SHIFT_PX = 3.0  # how far alignment may move a SIFT position
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
@@ -72,10 +81,23 @@ def predicted_positions(xy: np.ndarray, depth: np.ndarray, K_a: np.ndarray, c2w_
     return pix[:, :2] / pix[:, 2:]
 
 
+def epipolar_distances(xa: np.ndarray, xb: np.ndarray, K_a: np.ndarray, c2w_a: np.ndarray, K_b: np.ndarray,
+                       c2w_b: np.ndarray) -> np.ndarray:
+    """[N] distance, px, of each ``xb`` [N, 2] from the epipolar line of its ``xa`` [N, 2] in frame b."""
+    R = c2w_b[:3, :3].T @ c2w_a[:3, :3]  # a -> b: X_b = R X_a + t
+    t = c2w_b[:3, :3].T @ (c2w_a[:3, 3] - c2w_b[:3, 3])
+    cross = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    F = np.linalg.inv(K_b).T @ cross @ R @ np.linalg.inv(K_a)
+    lines = np.column_stack([xa, np.ones(len(xa))]) @ F.T
+    return np.abs((lines[:, :2] * xb).sum(axis=1) + lines[:, 2]) / np.maximum(np.linalg.norm(lines[:, :2], axis=1),
+                                                                               1e-12)
+
+
 def match_pairs(features, window: int = 5, c2w=None, K=None, depth=None, guide_px: float | None = None) -> dict:
     """{(a, b): [M, 2] keypoint index pairs} for each frame a and the next ``window`` frames b (see
-    the module docstring); the guide applies when ``c2w``, ``K``, ``depth`` and ``guide_px`` are given."""
-    guided = guide_px is not None and c2w is not None and K is not None and depth is not None
+    the module docstring); the guide applies when ``c2w``, ``K`` and ``guide_px`` are given (by the
+    depth where ``depth`` is given, else by the epipolar lines)."""
+    guided = guide_px is not None and c2w is not None and K is not None
     matches = {}
     for a in range(len(features)):
         for b in range(a + 1, min(len(features), a + 1 + window)):
@@ -86,10 +108,13 @@ def match_pairs(features, window: int = 5, c2w=None, K=None, depth=None, guide_p
                 pairs = pairs[inlier.ravel().astype(bool)] if inlier is not None else pairs[:0]
             else:
                 pairs = pairs[:0]
-            if guided and len(pairs):
+            if guided and len(pairs) and depth is not None:
                 moved = predicted_positions(xa[pairs[:, 0]], depth[a], K[a], c2w[a], K[b], c2w[b])
                 with np.errstate(invalid="ignore"):
                     pairs = pairs[np.linalg.norm(moved - xb[pairs[:, 1]], axis=1) <= guide_px]
+            elif guided and len(pairs):
+                pairs = pairs[epipolar_distances(xa[pairs[:, 0]], xb[pairs[:, 1]], K[a], c2w[a], K[b], c2w[b])
+                              <= guide_px]
             if len(pairs):
                 matches[(a, b)] = pairs
     return matches
@@ -125,6 +150,32 @@ def chain_tracks(features, matches: dict) -> Tracks:
     return Tracks(frame[keep], track, xy[keep])
 
 
+def align_tracks(images, tracks: Tracks) -> Tracks:
+    """``tracks`` with every observation aligned to its track's first one by Lucas-Kanade (the module
+    docstring); observations that do not align are dropped, and tracks left with one observation."""
+    grey = [_grey(image) for image in images]
+    order = np.lexsort((tracks.frame, tracks.track))
+    frame, track, xy = tracks.frame[order], tracks.track[order], np.array(tracks.xy[order], np.float64)
+    first = np.r_[True, track[1:] != track[:-1]] if len(track) else np.zeros(0, bool)
+    reference = np.maximum.accumulate(np.where(first, np.arange(len(track)), 0))
+    keep = np.ones(len(track), bool)
+    lk = dict(winSize=(LK_WINDOW, LK_WINDOW), maxLevel=2, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+              criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.003))
+    for a, b in set(zip(frame[reference[~first]], frame[~first])):
+        rows = np.flatnonzero(~first & (frame[reference] == a) & (frame == b))
+        start = (xy[reference[rows]] - 0.5).astype(np.float32)  # OpenCV's pixel convention
+        guess = (xy[rows] - 0.5).astype(np.float32)
+        moved, found, _ = cv2.calcOpticalFlowPyrLK(grey[a], grey[b], start, guess.copy(), **lk)
+        back, found_back, _ = cv2.calcOpticalFlowPyrLK(grey[b], grey[a], moved, start.copy(), **lk)
+        ok = ((found.ravel() == 1) & (found_back.ravel() == 1) & (np.linalg.norm(back - start, axis=1) < LK_BACK_PX)
+              & (np.linalg.norm(moved - guess, axis=1) < LK_MAX_SHIFT_PX))
+        xy[rows[ok]] = moved[ok] + 0.5
+        keep[rows[~ok]] = False
+    ids, length = np.unique(track[keep], return_counts=True)
+    keep &= np.isin(track, ids[length >= 2])  # a track left with one observation is no track
+    return Tracks(frame[keep], track[keep], xy[keep])
+
+
 def build_tracks(images, window: int = 5, c2w=None, K=None, depth=None, guide_px: float | None = None,
                  max_features: int = 4000) -> Tracks:
     """Feature tracks of ``images`` (the module docstring); frames of different sizes are refused."""
@@ -132,4 +183,4 @@ def build_tracks(images, window: int = 5, c2w=None, K=None, depth=None, guide_px
     if len(sizes) != 1:
         raise ValueError(f"all frames of a shot must have one size, got {sorted(sizes)}")
     features = detect(images, max_features)
-    return chain_tracks(features, match_pairs(features, window, c2w, K, depth, guide_px))
+    return align_tracks(images, chain_tracks(features, match_pairs(features, window, c2w, K, depth, guide_px)))

@@ -1,0 +1,74 @@
+"""``python -m wm_core eval-solve`` on the plane shot (tests/plane_shot.py) written in tools/synth.py's
+layout: the true cameras score zero, a wrong focal or k1 scores what it is, a solve from perturbed
+true cameras comes back to the truth, COLMAP's failure is a result, and the command writes its table."""
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from paths import REPO
+from plane_shot import K, plane_shot
+from wm_core.evaluation.camera_solve import Solved, load_shot, run_colmap, score
+from wm_core.geometry import distort_radial, undistort_radial
+
+
+@pytest.fixture(scope="module")
+def shot_dir(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("shot") / "plane"
+    folder.mkdir()
+    images, c2w, depth = plane_shot(6)
+    for i, (image, pose, d) in enumerate(zip(images, c2w, depth)):
+        cv2.imwrite(str(folder / f"{i:06d}_rgb.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+        np.save(folder / f"{i:06d}_depth.npy", d)
+        np.savez(folder / f"{i:06d}_cam.npz", intrinsics=K, pose=pose, distortion=np.zeros(2))
+    (folder / "scene.json").write_text(json.dumps({"trajectory": "dolly-and-pan"}))
+    return folder
+
+
+def test_radial_distortion_round_trips_and_refuses_a_lens_that_folds():
+    xy = np.random.default_rng(0).uniform(-0.8, 0.8, (100, 2))
+    np.testing.assert_allclose(undistort_radial(distort_radial(xy, -0.08, 0.01), -0.08, 0.01), xy, atol=1e-10)
+    with pytest.raises(ValueError, match="folds over"):
+        undistort_radial(np.array([[3.0, 0.0]]), -0.3, 0.0)
+
+
+def test_true_cameras_score_zero_and_wrong_lenses_score_what_they_are(shot_dir):
+    shot = load_shot(shot_dir)
+    truth = score(shot, Solved(shot.c2w, shot.K))
+    assert truth["frames_solved"] == 6 and truth["rotation_deg"] < 1e-6 and truth["stick_p95_px"] < 1e-6
+    wide = shot.K.copy()
+    wide[0, 0] = wide[1, 1] = K[0, 0] * 1.01
+    off = score(shot, Solved(shot.c2w, wide, (0.02, 0.0)))
+    assert off["focal_pct"] == pytest.approx(1.0) and off["k1_err"] == pytest.approx(0.02)
+    assert off["stick_mean_px"] > 1.0  # 1 % of focal and k1 0.02 move the frame's content by pixels
+    half = shot.c2w.copy()
+    half[3:] = np.nan  # frames a method did not solve
+    assert score(shot, Solved(half, shot.K))["frames_solved"] == 3
+
+
+def test_colmap_failing_on_a_plane_is_a_result_not_an_error(shot_dir):
+    """COLMAP's incremental mapper cannot start from a plane seen in six frames: the method records
+    no frame solved (the benchmark's "failed") instead of stopping the run."""
+    shot = load_shot(shot_dir)
+    solved = run_colmap(shot)
+    assert score(shot, solved)["frames_solved"] == 0 and solved.notes == ["failed: no model"]
+
+
+def test_the_command_scores_each_method_and_writes_its_table(shot_dir, tmp_path):
+    done = subprocess.run([sys.executable, "-m", "wm_core", "eval-solve", str(shot_dir.parent), "--out",
+                           str(tmp_path / "out"), "--methods", "feed-forward,perturbed-2", "--lens", "SIMPLE_PINHOLE"],
+                          cwd=REPO, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    results = json.loads((tmp_path / "out" / "solve_metrics.json").read_text())
+    methods = results["shot/plane"]["methods"] if "shot/plane" in results else next(iter(results.values()))["methods"]
+    assert set(methods) == {"feed-forward", "perturbed-2"}
+    # A plane in six frames pins the focal only to about a per cent (measured -0.7 %, 1.0 px)
+    assert methods["perturbed-2"]["frames_solved"] == 6 and methods["perturbed-2"]["stick_mean_px"] < 2.0
+    assert abs(methods["perturbed-2"]["focal_pct"]) < 1.5 and methods["perturbed-2"]["rotation_deg"] < 0.2
+    assert methods["perturbed-2"]["stick_mean_px"] < methods["feed-forward"]["stick_mean_px"]
+    table = (tmp_path / "out" / "solve_metrics.md").read_text()
+    assert "| perturbed-2 | 6/6 |" in table and "dolly-and-pan" in table
