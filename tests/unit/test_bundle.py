@@ -122,3 +122,20 @@ def test_unsolvable_input_is_refused_with_the_reason(shot):
         bundle_adjust(single, start[:2], K[:2], (W, H))
     with pytest.raises(SolveError, match="describe the same observations"):
         Tracks(np.array([0, 1]), np.array([0]), np.zeros((2, 2)))
+
+
+def test_a_solve_that_ran_away_is_refused_with_its_lens():
+    """A focal three times off its start or a distortion that throws the corners out of the frame
+    is a failed solve (the pipeline then keeps the feed-forward cameras), named with its numbers."""
+    from wm_core.solve.bundle import CameraSolve, Lens
+    from wm_core.solve.shot import _check_lens
+
+    def solved(f, k1):
+        lens = Lens("RADIAL", {"f": f, "cx": 320.0, "cy": 180.0, "k1": k1, "k2": 0.0}, (640, 360))
+        return CameraSolve(np.tile(np.eye(4), (3, 1, 1)), lens, np.zeros((0, 3)), np.zeros(3), np.full(3, 50), 0.3, 3, [])
+
+    _check_lens(solved(520.0, -0.05), 500.0, 640, 360)  # a sound lens passes
+    with pytest.raises(SolveError, match="focal 1600.0 px from a start of 500.0 px"):
+        _check_lens(solved(1600.0, 0.0), 500.0, 640, 360)
+    with pytest.raises(SolveError, match="distortion moves the image corners"):
+        _check_lens(solved(500.0, 0.6), 500.0, 640, 360)

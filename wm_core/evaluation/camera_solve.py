@@ -152,10 +152,10 @@ def _images(shot: Shot) -> list[np.ndarray]:
 
 def _from_reconstruction(recon, seconds: float) -> Solved:
     d = recon.distortion or {}
-    notes = [n for n in recon.info.get("notes", []) if "solve" in n]
-    if "solve" in recon.info:
-        s = recon.info["solve"]
-        notes.append(f"solve rms {s['rms_px']:.3f} px" if "rms_px" in s else s.get("error", ""))
+    solve, notes = recon.info.get("solve"), []
+    if solve is not None:
+        notes.append(f"solve rms {solve['rms_px']:.3f} px" if "rms_px" in solve else
+                     f"failed: {solve['error']} (the feed-forward cameras are kept)")
     return Solved(np.array(recon.c2w), np.array(recon.K[0]), (d.get("k1", 0.0), d.get("k2", 0.0)), seconds, notes)
 
 
@@ -291,18 +291,19 @@ def _fmt(value, spec):
 
 
 def _row(m: dict) -> str:
+    failed = next((n for n in m["notes"] if n.startswith("failed")), "")
     if "stick_mean_px" not in m:
-        return f"{m['frames_solved']}/{m['frames']} frames | – | – | – | – | – | – | {m['seconds']:.1f}"
+        return f"{m['frames_solved']}/{m['frames']} | – | – | – | – | – | – | {m['seconds']:.1f} | {failed}"
     return (f"{m['frames_solved']}/{m['frames']} | {m['rotation_deg']:.3f} | {_fmt(m['centre_rel'], '.4f')} | "
             f"{m['focal_pct']:+.2f} | {m['k1_err']:+.4f} | {m['stick_mean_px']:.2f} | {m['stick_p95_px']:.2f} | "
-            f"{m['seconds']:.1f}")
+            f"{m['seconds']:.1f} | {failed}")
 
 
 def write_report(results: dict, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "solve_metrics.json").write_text(json.dumps(results, indent=1) + "\n")
     lines = ["| shot | method | frames solved | rot err ° | centre err (rel.) | focal err % | k1 err | "
-             "CG-stick mean px | CG-stick p95 px | s |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "CG-stick mean px | CG-stick p95 px | s | failure |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for label, shot in results.items():
         name = f"{label} ({shot['trajectory']}, {shot['size'][0]}×{shot['size'][1]}" + (
             f", k1 {shot['distortion'][0]:+g} k2 {shot['distortion'][1]:+g})" if any(shot["distortion"]) else ")")

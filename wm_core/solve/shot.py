@@ -19,6 +19,8 @@ from .tracks import align_tracks, chain_tracks, detect, match_pairs
 
 FIRST_GUIDE = 0.05  # of the image diagonal: feed-forward cameras are off by degrees
 SECOND_GUIDE_PX = 4.0  # once the cameras are solved
+MAX_FOCAL_CHANGE = 3.0  # a solved focal further than this factor from the start has run away
+MAX_DISTORTION = 0.1  # of the image diagonal: the most a solved distortion may move the corners
 
 
 @dataclass(frozen=True)
@@ -56,6 +58,7 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
     features = detect(images, max_features)
     guide = FIRST_GUIDE * float(np.hypot(W, H))
     tracks = align_tracks(images, chain_tracks(features, match_pairs(features, window, c2w, K, depth, guide)))
+
     # From the network's start (focal off by tens of per cent) the distortion waits for the second solve.
     first = bundle_adjust(tracks, c2w, K, (W, H), lens=lens, fixed_poses=fixed_poses,
                           fixed_intrinsics=fixed_intrinsics, refine_distortion=False)
@@ -64,10 +67,25 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
     solved_K = np.repeat(first.lens.K[None], len(c2w), axis=0)
     tracks = align_tracks(images, chain_tracks(features, match_pairs(
         features, window, first.c2w, solved_K, None, SECOND_GUIDE_PX + _distortion_px(first, W, H))))
+
     final = bundle_adjust(tracks, first.c2w, solved_K, (W, H), lens=lens, fixed_poses=fixed_poses,
                           fixed_intrinsics=fixed_intrinsics)
     final.notes.append(f"tracks: {len(np.unique(tracks.track))} over {len(c2w)} frames (window {window})")
+    _check_lens(final, float(np.median(K[:, 0, 0])), W, H)
     return final
+
+
+def _check_lens(solve: CameraSolve, start_focal: float, W: int, H: int) -> None:
+    """SolveError when the solve ran away: a focal more than ``MAX_FOCAL_CHANGE`` times from its start
+    or a distortion that moves the image corners by more than ``MAX_DISTORTION`` of the diagonal."""
+    focal = float(solve.lens.K[0, 0])
+    if not 1 / MAX_FOCAL_CHANGE <= focal / start_focal <= MAX_FOCAL_CHANGE:
+        raise SolveError(f"the solve ran away: focal {focal:.1f} px from a start of {start_focal:.1f} px (too few "
+                         "or wrong tracks)")
+    shift = _distortion_px(solve, W, H)
+    if not shift <= MAX_DISTORTION * np.hypot(W, H):
+        raise SolveError(f"the solve ran away: its distortion moves the image corners by {shift:.0f} px "
+                         f"(k1 {solve.lens.distortion['k1']:.3g}, k2 {solve.lens.distortion['k2']:.3g})")
 
 
 def _distortion_px(solve: CameraSolve, W: int, H: int) -> float:
