@@ -18,7 +18,7 @@ from .bundle import CameraSolve, SolveError, bundle_adjust
 from .tracks import align_tracks, chain_tracks, detect, match_pairs
 
 FIRST_GUIDE = 0.05  # of the image diagonal: feed-forward cameras are off by degrees
-SECOND_GUIDE_PX = 4.0  # once the cameras are solved
+GUIDES_PX = (16.0, 4.0)  # epipolar tolerance of the matches after each solve
 MAX_FOCAL_CHANGE = 3.0  # a solved focal further than this factor from the start has run away
 MAX_DISTORTION = 0.1  # of the image diagonal: the most a solved distortion may move the corners
 
@@ -59,17 +59,18 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
     guide = FIRST_GUIDE * float(np.hypot(W, H))
     tracks = align_tracks(images, chain_tracks(features, match_pairs(features, window, c2w, K, depth, guide)))
 
-    # From the network's start (focal off by tens of per cent) the distortion waits for the second solve.
-    first = bundle_adjust(tracks, c2w, K, (W, H), lens=lens, fixed_poses=fixed_poses,
+    # From the network's start (focal off by tens of per cent) the distortion waits for the last solve;
+    # each solve's epipolar lines then guide the matches (not the network's depth: the solve knows
+    # the geometry better), with a tolerance that shrinks as the cameras improve.
+    solve = bundle_adjust(tracks, c2w, K, (W, H), lens=lens, fixed_poses=fixed_poses,
                           fixed_intrinsics=fixed_intrinsics, refine_distortion=False)
-    # Guided again by the solved cameras' epipolar lines (pinhole part; the distortion's displacement
-    # widens the tolerance), not by the network's depth: the solve knows the geometry better.
-    solved_K = np.repeat(first.lens.K[None], len(c2w), axis=0)
-    tracks = align_tracks(images, chain_tracks(features, match_pairs(
-        features, window, first.c2w, solved_K, None, SECOND_GUIDE_PX + _distortion_px(first, W, H))))
-
-    final = bundle_adjust(tracks, first.c2w, solved_K, (W, H), lens=lens, fixed_poses=fixed_poses,
-                          fixed_intrinsics=fixed_intrinsics)
+    for i, tolerance in enumerate(GUIDES_PX):
+        solved_K = np.repeat(solve.lens.K[None], len(c2w), axis=0)
+        tracks = align_tracks(images, chain_tracks(features, match_pairs(
+            features, window, solve.c2w, solved_K, None, tolerance + _distortion_px(solve, W, H))))
+        solve = bundle_adjust(tracks, solve.c2w, solved_K, (W, H), lens=lens, fixed_poses=fixed_poses,
+                              fixed_intrinsics=fixed_intrinsics, refine_distortion=i == len(GUIDES_PX) - 1)
+    final = solve
     final.notes.append(f"tracks: {len(np.unique(tracks.track))} over {len(c2w)} frames (window {window})")
     _check_lens(final, float(np.median(K[:, 0, 0])), W, H)
     return final

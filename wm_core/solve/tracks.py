@@ -27,6 +27,7 @@ import numpy as np
 from .bundle import Tracks
 
 RATIO = 0.8  # Lowe's ratio test
+SIFT_CONTRAST = 0.02  # OpenCV's default 0.04 halved: COLMAP's peak threshold, for the low-contrast texture of plates
 RANSAC_PX = 2.0  # fundamental-matrix inlier distance
 LK_WINDOW = 21  # px, the patch aligned by Lucas-Kanade
 LK_BACK_PX = 0.1  # forward-backward agreement an aligned observation must reach
@@ -42,7 +43,7 @@ def _grey(image: np.ndarray) -> np.ndarray:
 
 def detect(images, max_features: int = 4000) -> list[tuple[np.ndarray, np.ndarray]]:
     """(keypoints [N, 2] pixel-centre convention, SIFT descriptors [N, 128]) of each image."""
-    sift = cv2.SIFT_create(nfeatures=max_features)
+    sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=SIFT_CONTRAST)
     out = []
     for image in images:
         kps, desc = sift.detectAndCompute(_grey(image), None)
