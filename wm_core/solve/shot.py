@@ -1,6 +1,6 @@
-"""A shot's camera solve: tracks guided by the predicted geometry, bundle adjustment, then tracks
-guided again by the solved cameras (their epipolar lines) with a tighter tolerance and a final
-adjustment.
+"""A shot's camera solve: tracks guided by the predicted geometry and a pinhole bundle adjustment,
+then, for each tolerance of ``GUIDES_PX``, tracks guided again by the last solve's epipolar lines
+and another adjustment (the lens's distortion freed in the last), then a run-away check.
 
 Inputs are a reconstruction's frames in one frame of reference (``c2w`` OpenCV camera-to-world,
 ``K`` and pixels in the pixel-centre convention of ``geometry``, z-depth in the units of ``c2w``);
