@@ -64,11 +64,12 @@ def test_the_command_scores_each_method_and_writes_its_table(shot_dir, tmp_path)
                           cwd=REPO, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     results = json.loads((tmp_path / "out" / "solve_metrics.json").read_text())
-    methods = results["shot/plane"]["methods"] if "shot/plane" in results else next(iter(results.values()))["methods"]
+    (shot,) = results.values()
+    methods = shot["methods"]
     assert set(methods) == {"feed-forward", "perturbed-2"}
     # A plane in six frames pins the focal only to about a per cent (measured -0.7 %, 1.0 px)
     assert methods["perturbed-2"]["frames_solved"] == 6 and methods["perturbed-2"]["stick_mean_px"] < 2.0
     assert abs(methods["perturbed-2"]["focal_pct"]) < 1.5 and methods["perturbed-2"]["rotation_deg"] < 0.2
     assert methods["perturbed-2"]["stick_mean_px"] < methods["feed-forward"]["stick_mean_px"]
     table = (tmp_path / "out" / "solve_metrics.md").read_text()
-    assert "| perturbed-2 | 6/6 |" in table and "dolly-and-pan" in table
+    assert shot["trajectory"] == "dolly-and-pan" and "| perturbed-2 | 6/6 |" in table and "dolly-and-pan" in table
