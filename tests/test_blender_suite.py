@@ -2,7 +2,9 @@
 every Blender of the supported matrix (each a PyPI bpy environment made by tools/venv.sh): 4.2 LTS
 (our minimum), 4.5 LTS, 5.0 (.venv, the development environment) and 5.3 (the current release); or
 on a real Blender ($BLENDER) instead. The versions run side by side (each in its own process and
-user profile; much of a suite waits on worker processes), and each is one test here."""
+user profile; much of a suite waits on worker processes), and each is one test here. The matrix's
+inner versions (4.5, 5.0) leave out the tests marked ``edges``: what those check runs in the worker,
+the same engine under every Blender, and the edges (4.2, 5.3) run them."""
 
 import os
 import re
@@ -15,6 +17,7 @@ REPO = Path(__file__).resolve().parents[1]
 ENVIRONMENTS = {"bpy-4.2": REPO / ".venv-bpy42", "bpy-4.5": REPO / ".venv-bpy45", "bpy-5.0": REPO / ".venv",
                 "bpy-5.3": REPO / ".venv-bpy53"}
 NAMES = [n for n in ENVIRONMENTS if not os.environ.get("BLENDER") or n == "bpy-5.0"]
+INNER = {"bpy-4.5", "bpy-5.0"}  # between the edges of the matrix: the tests marked `edges` are left out
 
 
 @pytest.fixture(scope="module")
@@ -28,6 +31,8 @@ def suites(tmp_path_factory):
                    BLENDER_USER_RESOURCES=str(tmp / "profile"))  # a fresh user profile for the installed zip
         cmd = [str(REPO / "tools" / "blender"), "-b", "--factory-startup", "--python-exit-code", "1",
                "--python", str(REPO / "tests" / "blender" / "run.py"), "--", "-q", f"--basetemp={tmp / 'pytest'}"]
+        if name in INNER and not os.environ.get("BLENDER"):
+            cmd += ["-m", "not edges"]
         out, err = tmp / "stdout.txt", tmp / "stderr.txt"
         with out.open("w") as o, err.open("w") as e:
             started[name] = (subprocess.Popen(cmd, cwd=REPO, env=env, stdout=o, stderr=e, text=True), out, err)

@@ -33,6 +33,7 @@ def test_request_carries_the_window(addon):
     assert "--window" not in contract.Request(inputs=["a"], out="o").arguments()
 
 
+@pytest.mark.edges
 def test_windows_off_refuses_and_on_runs_windows_of_max_views(long_folder, tmp_path):
     gather = addon_module("gather")
     s = long_folder.worldmirror

@@ -161,6 +161,7 @@ def test_version_label_follows_the_config_file_that_counts(prefs, tmp_path):
 
 # 3. The batch job with a 2.0 checkpoint folder -------------------------------------------------------------
 
+@pytest.mark.edges
 @pytest.mark.parametrize("where", ["repository folder", "checkpoint subfolder"])
 def test_batch_reconstructs_with_a_2_0_checkpoint(addon, prefs, empty_scene, wm2_repo, tmp_path, monkeypatch, where):
     scene_build = addon_module("build.scene")
@@ -196,6 +197,7 @@ def test_batch_reconstructs_with_a_2_0_checkpoint(addon, prefs, empty_scene, wm2
     assert (tmp_path / "result.blend").is_file()
 
 
+@pytest.mark.edges
 def test_batch_command_line_with_a_2_0_repository_folder(addon, wm2_repo, tmp_path):
     """blender -b --python <extension>/worldmirror_blender/batch.py -- --model <the repository folder>"""
     batch = addon.__file__.rpartition("/")[0] + "/worldmirror_blender/batch.py"

@@ -11,6 +11,8 @@ import pytest
 
 from addon import MODULE, REPO, installed_addon, scene_state
 
+pytestmark = pytest.mark.edges  # the worker's life, the same under every Blender
+
 
 @pytest.fixture(scope="module")
 def addon(tmp_path_factory):
