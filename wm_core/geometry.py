@@ -76,12 +76,17 @@ class ViewTransform:
         return float(x0), float(y0), float(x1), float(y1)
 
 
-def project(points: np.ndarray, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
-    """World points [N, 3] -> pixel coordinates [N, 2] (pixel-centre convention) and depth [N]."""
+def project(points: np.ndarray, K: np.ndarray, c2w: np.ndarray, radial: tuple[float, float] | None = None):
+    """World points [N, 3] -> pixel coordinates [N, 2] (pixel-centre convention) and depth [N];
+    through a radial lens (k1, k2) of :func:`distort_radial` where ``radial`` is given."""
     w2c = np.linalg.inv(c2w)
     cam = points @ w2c[:3, :3].T + w2c[:3, 3]
-    uvw = cam @ np.asarray(K, dtype=np.float64).T
-    return uvw[:, :2] / uvw[:, 2:3], cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        normalised = cam[:, :2] / cam[:, 2:3]
+    if radial is not None:
+        normalised = distort_radial(normalised, *radial)
+    K = np.asarray(K, dtype=np.float64)
+    return normalised @ K[:2, :2].T + K[:2, 2], cam[:, 2]
 
 
 def distort_radial(xy: np.ndarray, k1: float, k2: float) -> np.ndarray:

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry import distort_radial, fit_similarity, quat_wxyz_to_rotmat, rotation_angle_deg, undistort_radial
+from ..geometry import fit_similarity, project, quat_wxyz_to_rotmat, rotation_angle_deg, undistort_radial
 from ..imageio import read_image
 
 STICK_GRID_PX = 16  # spacing of the true surface points in each frame
@@ -99,15 +99,6 @@ def shot_folders(root: Path) -> list[Path]:
     return sorted(p.parent for p in root.rglob("000000_rgb.png"))
 
 
-def project(points: np.ndarray, K: np.ndarray, c2w: np.ndarray, distortion) -> np.ndarray:
-    """World points [N, 3] -> pixels [N, 2] through a radial lens (NaN behind the camera)."""
-    w2c = np.linalg.inv(c2w)
-    cam = points @ w2c[:3, :3].T + w2c[:3, 3]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        normalised = np.where(cam[:, 2:] > 0, cam[:, :2] / cam[:, 2:], np.nan)
-    return distort_radial(normalised, *distortion) @ K[:2, :2].T + K[:2, 2]
-
-
 def surface_points(shot: Shot, frame: int) -> tuple[np.ndarray, np.ndarray]:
     """(world points [N, 3], the pixel centres [N, 2] they were seen at) of one frame's true surface."""
     W, H = shot.size
@@ -134,7 +125,9 @@ def score(shot: Shot, solved: Solved) -> dict:
     errors = []
     for camera, frame in zip(mapped, np.flatnonzero(ok)):
         points, pixels = surface_points(shot, frame)
-        errors.append(np.linalg.norm(project(points, solved.K, camera, solved.distortion) - pixels, axis=1))
+        projected, z = project(points, solved.K, camera, solved.distortion)
+        with np.errstate(invalid="ignore"):
+            errors.append(np.where(z > 0, np.linalg.norm(projected - pixels, axis=1), np.inf))
     errors = np.concatenate(errors)
     errors = np.where(np.isfinite(errors), errors, np.inf)  # behind the solved camera: as bad as can be
     out.update(rotation_deg=float(rotation.mean()),
@@ -201,6 +194,14 @@ def run_perturbed(shot: Shot, degrees: float, lens: str, seed: int = 0) -> Solve
     return Solved(c2w, solve.lens.K, (d["k1"], d["k2"]), time.perf_counter() - start, [f"solve rms {solve.rms_px:.3f} px"])
 
 
+def _copy_frames(shot: Shot, folder: Path) -> Path:
+    """The shot's frames alone in a new ``folder`` (the incumbents read every image there)."""
+    folder.mkdir()
+    for f in shot.frames:
+        shutil.copy(f, folder / f.name)
+    return folder
+
+
 def run_colmap(shot: Shot) -> Solved:
     import pycolmap
 
@@ -208,10 +209,7 @@ def run_colmap(shot: Shot) -> Solved:
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        images = tmp / "images"
-        images.mkdir()
-        for f in shot.frames:
-            shutil.copy(f, images / f.name)
+        images = _copy_frames(shot, tmp / "images")
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = "RADIAL"
         pycolmap.extract_features(tmp / "db.db", images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
@@ -237,10 +235,7 @@ def run_colmap(shot: Shot) -> Solved:
 def run_blender(shot: Shot, blender: str) -> Solved:
     S = len(shot.frames)
     with tempfile.TemporaryDirectory() as tmp:
-        frames = Path(tmp) / "frames"
-        frames.mkdir()
-        for f in shot.frames:
-            shutil.copy(f, frames / f.name)
+        frames = _copy_frames(shot, Path(tmp) / "frames")
         out = Path(tmp) / "blender.json"
         done = subprocess.run([*blender.split(), "-b", "--factory-startup", "--python-exit-code", "1", "--python",
                                str(TRACK_BLENDER), "--", str(frames), str(out), "--focal-px", str(shot.K[0, 0]),

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..contract import LENS_MODELS
+from ..geometry import distort_radial
 from .bundle import CameraSolve, SolveError, bundle_adjust
 from .tracks import align_tracks, chain_tracks, detect, match_pairs
 
@@ -91,8 +92,7 @@ def _check_lens(solve: CameraSolve, start_focal: float, W: int, H: int) -> None:
 
 def _distortion_px(solve: CameraSolve, W: int, H: int) -> float:
     """The largest displacement the solved distortion causes in the image (at a corner), px."""
-    k = solve.lens.distortion
-    f = solve.lens.K[0, 0]
-    r2 = ((W / 2) ** 2 + (H / 2) ** 2) / f ** 2
-    return float(f * np.sqrt(r2) * abs(k["k1"] * r2 + k["k2"] * r2 ** 2))
+    k, f = solve.lens.distortion, solve.lens.K[0, 0]
+    corner = np.array([W / 2, H / 2]) / f
+    return float(f * np.linalg.norm(distort_radial(corner, k["k1"], k["k2"]) - corner))
 
