@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from paths import REPO
-from plane_shot import K, plane_shot
-from wm_core.evaluation.camera_solve import Solved, load_shot, run_colmap, score
-from wm_core.geometry import distort_radial, undistort_radial
+from plane_shot import K, plane_shot, rotation_y
+from wm_core.evaluation.camera_solve import Solved, cg_placement, load_shot, run_colmap, score, stick_errors
+from wm_core.geometry import Similarity, distort_radial, undistort_radial
 
 
 @pytest.fixture(scope="module")
@@ -44,10 +44,26 @@ def test_true_cameras_score_zero_and_wrong_lenses_score_what_they_are(shot_dir):
     wide[0, 0] = wide[1, 1] = K[0, 0] * 1.01
     off = score(shot, Solved(shot.c2w, wide, (0.02, 0.0)))
     assert off["focal_pct"] == pytest.approx(1.0) and off["k1_err"] == pytest.approx(0.02)
-    assert off["stick_mean_px"] > 1.0  # 1 % of focal and k1 0.02 move the frame's content by pixels
+    # 1 % of focal and k1 0.02 move the frame's content by pixels; the best placement of a plane takes
+    # up part of it (moving the plane trades against the focal) but not all (measured 0.29 px)
+    assert off["stick_camera_fit_mean_px"] > 1.0 and off["stick_mean_px"] > 0.2
     half = shot.c2w.copy()
     half[3:] = np.nan  # frames a method did not solve
     assert score(shot, Solved(half, shot.K))["frames_solved"] == 3
+
+
+def test_cg_placement_finds_the_similarity_under_which_the_surface_sticks(shot_dir):
+    """The true cameras expressed in another frame (scale 2, turned 20 degrees, moved): from a
+    placement 1 degree, 3 % and 0.1 units off, the refined one makes every surface point stick."""
+    shot = load_shot(shot_dir)
+    to_true = Similarity(scale=2.0, R=rotation_y(20), t=np.array([1.0, -0.5, 0.3]))
+    to_solved = Similarity(scale=0.5, R=to_true.R.T, t=-0.5 * to_true.R.T @ to_true.t)
+    solved = Solved(to_solved.cameras(shot.c2w), shot.K)
+    start = Similarity(scale=2.06, R=rotation_y(1) @ to_true.R, t=to_true.t + 0.1)
+    assert np.mean(stick_errors(shot, solved, start)) > 5.0
+    placed = cg_placement(shot, solved, start)
+    assert np.max(stick_errors(shot, solved, placed)) < 1e-3
+    assert placed.scale == pytest.approx(2.0, rel=1e-5)
 
 
 def test_colmap_failing_on_a_plane_is_a_result_not_an_error(shot_dir):

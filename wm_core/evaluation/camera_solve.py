@@ -17,12 +17,15 @@ Methods:
   blender       Blender's own tracker (``tools/track_blender.py``: detect, track, solve with its
                 defaults, the true focal typed in, focal and k1, k2 refined), run by ``--blender``
 
-Scores (after the similarity that maps the method's solved cameras onto the true ones,
-``geometry.fit_similarity``): frames solved; rotation error (mean, degrees); centre error relative
-to the trajectory's length (mean; none for a nodal shot); focal error (per cent); k1 error; the
-"CG sticks" error: each frame's true surface points (its depth on a grid, back-projected through
-the true lens) projected by the method's camera with its lens, against the pixel they came from
-(mean and 95th percentile, px, over the solved frames). Writes ``solve_metrics.json`` and
+Scores: frames solved; after the similarity that maps the method's solved cameras onto the true
+ones (``geometry.fit_similarity``), rotation error (mean, degrees) and centre error relative to the
+trajectory's length (mean; none for a nodal shot); focal error (per cent); k1 error; the "CG sticks"
+error: each frame's true surface points (its depth on a grid, back-projected through the true lens)
+projected by the method's camera with its lens, against the pixel they came from (mean and 95th
+percentile, px, over the solved frames), with the true world placed in the solved one by the
+similarity that makes it stick best (``cg_placement``: what an artist does when placing CG in a
+solve; the camera similarity alone charges a solve for how its centres scatter along the gauge,
+and its figure is kept as ``stick_camera_fit_mean_px``). Writes ``solve_metrics.json`` and
 ``solve_metrics.md``.
 """
 
@@ -39,9 +42,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from ..geometry import fit_similarity, project, quat_wxyz_to_rotmat, rotation_angle_deg, undistort_radial
+from ..geometry import Similarity, fit_similarity, project, quat_wxyz_to_rotmat, rotation_angle_deg, undistort_radial
 from ..imageio import read_image
 
 STICK_GRID_PX = 16  # spacing of the true surface points in each frame
@@ -111,6 +115,60 @@ def surface_points(shot: Shot, frame: int) -> tuple[np.ndarray, np.ndarray]:
     return cam @ shot.c2w[frame, :3, :3].T + shot.c2w[frame, :3, 3], pixels
 
 
+def stick_errors(shot: Shot, solved: Solved, sim: Similarity) -> np.ndarray:
+    """The CG-stick error (px) of every true surface point of the solved frames, the true world placed
+    in the solved one by ``sim`` (solved frame -> true frame); inf behind the solved camera."""
+    errors = []
+    for camera, frame in zip(sim.cameras(solved.c2w[solved.solved]), np.flatnonzero(solved.solved)):
+        points, pixels = surface_points(shot, frame)
+        projected, z = project(points, solved.K, camera, solved.distortion)
+        with np.errstate(invalid="ignore"):
+            errors.append(np.where(z > 0, np.linalg.norm(projected - pixels, axis=1), np.inf))
+    errors = np.concatenate(errors)
+    return np.where(np.isfinite(errors), errors, np.inf)
+
+
+def _similarity(start: Similarity, x: np.ndarray) -> Similarity:
+    """``start`` changed by x = (rotation vector, translation, log scale), the rotation applied after."""
+    return Similarity(scale=start.scale * float(np.exp(x[6])), R=cv2.Rodrigues(x[:3])[0] @ start.R, t=start.t + x[3:6],
+                      method="CG placement")
+
+
+def cg_placement(shot: Shot, solved: Solved, start: Similarity, iterations: int = 30) -> Similarity:
+    """The similarity (solved frame -> true frame) under which the true surface sticks best: ``start``
+    refined by Levenberg-Marquardt on the squared CG-stick errors of the points in front of every
+    solved camera (7 parameters, forward-difference Jacobian)."""
+    front = np.isfinite(stick_errors(shot, solved, start))
+
+    def residuals(x):
+        sim = _similarity(start, x)
+        out = []
+        for camera, frame in zip(sim.cameras(solved.c2w[solved.solved]), np.flatnonzero(solved.solved)):
+            points, pixels = surface_points(shot, frame)
+            out.append((project(points, solved.K, camera, solved.distortion)[0] - pixels).ravel())
+        return np.concatenate(out).reshape(-1, 2)[front].ravel()
+
+    x, damping = np.zeros(7), 1e-3
+    r = residuals(x)
+    for _ in range(iterations):
+        steps = np.r_[np.full(3, 1e-6), np.full(3, 1e-6 * max(start.scale, 1e-9)), 1e-6]
+        J = np.column_stack([(residuals(x + np.eye(7)[i] * steps[i]) - r) / steps[i] for i in range(7)])
+        A, g = J.T @ J, J.T @ r
+        while damping < 1e12:
+            trial = x - np.linalg.solve(A + damping * np.diag(np.diag(A) + 1e-12), g)
+            r_trial = residuals(trial)
+            if np.all(np.isfinite(r_trial)) and r_trial @ r_trial < r @ r:
+                converged = r @ r - r_trial @ r_trial < 1e-10 * (r @ r)
+                x, r, damping = trial, r_trial, damping / 10
+                break
+            damping *= 10
+        else:
+            break
+        if converged:
+            break
+    return _similarity(start, x)
+
+
 def score(shot: Shot, solved: Solved) -> dict:
     ok = solved.solved
     out = {"frames": len(shot.frames), "frames_solved": int(ok.sum()), "seconds": round(solved.seconds, 2),
@@ -122,20 +180,14 @@ def score(shot: Shot, solved: Solved) -> dict:
     rotation = rotation_angle_deg(np.einsum("sji,sjk->sik", mapped[:, :3, :3], shot.c2w[ok, :3, :3]))
     centres = shot.c2w[:, :3, 3]
     length = float(np.linalg.norm(np.diff(centres, axis=0), axis=1).sum())
-    errors = []
-    for camera, frame in zip(mapped, np.flatnonzero(ok)):
-        points, pixels = surface_points(shot, frame)
-        projected, z = project(points, solved.K, camera, solved.distortion)
-        with np.errstate(invalid="ignore"):
-            errors.append(np.where(z > 0, np.linalg.norm(projected - pixels, axis=1), np.inf))
-    errors = np.concatenate(errors)
-    errors = np.where(np.isfinite(errors), errors, np.inf)  # behind the solved camera: as bad as can be
+    errors = stick_errors(shot, solved, cg_placement(shot, solved, sim))
     out.update(rotation_deg=float(rotation.mean()),
                centre_rel=float(np.linalg.norm(mapped[:, :3, 3] - centres[ok], axis=1).mean() / length)
                if length > 1e-6 * np.linalg.norm(centres, axis=1).max() + 1e-12 else None,
                focal_pct=float(100 * (solved.K[0, 0] / shot.K[0, 0] - 1)),
                k1_err=float(solved.distortion[0] - shot.distortion[0]),
-               stick_mean_px=float(np.mean(errors)), stick_p95_px=float(np.percentile(errors, 95)))
+               stick_mean_px=float(np.mean(errors)), stick_p95_px=float(np.percentile(errors, 95)),
+               stick_camera_fit_mean_px=float(np.mean(stick_errors(shot, solved, sim))))
     return out
 
 
@@ -288,17 +340,18 @@ def _fmt(value, spec):
 def _row(m: dict) -> str:
     failed = next((n for n in m["notes"] if n.startswith("failed")), "")
     if "stick_mean_px" not in m:
-        return f"{m['frames_solved']}/{m['frames']} | – | – | – | – | – | – | {m['seconds']:.1f} | {failed}"
+        return f"{m['frames_solved']}/{m['frames']} | – | – | – | – | – | – | – | {m['seconds']:.1f} | {failed}"
     return (f"{m['frames_solved']}/{m['frames']} | {m['rotation_deg']:.3f} | {_fmt(m['centre_rel'], '.4f')} | "
             f"{m['focal_pct']:+.2f} | {m['k1_err']:+.4f} | {m['stick_mean_px']:.2f} | {m['stick_p95_px']:.2f} | "
-            f"{m['seconds']:.1f} | {failed}")
+            f"{m['stick_camera_fit_mean_px']:.2f} | {m['seconds']:.1f} | {failed}")
 
 
 def write_report(results: dict, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "solve_metrics.json").write_text(json.dumps(results, indent=1) + "\n")
     lines = ["| shot | method | frames solved | rot err ° | centre err (rel.) | focal err % | k1 err | "
-             "CG-stick mean px | CG-stick p95 px | s | failure |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "CG-stick mean px | CG-stick p95 px | CG-stick mean px, camera fit | s | failure |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for label, shot in results.items():
         name = f"{label} ({shot['trajectory']}, {shot['size'][0]}×{shot['size'][1]}" + (
             f", k1 {shot['distortion'][0]:+g} k2 {shot['distortion'][1]:+g})" if any(shot["distortion"]) else ")")
