@@ -1,19 +1,23 @@
 """Batch reconstruction in background mode:
 
     blender -b [scene.blend] --python <extension dir>/worldmirror_blender/batch.py -- \\
-        --input DIR_OR_VIDEO --out result.blend [--priors-from-camera NAME | --priors-from-cameras A,B,...] \\
+        (--input DIR_OR_VIDEO | --clip NAME) --out result.blend \\
+        [--priors-from-camera NAME | --priors-from-cameras A,B,...] \\
         [--use-poses/--no-use-poses] [--use-lenses/--no-use-lenses] [--model PATH_OR_HUB_ID] \\
         [--refine-cameras [--lens MODEL] [--solve-window N]] [--export-dir DIR] [--python-exe PYTHON]
 
---priors-from-camera takes one (animated) camera of the opened file over the frame range, one scene
-frame per input frame (from the scene's start frame); --priors-from-cameras takes one camera per
-input image, in the images' natural sort order. With either, poses and lenses are used unless
-switched off. The add-on is enabled by this script. The worker Python comes from --python-exe,
+The frames are --input (a folder of images or a video file) or --clip, a Movie Clip of the opened file
+(its image sequence or movie from the clip's start frame, as the panel's Movie Clip source); exactly one
+of them. --priors-from-camera takes one (animated) camera of the opened file over the frame range, one
+scene frame per input frame (from the scene's start frame, or the clip's); --priors-from-cameras takes
+one camera per input image, in the images' natural sort order. With either, poses and lenses are used
+unless switched off. The add-on is enabled by this script. The worker Python comes from --python-exe,
 then the add-on preference, then $WORLDMIRROR_PYTHON. --model is a Hugging Face id only when it
 is unmistakably one (``owner/name`` that is no local path); anything else is a local folder. --out
 and --export-dir are checked before the job (a new or empty export folder, outside the input), and
 appear only once everything is written. --refine-cameras solves the cameras and one lens by bundle
-adjustment after the model (frames of one size; the root records the solve). The opened .blend and
+adjustment after the model (frames of one size; the root records the solve); with --clip the clip's
+tracking camera gets the solved lens and distortion, saved with it in --out. The opened .blend and
 the inputs are never written.
 Exit code 0 on success, 1 with one line on stderr otherwise.
 """
@@ -70,7 +74,10 @@ def enable_addon():
 
 def parse(argv):
     p = argparse.ArgumentParser(prog="batch.py", description=__doc__.splitlines()[0])
-    p.add_argument("--input", required=True, type=Path, help="a folder of images or a video file")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--input", type=Path, help="a folder of images or a video file (or --clip)")
+    source.add_argument("--clip", metavar="NAME", help="a Movie Clip of the opened file (or --input); with "
+                                                       "--refine-cameras its tracking camera gets the solved lens")
     p.add_argument("--out", required=True, type=Path, help="the .blend to save the result into")
     priors = p.add_mutually_exclusive_group()
     priors.add_argument("--priors-from-camera", metavar="NAME", help="one animated camera over the frame range")
@@ -89,8 +96,32 @@ def parse(argv):
     return p.parse_args(argv)
 
 
-def check_targets(args) -> None:
-    """Refuse, before the job, an --out or --export-dir this run could not write or must not touch."""
+def _clip_file(clip) -> Path:
+    """The clip's movie or first image, absolute (a path relative to the opened file resolved)."""
+    return Path(bpy.path.abspath(clip.filepath)).resolve()
+
+
+def movie_clip(name: str):
+    """The opened file's Movie Clip ``name`` whose frames exist; ValueError naming it (and the clips there are)."""
+    clip = bpy.data.movieclips.get(name)
+    if clip is None:
+        there = ", ".join(repr(c.name) for c in bpy.data.movieclips) or "none"
+        raise ValueError(f"--clip {name!r}: no Movie Clip of that name in this file (its clips: {there})")
+    if not _clip_file(clip).is_file():
+        raise ValueError(f"--clip {name!r}: its file {_clip_file(clip)} is missing")
+    return clip
+
+
+def source_path(args, clip) -> Path:
+    """What the job reads: --input, or the clip's image folder (a sequence) or movie file."""
+    if clip is None:
+        return args.input
+    return _clip_file(clip).parent if clip.source == "SEQUENCE" else _clip_file(clip)
+
+
+def check_targets(args, source: Path) -> None:
+    """Refuse, before the job, an --out or --export-dir this run could not write or must not touch
+    (``source``: what the job reads, see source_path)."""
     opened = Path(bpy.data.filepath).resolve() if bpy.data.filepath else None
     out = args.out.resolve()
     if out.suffix.lower() != ".blend":
@@ -102,9 +133,9 @@ def check_targets(args) -> None:
     _check_creatable(out.parent, "--out")
     if args.export_dir is None:
         return
-    export, source = args.export_dir.resolve(), args.input.resolve()
-    if export == source or source in export.parents:
-        raise ValueError(f"--export-dir {args.export_dir} is inside the input {args.input}; inputs stay untouched")
+    export, read = args.export_dir.resolve(), source.resolve()
+    if export == read or read in export.parents:
+        raise ValueError(f"--export-dir {args.export_dir} is inside the input {source}; inputs stay untouched")
     if export.exists() and (not export.is_dir() or any(export.iterdir())):
         raise ValueError(f"--export-dir {args.export_dir} exists and is not an empty folder; choose a new one")
     if export in out.parents:
@@ -162,11 +193,12 @@ def save_outputs(addon, root, out: Path, export_dir: Path | None) -> None:
 
 def main(argv) -> int:
     args = parse(argv)
-    if not args.input.exists():
+    if args.input is not None and not args.input.exists():
         raise ValueError(f"--input {args.input}: no such file or folder")
+    clip = movie_clip(args.clip) if args.clip is not None else None
     if not 1 <= args.solve_window <= 64:
         raise ValueError(f"--solve-window {args.solve_window}: expected 1 to 64 frames")
-    check_targets(args)
+    check_targets(args, source_path(args, clip))
     addon = enable_addon()
     model = addon.preferences.model_choice(args.model) if args.model else None
     from_module = addon.preferences.preferences()
@@ -178,8 +210,11 @@ def main(argv) -> int:
             from_module.hub_id = model[1]
     scene = bpy.context.scene
     s = scene.worldmirror
-    s.source = "FOLDER" if args.input.is_dir() else "VIDEO"
-    s.folder, s.video = (str(args.input.resolve()), "") if args.input.is_dir() else ("", str(args.input.resolve()))
+    if clip is not None:
+        s.source, s.clip, s.folder, s.video = "CLIP", clip, "", ""
+    else:
+        s.source = "FOLDER" if args.input.is_dir() else "VIDEO"
+        s.folder, s.video = (str(args.input.resolve()), "") if args.input.is_dir() else ("", str(args.input.resolve()))
     s.use_poses, s.use_lenses = args.use_poses, args.use_lenses
     s.refine_cameras, s.solve_lens, s.solve_window = args.refine_cameras, args.lens, args.solve_window
     cameras = ""
