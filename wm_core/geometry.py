@@ -248,7 +248,7 @@ def _spread(centres: np.ndarray) -> float:
 
 
 def fit_similarity(pred_c2w: np.ndarray, prior_c2w: np.ndarray, fallback_scale: float | None = None,
-                   min_relative_spread: float = 1e-3) -> Similarity:
+                   min_relative_spread: float = 1e-3, scale: float | None = None) -> Similarity:
     """Similarity that maps predicted cameras [S, 4, 4] onto prior cameras [S, 4, 4] (both OpenCV c2w).
 
     The rotation is the chordal mean of ``R_prior,i @ R_pred,i^T`` over all views (sound for one
@@ -256,7 +256,8 @@ def fit_similarity(pred_c2w: np.ndarray, prior_c2w: np.ndarray, fallback_scale: 
     least squares given that rotation (if that scale comes out negative, the ratio of the centres'
     spreads is used). When the centres cannot fix the scale (one view, or centres that coincide
     relative to the scene: pure rotation), ``fallback_scale`` is used (e.g. from a depth prior) or
-    else 1, and ``method`` says so.
+    else 1, and ``method`` says so. A given ``scale`` (measured otherwise, e.g. from depths) is used
+    as it is: centres that barely move relative to their noise bias a least-squares scale towards 0.
     """
     pred_c2w = np.asarray(pred_c2w, dtype=np.float64)
     prior_c2w = np.asarray(prior_c2w, dtype=np.float64)
@@ -266,7 +267,9 @@ def fit_similarity(pred_c2w: np.ndarray, prior_c2w: np.ndarray, fallback_scale: 
     dq = cq - cq.mean(axis=0)
     # Relative to the predicted scene scale (cameras sit ~1 unit from the content in the model frame).
     pred_scale = max(_spread(cp), np.linalg.norm(cp, axis=1).max(), 1e-9)
-    if len(cp) >= 2 and _spread(cp) > min_relative_spread * pred_scale and _spread(cq) > 0:
+    if scale is not None:
+        method = "rotations, given scale"
+    elif len(cp) >= 2 and _spread(cp) > min_relative_spread * pred_scale and _spread(cq) > 0:
         scale = float((dp * dq).sum() / (dp * dp).sum())
         method = "rotations+centres"
         if scale <= 0:  # centres contradict the rotations: no mirrored scale; take the spreads' ratio

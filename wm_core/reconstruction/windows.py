@@ -1,7 +1,9 @@
 """Shots longer than one forward pass: the model runs over overlapping windows of views, each in its
 own model frame, and the windows are chained into the first window's frame by the similarity that
 maps each window's cameras of the frames it shares with the ones before onto theirs
-(``geometry.fit_similarity``: rotations averaged, then scale and translation from the centres).
+(``geometry.fit_similarity``: rotations averaged, the scale the median ratio of the shared frames'
+depths, then the translation from the centres; a scale from the shared centres alone collapses a
+slow shot, whose few shared frames barely move against their noise).
 Every frame keeps the outputs of the first window that holds it. Memory is bounded by the window,
 time grows linearly with the frames.
 
@@ -56,6 +58,14 @@ def _window_inputs(inputs: ModelInputs, a: int, b: int) -> ModelInputs:
                    prior_depth=prior_depth)
 
 
+def _depth_ratio(chained: np.ndarray, own: np.ndarray) -> float:
+    """The median ratio of the shared frames' depths in the chain's frame to the window's own."""
+    valid = np.isfinite(chained) & np.isfinite(own) & (chained > 0) & (own > 0)
+    if not valid.any():
+        raise ReconstructionError("the windows' shared views have no valid depth to chain their scale")
+    return float(np.median(chained[valid] / own[valid]))
+
+
 def _mapped_splats(splats: dict, sim: Similarity) -> dict:
     out = dict(splats)
     out["means"] = torch.from_numpy(sim.points(splats["means"].float().numpy()).astype(np.float32))
@@ -88,7 +98,8 @@ def run_windows(net, inputs: ModelInputs, device, gaussians: bool, memory_limit_
             raise ReconstructionError(f"window {k} (views {a}..{b - 1}) shares {len(shared)} view(s) with the ones "
                                       "before; chaining needs 2 or more (raise the overlap)")
         else:
-            sim = fit_similarity(pred.c2w[shared - a], c2w[shared])
+            sim = fit_similarity(pred.c2w[shared - a], c2w[shared],
+                                 scale=_depth_ratio(arrays["depth"][shared], pred.arrays["depth"][shared - a]))
         new = local[owner[local] < 0]
         owner[new] = k
         c2w[new] = sim.cameras(pred.c2w[new - a])
