@@ -133,6 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lens", choices=list(LENS_MODELS), default="RADIAL",
                    help="--refine-cameras: lens model (default RADIAL: f, cx, cy, k1, k2)")
     p.add_argument("--fixed-focal", action="store_true", help="--refine-cameras: keep the focal length as started")
+    p.add_argument("--nodal", action="store_true",
+                   help="--refine-cameras: a nodal (tripod) shot: rotations and lens about one optical centre")
     p.add_argument("--formats", nargs="*", choices=FORMATS, default=list(DEFAULT_FORMATS), metavar="FORMAT",
                    help=f"files to write besides result.npz/json: {' '.join(FORMATS)} (default: all but "
                         "colmap-text; colmap is the binary COLMAP model, colmap-text adds its .txt files; none "
@@ -238,7 +240,7 @@ def main(argv=None) -> int:
                 use_poses=not args.no_poses, use_intrinsics=not args.no_intrinsics, target_size=size,
                 filters=filters, voxel_size=args.voxel_size, pose_output=args.pose_output,
                 intrinsics_output=args.intrinsics_output, progress=progress,
-                solve_options=SolveOptions(args.solve_window, args.lens, args.fixed_focal),
+                solve_options=SolveOptions(args.solve_window, args.lens, args.fixed_focal, args.nodal),
                 window_overlap=args.window_overlap, **checks)
             for note in recon.info["notes"]:
                 progress.note(note)

@@ -109,7 +109,8 @@ class Request:
     ``model``: a checkpoint folder or Hugging Face id (None: the bundled demo model). ``frames``: for one
     video input, the 0-based frame indices as a range. ``formats``: files besides result.npz/json
     (None: the CLI's default set; [] writes only the result files). ``refine_cameras``: the camera solve
-    (``--refine-cameras``; ``lens`` and ``solve_window``, None for the CLI's defaults, go with it only).
+    (``--refine-cameras``; ``lens`` and ``solve_window``, None for the CLI's defaults, and ``nodal`` go
+    with it only).
     ``window``: at most this many views per forward pass (``--window``: overlapping windows chained
     into one shot).
     """
@@ -133,6 +134,7 @@ class Request:
     refine_cameras: bool = False
     lens: str | None = None
     solve_window: int | None = None
+    nodal: bool = False
     window: int | None = None
     extra: list = field(default_factory=list)  # further CLI options, as given
 
@@ -169,4 +171,5 @@ class Request:
                 args += ["--lens", self.lens]
             if self.solve_window is not None:
                 args += ["--solve-window", str(self.solve_window)]
+            args += ["--nodal"] if self.nodal else []
         return args + list(map(str, self.extra))

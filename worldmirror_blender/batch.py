@@ -4,7 +4,7 @@
         (--input DIR_OR_VIDEO | --clip NAME) --out result.blend \\
         [--priors-from-camera NAME | --priors-from-cameras A,B,...] \\
         [--use-poses/--no-use-poses] [--use-lenses/--no-use-lenses] [--model PATH_OR_HUB_ID] \\
-        [--refine-cameras [--lens MODEL] [--solve-window N]] [--export-dir DIR] [--python-exe PYTHON]
+        [--refine-cameras [--lens MODEL] [--solve-window N] [--nodal]] [--export-dir DIR] [--python-exe PYTHON]
 
 The frames are --input (a folder of images or a video file) or --clip, a Movie Clip of the opened file
 (its image sequence or movie from the clip's start frame, as the panel's Movie Clip source); exactly one
@@ -89,6 +89,7 @@ def parse(argv):
     p.add_argument("--refine-cameras", action="store_true",
                    help="solve the cameras and one lens by bundle adjustment (frames of one size)")
     p.add_argument("--lens", choices=LENS_MODELS, default="RADIAL", help="--refine-cameras: the lens model")
+    p.add_argument("--nodal", action="store_true", help="--refine-cameras: a nodal (tripod) shot, one optical centre")
     p.add_argument("--solve-window", type=int, default=5, metavar="N",
                    help="--refine-cameras: match each frame with the next N frames (1 to 64)")
     p.add_argument("--export-dir", type=Path, help="also write gaussians.ply, cameras.json and a COLMAP model here")
@@ -217,6 +218,7 @@ def main(argv) -> int:
         s.folder, s.video = (str(args.input.resolve()), "") if args.input.is_dir() else ("", str(args.input.resolve()))
     s.use_poses, s.use_lenses = args.use_poses, args.use_lenses
     s.refine_cameras, s.solve_lens, s.solve_window = args.refine_cameras, args.lens, args.solve_window
+    s.solve_nodal = args.nodal
     cameras = ""
     if args.priors_from_camera:
         s.camera_priors, cameras = "SCENE_CAMERA", args.priors_from_camera

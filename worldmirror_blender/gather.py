@@ -200,6 +200,7 @@ def reconstruct_request(context, job: Job, out: Path, cameras_json: Path | None)
         frames=job.video_frames, refine_cameras=settings.refine_cameras,
         lens=settings.solve_lens if settings.refine_cameras else None,
         solve_window=settings.solve_window if settings.refine_cameras else None,
+        nodal=settings.refine_cameras and settings.solve_nodal,
         window=settings.max_views if windowed(settings, len(job.names)) else None)
 
 

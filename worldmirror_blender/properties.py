@@ -66,6 +66,10 @@ class WorldMirrorSettings(bpy.types.PropertyGroup):
                ("SIMPLE_PINHOLE", "Pinhole", "Focal length and optical centre, no distortion")])
     solve_window: bpy.props.IntProperty(name="Match window", default=5, min=1, max=64,
                                         description="The camera solve matches each frame with the next N frames")
+    solve_nodal: bpy.props.BoolProperty(
+        name="Nodal (tripod)", default=False,
+        description="The camera only turned about one point (a tripod pan or tilt): solve rotations and lens "
+                    "about one optical centre (not with camera priors' poses)")
 
     status: bpy.props.StringProperty(name="Status", default="")
     progress: bpy.props.FloatProperty(name="Progress", subtype="FACTOR", min=0, max=1)

@@ -32,7 +32,7 @@ parser = build_parser()
 args = parser.parse_args(sys.argv[1:])
 lens = next(a for a in parser._actions if a.dest == "lens")
 print(json.dumps({"refine_cameras": args.refine_cameras, "lens": args.lens, "solve_window": args.solve_window,
-                  "lens_choices": list(lens.choices)}))
+                  "nodal": args.nodal, "lens_choices": list(lens.choices)}))
 """
 
 
@@ -70,12 +70,16 @@ def test_request_arguments_carry_the_solve_options(addon):
     assert refined == [*plain, "--refine-cameras"]  # the CLI's lens and window defaults
     full = contract.Request(inputs=["a.png"], out="out", refine_cameras=True, lens="OPENCV", solve_window=3)
     assert full.arguments() == [*plain, "--refine-cameras", "--lens", "OPENCV", "--solve-window", "3"]
+    assert contract.Request(inputs=["a.png"], out="out", nodal=True).arguments() == plain  # with the solve only
+    assert contract.Request(inputs=["a.png"], out="out", refine_cameras=True, nodal=True).arguments() == \
+        [*plain, "--refine-cameras", "--nodal"]
 
 
 def test_refine_cameras_setting_reaches_the_worker_command_line(addon, empty_scene, plane_frames, tmp_path):
     gather, worker = addon_module("gather"), addon_module("worker")
     s = empty_scene.worldmirror
     assert s.refine_cameras is False and s.solve_lens == "RADIAL" and s.solve_window == 5  # the defaults
+    assert s.solve_nodal is False
     s.source, s.folder = "FOLDER", str(plane_frames)
     job = gather.gather_job(bpy.context)
 
@@ -84,11 +88,11 @@ def test_refine_cameras_setting_reaches_the_worker_command_line(addon, empty_sce
         return worker.reconstruct_command(Path(WORKER), request)
 
     assert "--refine-cameras" not in command()
-    s.refine_cameras, s.solve_lens, s.solve_window = True, "OPENCV", 3
+    s.refine_cameras, s.solve_lens, s.solve_window, s.solve_nodal = True, "OPENCV", 3, True
     cmd = command()
     assert cmd[cmd.index("--lens") + 1] == "OPENCV" and cmd[cmd.index("--solve-window") + 1] == "3"
     parsed = cli_parse(cmd[cmd.index("reconstruct") + 1:cmd.index("--json-progress")])
-    assert (parsed["refine_cameras"], parsed["lens"], parsed["solve_window"]) == (True, "OPENCV", 3)
+    assert (parsed["refine_cameras"], parsed["lens"], parsed["solve_window"], parsed["nodal"]) == (True, "OPENCV", 3, True)
     # The setting, the batch option and the CLI offer the same lens models.
     items = empty_scene.worldmirror.bl_rna.properties["solve_lens"].enum_items.keys()
     assert sorted(items) == sorted(addon_module("batch").LENS_MODELS) == sorted(parsed["lens_choices"])
@@ -98,7 +102,7 @@ def test_refine_cameras_setting_reaches_the_worker_command_line(addon, empty_sce
     bpy.ops.wm.read_homefile(use_empty=True)
     bpy.ops.wm.open_mainfile(filepath=str(path))
     s = bpy.context.scene.worldmirror
-    assert (s.refine_cameras, s.solve_lens, s.solve_window) == (True, "OPENCV", 3)
+    assert (s.refine_cameras, s.solve_lens, s.solve_window, s.solve_nodal) == (True, "OPENCV", 3, True)
 
 
 def view_lenses_match_the_solve(root, solve):

@@ -64,6 +64,14 @@ def test_a_solve_that_cannot_run_keeps_the_feed_forward_cameras(model):
     assert any(n.startswith("camera solve failed") for n in r.info["notes"])
 
 
+def test_a_nodal_solve_with_given_poses_is_refused_and_the_priors_stay(model, shot):
+    images, c2w, _ = shot
+    r = reconstruct(images, model=model, poses=c2w, pose_output="prior", gaussians=False, refine_cameras=True,
+                    solve_options=SolveOptions(nodal=True))
+    np.testing.assert_allclose(r.c2w, c2w, atol=1e-12)
+    assert "a nodal solve moves every camera onto one optical centre: not with given poses" in r.info["solve"]["error"]
+
+
 def test_frames_of_two_sizes_are_refused_before_the_model_runs(shot):
     images, _, _ = shot
     mixed = [images[0], cv2.resize(images[1], (240, 135))]

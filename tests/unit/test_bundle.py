@@ -139,3 +139,45 @@ def test_a_solve_that_ran_away_is_refused_with_its_lens():
         _check_lens(solved(1600.0, 0.0), 500.0, 640, 360)
     with pytest.raises(SolveError, match="distortion moves the image corners"):
         _check_lens(solved(500.0, 0.6), 500.0, 640, 360)
+
+
+@pytest.fixture(scope="module")
+def pan():
+    """A nodal pan-tilt: 16 frames turning 50 degrees about one optical centre, 800 points 3 to 20
+    units away, observations with 0.3 px noise; the start off by 3 degrees with its centres scattered
+    by 0.2 units (as the network predicts a tripod shot) and the focal 8 % off."""
+    rng = np.random.default_rng(1)
+    centre = np.array([0.5, -0.2, 0.3])
+    c2w = np.tile(np.eye(4), (16, 1, 1))
+    for i, a in enumerate(np.linspace(-25, 25, 16)):
+        c2w[i, :3, :3] = rotation([0, 1, 0], a) @ rotation([1, 0, 0], 5 * np.sin(np.radians(4 * a)))
+        c2w[i, :3, 3] = centre
+    directions = rng.normal(size=(800, 3)) * [0.6, 0.25, 0.0] + [0, 0, 1]
+    points = centre + directions / np.linalg.norm(directions, axis=1, keepdims=True) * rng.uniform(3, 20, (800, 1))
+    frame, track, xy = [], [], []
+    for i, pose in enumerate(c2w):
+        p, z = project(points, pose)
+        seen = np.flatnonzero((z > 0) & (p[:, 0] > 0) & (p[:, 0] < W) & (p[:, 1] > 0) & (p[:, 1] < H))
+        frame += [i] * len(seen)
+        track += list(seen)
+        xy.append(p[seen] + rng.normal(0, NOISE_PX, (len(seen), 2)))
+    start = c2w.copy()
+    for i in range(len(c2w)):
+        start[i, :3, :3] = rotation(rng.normal(size=3), 3.0) @ c2w[i, :3, :3]
+        start[i, :3, 3] += rng.normal(0, 0.2, 3)
+    K = np.tile(np.array([[F * 1.08, 0, W / 2], [0, F * 1.08, H / 2], [0, 0, 1]]), (len(c2w), 1, 1))
+    return Tracks(np.array(frame), np.array(track), np.concatenate(xy)), c2w, start, K
+
+
+def test_a_nodal_solve_keeps_one_optical_centre_and_finds_rotations_and_lens(pan):
+    tracks, truth, start, K = pan
+    solve = bundle_adjust(tracks, start, K, (W, H), nodal=True, depth=8.0)
+    assert solve.nodal and solve.solved.all()
+    centres = solve.c2w[:, :3, 3]
+    assert np.linalg.norm(centres - centres.mean(axis=0), axis=1).max() < 0.01 * 8.0  # one centre (prior: 1e-3 depth)
+    world = np.einsum("sij,skj->sik", solve.c2w[:, :3, :3], truth[:, :3, :3])  # solved = world @ true, one world
+    assert rotation_angle_deg(np.einsum("ji,sjk->sik", world[0], world)).max() < 0.1  # measured 0.07
+    assert abs(solve.lens.params["f"] / F - 1) < 0.005 and abs(solve.lens.distortion["k1"] - K1) < 0.01
+    assert solve.rms_px < 1.5 * NOISE_PX * np.sqrt(2)
+    with pytest.raises(SolveError, match="not with given poses"):
+        bundle_adjust(tracks, start, K, (W, H), nodal=True, fixed_poses=np.r_[True, np.zeros(15, bool)])

@@ -58,7 +58,7 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     ``window``: at most this many views per forward pass; longer inputs run as overlapping windows
     (``window_overlap`` shared views) chained into one frame (``windows``; ``info["windows"]``).
     ``refine_cameras``: solve the cameras and one shared lens from feature tracks by bundle
-    adjustment (``wm_core.solve``; ``solve_options``: window, lens model, fixed focal), starting
+    adjustment (``wm_core.solve``; ``solve_options``: window, lens model, fixed focal, nodal), starting
     from the output cameras; given poses and intrinsics stay fixed; frames must share one size. The
     cameras and K become the solve's, points and depth stay the network's; ``info["solve"]`` holds
     the lens, its distortion and the per-frame errors (a solve that fails keeps the feed-forward
@@ -152,7 +152,7 @@ def _refine_cameras(views: Views, model_inputs: ModelInputs, depth: np.ndarray, 
         solve = solve_shot([np.round(im * 255).astype(np.uint8) for im in views.images], start_c2w, start_K,
                            original_depth, window=options.window, lens=options.lens,
                            fixed_poses=np.full(S, priors.c2w is not None),
-                           fixed_intrinsics=options.fixed_focal or priors.K is not None)
+                           fixed_intrinsics=options.fixed_focal or priors.K is not None, nodal=options.nodal)
     except SolveError as e:
         report("solving", 1.0)
         return c2w, K, {"error": str(e)}, [f"camera solve failed ({e}); the cameras are the feed-forward ones"]

@@ -1,7 +1,11 @@
 """Bundle adjustment of a shot's cameras from feature tracks, with COLMAP's solver (pycolmap; Ceres
 underneath): triangulate the tracks from the starting cameras, refine poses, one shared lens and
 points under a robust (Cauchy) loss, reject the observations that still disagree, re-triangulate,
-repeat with a tighter threshold.
+repeat with a tighter threshold. A nodal (rotation-only) shot (``nodal``) keeps one optical centre:
+each track is a direction from it (a point on its mean ray, its depth unobservable and kept), the
+first frame's pose fixes the gauge and every other frame's centre is held there by a position prior
+(COLMAP's pose-prior bundle adjuster), so rotations, lens and directions are solved without
+triangulation.
 
 Conventions: ``c2w`` [S, 4, 4] camera-to-world, OpenCV axes (x right, y down, z forward), in the
 caller's frame and units, in and out (the solve's own gauge is mapped back onto the starting
@@ -78,7 +82,7 @@ class CameraSolve:
     """A bundle adjustment's result: ``c2w`` [S, 4, 4] (caller's frame), ``lens``, ``points`` [P, 3]
     (caller's frame), per-frame ``rms_px`` [S] (NaN without observations) and ``observations`` [S]
     after the last round, the overall ``rms_px``, the ``rounds`` run and how each ended (``terminations``,
-    Ceres' words: CONVERGENCE, NO_CONVERGENCE, ...)."""
+    Ceres' words: CONVERGENCE, NO_CONVERGENCE, ...), and whether it was ``nodal``."""
 
     c2w: np.ndarray
     lens: Lens
@@ -89,6 +93,7 @@ class CameraSolve:
     rounds: int
     terminations: list
     notes: list = field(default_factory=list)
+    nodal: bool = False
 
     @property
     def solved(self) -> np.ndarray:
@@ -121,14 +126,16 @@ def _c2w(cam_from_world) -> np.ndarray:
 def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[int, int], *, lens: str = "RADIAL",
                   fixed_poses=None, fixed_intrinsics: bool = False, refine_principal_point: bool = False,
                   refine_distortion: bool = True, thresholds_px=ROUND_THRESHOLDS_PX,
-                  loss_scale_px: float = 1.0) -> CameraSolve:
+                  loss_scale_px: float = 1.0, nodal: bool = False, depth: float = 1.0) -> CameraSolve:
     """Refine the cameras ``c2w`` [S, 4, 4] and intrinsics ``K`` [S, 3, 3] (their medians start the one
     shared lens) of frames of ``size`` (W, H) from ``tracks``. ``fixed_poses`` [S] bool keeps those
     poses as given (user priors); ``fixed_intrinsics`` keeps focal and principal point (the distortion
     is still solved unless ``lens`` has none or ``refine_distortion`` is off: then it stays 0, as a
     start whose focal is far off needs, or the distortion soaks up the focal's error). One round per
     entry of ``thresholds_px``: triangulate the tracks that have no point, bundle-adjust, drop
-    observations farther than the threshold."""
+    observations farther than the threshold. ``nodal``: one optical centre for every frame (the
+    median of the start's; not with ``fixed_poses``), tracks placed at ``depth`` (the caller's units)
+    on their mean rays instead of triangulated."""
     import pycolmap
 
     if lens not in LENS_MODELS:
@@ -141,7 +148,13 @@ def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[in
     if len(tracks.frame) and (tracks.frame.min() < 0 or tracks.frame.max() >= S):
         raise SolveError(f"tracks name frames outside 0..{S - 1}")
     fixed = np.zeros(S, bool) if fixed_poses is None else np.asarray(fixed_poses, bool)
+    if nodal and fixed.any():
+        raise SolveError("a nodal solve moves every camera onto one optical centre: not with given poses")
     W, H = size
+    start_c2w = c2w
+    if nodal:
+        c2w = c2w.copy()
+        c2w[:, :3, 3] = np.median(c2w[:, :3, 3], axis=0)
 
     rec = pycolmap.Reconstruction()
     centre = None if fixed_intrinsics else (W / 2, H / 2)
@@ -155,6 +168,12 @@ def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[in
         image = pycolmap.Image(name=f"frame_{i:06d}", keypoints=xy[starts[i]:starts[i + 1]], camera_id=1,
                                image_id=i + 1)
         rec.add_image_with_trivial_frame(image, _rigid(c2w[i]))
+    if nodal:  # anchors: frames without observations whose centres make the priors' alignment well posed
+        for j, axis in enumerate(np.eye(3)):
+            anchor = np.eye(4)
+            anchor[:3, 3] = c2w[0, :3, 3] + depth * axis
+            rec.add_image_with_trivial_frame(pycolmap.Image(name=f"anchor_{j}", keypoints=np.zeros((0, 2)), camera_id=1,
+                                                            image_id=S + 1 + j), _rigid(anchor))
     members: dict[int, list[tuple[int, int]]] = {}  # track id -> [(frame, point2D index)]
     for k, (f, t) in enumerate(zip(frame, track)):
         members.setdefault(int(t), []).append((int(f), k - starts[f]))
@@ -171,27 +190,32 @@ def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[in
     options.ceres.loss_function_scale = loss_scale_px
     options.ceres.solver_options.num_threads = -1
     options.ceres.solver_options.max_num_iterations = 500
+    if nodal:  # a direction's depth is unobservable: a bounded trust region keeps the steps regular
+        options.ceres.solver_options.max_trust_region_radius = NODAL_TRUST_RADIUS
     triangulation = pycolmap.EstimateTriangulationOptions()
     triangulation.ransac.max_error = np.radians(START_RAY_ERROR_DEG)
     triangulation.min_tri_angle = np.radians(0.5)
     point_of: dict[int, int] = {}
     terminations = []
     for threshold in thresholds_px:
-        _triangulate(rec, members, point_of, triangulation)
+        if nodal:
+            _place_on_rays(rec, members, point_of, c2w[0, :3, 3], depth)
+        else:
+            _triangulate(rec, members, point_of, triangulation)
         _complete_tracks(rec, members, point_of, threshold)
         if rec.num_points3D() < 3:
             raise SolveError(f"only {rec.num_points3D()} tracks triangulate from the starting cameras (too little "
                              "parallax or too few matches)")
-        terminations.append(_adjust(rec, options, fixed))
+        terminations.append(_adjust(rec, options, fixed, c2w[0, :3, 3] if nodal else None, depth))
         _drop_outliers(rec, threshold)
-        lost = _relocalize(rec, members, point_of, fixed, threshold)
+        lost = [] if nodal else _relocalize(rec, members, point_of, fixed, threshold)
         if lost:  # frames that had lost their tracks are placed again by PnP: one more adjustment
             _complete_tracks(rec, members, point_of, threshold)
             terminations.append(_adjust(rec, options, fixed))
             _drop_outliers(rec, threshold)
 
     solved = np.array([_c2w(rec.images[i + 1].cam_from_world()) for i in range(S)])
-    sim = fit_similarity(solved, c2w) if fixed.sum() < 2 else None
+    sim = fit_similarity(solved, start_c2w) if fixed.sum() < 2 else None
     out_c2w = sim.cameras(solved) if sim is not None else solved
     out_c2w[fixed] = c2w[fixed]
     points = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
@@ -203,21 +227,43 @@ def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[in
         points=sim.points(points) if sim is not None else points,
         frame_rms_px=np.array([np.sqrt(np.mean(frame_rms[i] ** 2)) if i in frame_rms else np.nan for i in range(S)]),
         observations=counts, rms_px=float(np.sqrt(np.mean(all_errors ** 2))) if len(all_errors) else float("nan"),
-        rounds=len(thresholds_px), terminations=terminations)
+        rounds=len(thresholds_px), terminations=terminations, nodal=nodal)
 
 
-def _adjust(rec, options, fixed: np.ndarray) -> str:
-    """One bundle adjustment of every frame (the fixed ones constant; else three points fix the gauge)."""
+NODAL_CENTRE_STD = 1e-3  # of the track depth: how far a nodal solve's position prior lets a centre move
+NODAL_TRUST_RADIUS = 1e6  # Ceres' default 1e16 lets the rank-deficient steps fail Cholesky hundreds of times
+
+
+def _adjust(rec, options, fixed: np.ndarray, nodal_centre: np.ndarray | None = None, depth: float = 1.0) -> str:
+    """One bundle adjustment of every frame (the fixed ones constant; else three points fix the gauge).
+    With ``nodal_centre``: the first frame constant and every other frame's centre held at it by a
+    position prior of ``NODAL_CENTRE_STD * depth``."""
     import pycolmap
 
     config = pycolmap.BundleAdjustmentConfig()
     for i in range(len(fixed)):
         config.add_image(i + 1)
-        if fixed[i]:
+        if fixed[i] or (nodal_centre is not None and i == 0):
             config.set_constant_rig_from_world_pose(i + 1)
-    if fixed.sum() < 2:
-        config.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)
-    return pycolmap.create_default_bundle_adjuster(options, config, rec).solve().termination_type.name
+    if nodal_centre is None:
+        if fixed.sum() < 2:
+            config.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)
+        return pycolmap.create_default_bundle_adjuster(options, config, rec).solve().termination_type.name
+    std = NODAL_CENTRE_STD * depth
+    S = len(fixed)
+    priors = []
+    for image_id in range(2, S + 4):
+        image = rec.images[image_id]
+        if image_id > S:  # the anchors (see bundle_adjust): constant, at their own centres
+            config.add_image(image_id)
+            config.set_constant_rig_from_world_pose(image.frame_id)
+        position = image.projection_center() if image_id > S else np.asarray(nodal_centre, float)
+        priors.append(pycolmap.PosePrior(corr_data_id=image.data_id, position=position,
+                                         position_covariance=np.eye(3) * std ** 2,
+                                         coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN))
+    adjuster = pycolmap.create_pose_prior_bundle_adjuster(options, pycolmap.PosePriorBundleAdjustmentOptions(),
+                                                          config, priors, rec)
+    return adjuster.solve().termination_type.name
 
 
 def _relocalize(rec, members: dict, point_of: dict, fixed: np.ndarray, threshold: float) -> list[int]:
@@ -272,6 +318,38 @@ def _triangulate(rec, members: dict, point_of: dict, options) -> None:
                 kept.add_element(f + 1, k)
         if kept.length() >= MIN_TRACK_LENGTH:
             point_of[t] = rec.add_point3D(found["xyz"], kept, np.zeros(3, np.uint8))
+
+
+def _place_on_rays(rec, members: dict, point_of: dict, centre: np.ndarray, depth: float) -> None:
+    """A nodal shot's tracks without a 3D point: each becomes the point at ``depth`` from ``centre``
+    along the mean of its observations' rays, with the observations whose ray is within
+    ``START_RAY_ERROR_DEG`` of it (the start's rotations are off by degrees) as its track."""
+    import pycolmap
+
+    camera = rec.cameras[1]
+    for t, obs in members.items():
+        if t in point_of and rec.exists_point3D(point_of[t]):
+            continue
+        obs = [(f, k) for f, k in obs if not rec.images[f + 1].points2D[k].has_point3D()]
+        if len(obs) < MIN_TRACK_LENGTH:
+            continue
+        rays = []
+        for f, k in obs:
+            xy = camera.cam_from_img(rec.images[f + 1].points2D[k].xy)
+            ray = rec.images[f + 1].cam_from_world().rotation.inverse() * np.r_[xy, 1.0] if xy is not None else None
+            rays.append(np.full(3, np.nan) if ray is None else ray / np.linalg.norm(ray))
+        rays = np.array(rays)
+        mean = np.nanmedian(rays, axis=0)
+        mean /= np.linalg.norm(mean)
+        inlier = rays @ mean > np.cos(np.radians(START_RAY_ERROR_DEG))
+        if inlier.sum() < MIN_TRACK_LENGTH:
+            continue
+        mean = rays[inlier].mean(axis=0)
+        kept = pycolmap.Track()
+        for (f, k), ok in zip(obs, inlier):
+            if ok:
+                kept.add_element(f + 1, k)
+        point_of[t] = rec.add_point3D(centre + depth * mean / np.linalg.norm(mean), kept, np.zeros(3, np.uint8))
 
 
 def _reprojection_error(camera, pose, xyz, xy) -> float:

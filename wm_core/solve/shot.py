@@ -2,9 +2,12 @@
 then, for each tolerance of ``GUIDES_PX``, tracks guided again by the last solve's epipolar lines
 and another adjustment (the lens's distortion freed in the last), then a run-away check.
 
-Inputs are a reconstruction's frames in one frame of reference (``c2w`` OpenCV camera-to-world,
-``K`` and pixels in the pixel-centre convention of ``geometry``, z-depth in the units of ``c2w``);
-the solved cameras come back in that frame (``bundle.bundle_adjust``).
+A nodal (rotation-only, tripod) shot (``nodal``, the matchmover's tripod solve) gives triangulation
+no baseline, and a free adjustment invents parallax there: every adjustment then keeps one optical
+centre (``bundle.bundle_adjust(nodal=True)``) and the re-guided matches follow the rotations. It is
+the caller's choice, as in Blender's tracker: comparing a nodal with a free fit of the first
+adjustment did not tell the shots apart (on the benchmark's walk the nodal fit kept 99 % of the
+observations at a lower error: tracks over 5 frames see too little parallax).
 """
 
 from __future__ import annotations
@@ -27,11 +30,13 @@ MAX_DISTORTION = 0.1  # of the image diagonal: the most a solved distortion may 
 @dataclass(frozen=True)
 class SolveOptions:
     """The matchmover's knobs: frames matched with the next ``window`` frames, the ``lens`` model
-    (``contract.LENS_MODELS``), ``fixed_focal`` (keep the focal and principal point as started)."""
+    (``contract.LENS_MODELS``), ``fixed_focal`` (keep the focal and principal point as started),
+    ``nodal`` (a rotation-only, tripod shot: one optical centre; see the module docstring)."""
 
     window: int = 5
     lens: str = "RADIAL"
     fixed_focal: bool = False
+    nodal: bool = False
 
     def __post_init__(self):
         if isinstance(self.window, bool) or not isinstance(self.window, int) or not 1 <= self.window <= 64:
@@ -48,29 +53,36 @@ def solve_report(solve: CameraSolve, options: SolveOptions) -> dict:
             "frame_rms_px": [None if not np.isfinite(e) else float(e) for e in solve.frame_rms_px],
             "observations": solve.observations.tolist(), "frames_solved": int(solve.solved.sum()),
             "worst_frames": worst.tolist(), "rounds": solve.rounds, "terminations": solve.terminations,
-            "window": options.window, "fixed_focal": options.fixed_focal, "notes": solve.notes}
+            "window": options.window, "fixed_focal": options.fixed_focal, "nodal": solve.nodal, "notes": solve.notes}
 
 
 def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, window: int = 5, lens: str = "RADIAL",
-               fixed_poses=None, fixed_intrinsics: bool = False, max_features: int = 4000) -> CameraSolve:
+               fixed_poses=None, fixed_intrinsics: bool = False, max_features: int = 4000,
+               nodal: bool = False) -> CameraSolve:
     """Solve the cameras of ``images`` (S frames of one size) from the predicted ``c2w`` [S, 4, 4],
-    ``K`` [S, 3, 3] and ``depth`` [S, H, W] (see the module docstring)."""
+    ``K`` [S, 3, 3] and ``depth`` [S, H, W] (see the module docstring; ``nodal`` not with given poses)."""
     H, W = np.shape(images[0])[:2]
     features = detect(images, max_features)
     guide = FIRST_GUIDE * float(np.hypot(W, H))
     tracks = align_tracks(images, chain_tracks(features, match_pairs(features, window, c2w, K, depth, guide)))
 
+    positive = depth[np.isfinite(depth) & (depth > 0)]
+    scene_depth = float(np.median(positive)) if positive.size else 1.0
+    solve = bundle_adjust(tracks, c2w, K, (W, H), lens=lens, fixed_poses=fixed_poses,
+                          fixed_intrinsics=fixed_intrinsics, refine_distortion=False, nodal=nodal, depth=scene_depth)
+
     # From the network's start (focal off by tens of per cent) the distortion waits for the last solve;
     # each solve's epipolar lines then guide the matches (not the network's depth: the solve knows
-    # the geometry better), with a tolerance that shrinks as the cameras improve.
-    solve = bundle_adjust(tracks, c2w, K, (W, H), lens=lens, fixed_poses=fixed_poses,
-                          fixed_intrinsics=fixed_intrinsics, refine_distortion=False)
+    # the geometry better), with a tolerance that shrinks as the cameras improve. One optical centre
+    # draws no epipolar lines: there the rotations carry each keypoint over (at any depth).
+    guide_depth = np.broadcast_to(np.float32(scene_depth), (len(c2w), H, W)) if nodal else None
     for i, tolerance in enumerate(GUIDES_PX):
         solved_K = np.repeat(solve.lens.K[None], len(c2w), axis=0)
         tracks = align_tracks(images, chain_tracks(features, match_pairs(
-            features, window, solve.c2w, solved_K, None, tolerance + _distortion_px(solve, W, H))))
+            features, window, solve.c2w, solved_K, guide_depth, tolerance + _distortion_px(solve, W, H))))
         solve = bundle_adjust(tracks, solve.c2w, solved_K, (W, H), lens=lens, fixed_poses=fixed_poses,
-                              fixed_intrinsics=fixed_intrinsics, refine_distortion=i == len(GUIDES_PX) - 1)
+                              fixed_intrinsics=fixed_intrinsics, refine_distortion=i == len(GUIDES_PX) - 1,
+                              nodal=nodal, depth=scene_depth)
     final = solve
     final.notes.append(f"tracks: {len(np.unique(tracks.track))} over {len(c2w)} frames (window {window})")
     _check_lens(final, float(np.median(K[:, 0, 0])), W, H)
