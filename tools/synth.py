@@ -3,7 +3,7 @@ with exact z-depth, camera-frame normals and cameras per view.
 
 Run:  tools/blender -b --python-exit-code 1 --python tools/synth.py -- --out DATA_DIR
           --scenes N --views V --seed S [--split train|test] [--width 256 --height 192 --samples 4]
-          [--trajectory orbit|walk|handheld|forward|nodal] [--k1 K1 --k2 K2]
+          [--trajectory orbit|walk|handheld|forward|nodal] [--k1 K1 --k2 K2] [--denoise] [--detail]
 
 Seed spaces: scene k (0 <= k < 1000) of a run with --seed S (0 <= S < 10**6) is built from the
 integer seed S*1000 + k for --split train and TEST_SEED_OFFSET + S*1000 + k (TEST_SEED_OFFSET =
@@ -16,7 +16,7 @@ a pan and tilt about a fixed camera centre); neither option changes what other s
 Layout, under DATA_DIR/<split>/:
   index.json                     {"split", "seed", "width", "height", "views", "scenes": [...]}
   <scene_id>/scene.json          seed, kind (room|open), trajectory, size, view count, lens,
-                                 distortion {"model": "RADIAL", "k1", "k2"}
+                                 distortion {"model": "RADIAL", "k1", "k2"}, samples, denoised, detail
   <scene_id>/{i:06d}_rgb.png     8-bit sRGB ("Standard" view transform, no tone curve)
   <scene_id>/{i:06d}_depth.npy   float32 [H,W] z-depth along the optical axis (metres), 0 = sky
   <scene_id>/{i:06d}_normal.npy  float32 [H,W,3] unit normals, camera frame, OpenCV axes (x
@@ -64,6 +64,12 @@ TEXTURES = ("Noise", "Voronoi", "Checker", "Wave", "Brick", "Magic")
 SHAPES = ("cube", "sphere", "cylinder", "cone", "torus", "monkey")
 TRAJECTORIES = ("orbit", "walk", "handheld", "forward")  # random draws: fixed, or seeds change
 SHOT_KINDS = TRAJECTORIES + ("nodal",)  # the kinds --trajectory accepts
+# --detail: every material's colour times a fine noise (DETAIL_SCALE per metre, stretched to full
+# contrast between DETAIL_RANGE and taking DETAIL_DEPTH of the brightness), the surface grain of real
+# plates that feature tracking lives on; no random draw, so a seed's scene and cameras are the same
+# with or without it.
+DETAIL_SCALE, DETAIL_RANGE, DETAIL_DEPTH = 25.0, (0.35, 0.65), 0.5
+detail_texture = False
 SKY_DEPTH = 1e9  # Cycles writes 1e10 where a ray hits nothing
 CAMERA_MARGIN = 0.3  # metres between a camera and any object's bounding box or a room wall
 
@@ -80,7 +86,8 @@ def random_color(rng, low=0.05, high=0.85):
 
 def textured_material(rng, name, scale=1.0):
     """A Principled material coloured by a random procedural texture in object coordinates
-    (`scale` is the pattern frequency per metre) mapped through a two-colour ramp."""
+    (`scale` is the pattern frequency per metre) mapped through a two-colour ramp (times the fine
+    noise of ``detail_texture``)."""
     material = bpy.data.materials.new(name)
     nodes, links = material.node_tree.nodes, material.node_tree.links
     bsdf = nodes["Principled BSDF"]
@@ -95,7 +102,24 @@ def textured_material(rng, name, scale=1.0):
     for element in ramp.color_ramp.elements:
         element.color = random_color(rng)
     links.new(texture.outputs["Fac" if kind != "Voronoi" else "Distance"], ramp.inputs["Fac"])
-    links.new(ramp.outputs["Color"], bsdf.inputs["Base Color"])
+    colour = ramp.outputs["Color"]
+    if detail_texture:
+        grain = nodes.new("ShaderNodeTexNoise")
+        grain.inputs["Scale"].default_value = DETAIL_SCALE
+        grain.inputs["Detail"].default_value = 10.0
+        grain.inputs["Roughness"].default_value = 0.7
+        links.new(nodes["Texture Coordinate"].outputs["Object"], grain.inputs["Vector"])
+        contrast = nodes.new("ShaderNodeValToRGB")
+        for element, position in zip(contrast.color_ramp.elements, DETAIL_RANGE):
+            element.position = position
+        links.new(grain.outputs["Fac"], contrast.inputs["Fac"])
+        multiply = nodes.new("ShaderNodeMix")
+        multiply.data_type, multiply.blend_type = "RGBA", "MULTIPLY"
+        multiply.inputs[0].default_value = DETAIL_DEPTH
+        links.new(colour, multiply.inputs[6])
+        links.new(contrast.outputs["Color"], multiply.inputs[7])
+        colour = multiply.outputs[2]
+    links.new(colour, bsdf.inputs["Base Color"])
     return material
 
 
@@ -390,14 +414,17 @@ def resample(image, x, y, bilinear):
             + fy * ((1 - fx) * image[y1, x0] + fx * image[y1, x1]))
 
 
-def configure_render(scene, width, height, samples, seed, exr_dir):
-    """Cycles CPU without denoising and with few bounces (nothing is transparent or glass),
+def configure_render(scene, width, height, samples, seed, exr_dir, denoise=False):
+    """Cycles CPU with few bounces (nothing is transparent or glass), denoised by OpenImageDenoise
+    only with ``denoise`` (a clean plate for camera tracking: training wants the raw samples),
     sRGB PNG output, and a compositor that writes the Depth and Normal passes to
     exr_dir/depth.exr and exr_dir/normal.exr (float32; the PNG is written regardless)."""
     scene.render.engine = "CYCLES"
     scene.cycles.device = "CPU"
     scene.cycles.samples = samples
-    scene.cycles.use_denoising = False
+    scene.cycles.use_denoising = denoise
+    if denoise:
+        scene.cycles.denoiser = "OPENIMAGEDENOISE"
     scene.cycles.seed = seed % 2**31
     scene.cycles.use_animated_seed = False
     scene.cycles.use_light_tree = False  # a handful of lights: cheaper without
@@ -462,7 +489,7 @@ def render_view(scene, pose, rgb_path, exr_dir):
     return depth, np.where(valid, normal / np.maximum(length, 1e-12), 0.0).astype(np.float32)
 
 
-def generate_scene(seed, views, width, height, samples, out_dir, trajectory=None, k1=0.0, k2=0.0):
+def generate_scene(seed, views, width, height, samples, out_dir, trajectory=None, k1=0.0, k2=0.0, denoise=False):
     """Build, check and render one scene into out_dir, with a random trajectory kind or the given
     one, distorted by k1, k2 (see the module docstring); return its scene.json record."""
     rng = np.random.default_rng(seed)
@@ -491,7 +518,7 @@ def generate_scene(seed, views, width, height, samples, out_dir, trajectory=None
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as exr_dir:
         exr_dir = Path(exr_dir)
-        configure_render(scene, *render_size, samples, seed, exr_dir)
+        configure_render(scene, *render_size, samples, seed, exr_dir, denoise)
         for index, pose in enumerate(poses):
             stem = out_dir / f"{index:06d}"
             if distorted:
@@ -512,7 +539,8 @@ def generate_scene(seed, views, width, height, samples, out_dir, trajectory=None
     record = {"seed": int(seed), "kind": info["kind"], "trajectory": trajectory,
               "size": [round(float(s), 4) for s in info["size"]], "views": views,
               "width": width, "height": height, "lens": c.lens, "objects": len(info["objects"]),
-              "distortion": {"model": "RADIAL", "k1": k1, "k2": k2}}
+              "distortion": {"model": "RADIAL", "k1": k1, "k2": k2}, "samples": samples, "denoised": denoise,
+              "detail": detail_texture}
     (out_dir / "scene.json").write_text(json.dumps(record, indent=1) + "\n")
     print(f"{out_dir.name}: seed {seed}, {info['kind']}/{trajectory}, {views} views, "
           f"{(time.perf_counter() - start) / views:.3f} s per view (render and write)")
@@ -534,7 +562,13 @@ def main(argv):
                         help="the trajectory kind of every scene (default: random per scene)")
     parser.add_argument("--k1", type=float, default=0.0, help="RADIAL lens distortion k1")
     parser.add_argument("--k2", type=float, default=0.0, help="RADIAL lens distortion k2")
+    parser.add_argument("--detail", action="store_true",
+                        help="fine surface noise on every material (the texture real plates are tracked on)")
+    parser.add_argument("--denoise", action="store_true",
+                        help="denoise the colour with OpenImageDenoise (clean plates for the camera-solve benchmark)")
     args = parser.parse_args(argv)
+    global detail_texture
+    detail_texture = args.detail
     if not (1 <= args.scenes <= SCENES_PER_SEED and 0 <= args.seed < 10**6 and args.views >= 1):
         parser.error(f"need 1 <= --scenes <= {SCENES_PER_SEED}, 0 <= --seed < 10**6, --views >= 1")
 
@@ -545,7 +579,7 @@ def main(argv):
         try:
             record = generate_scene(seed, args.views, args.width, args.height, args.samples,
                                     split_dir / f"scene_{index:04d}", args.trajectory, args.k1,
-                                    args.k2)
+                                    args.k2, args.denoise)
         except RuntimeError as error:
             raise RuntimeError(f"scene_{index:04d} (seed {seed}): {error}") from error
         records.append({"id": f"scene_{index:04d}", **record})

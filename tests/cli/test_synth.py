@@ -221,3 +221,21 @@ def test_distorted_view_shows_the_radial_model(nodal_runs):
         pinhole_error = np.abs(rgb_p.astype(float) - rgb_d).mean(-1)[inside].mean()
         assert error < 0.9 * pinhole_error  # noisy (1 sample, different per-pixel noise)
 
+
+
+def test_detail_and_denoise_change_the_plate_not_the_scene(nodal_runs, tmp_path):
+    """--detail --denoise: the same cameras and depth as the plain shot (no random draw of their own),
+    other pixels, and both recorded in scene.json."""
+    pinhole, _ = nodal_runs
+    detailed = synth(tmp_path / "detail", views=2, size=NODAL_SIZE, samples=1,
+                     options=["--trajectory", "nodal", "--detail", "--denoise"])
+    record = json.loads((detailed / "scene.json").read_text())
+    assert record["detail"] is True and record["denoised"] is True
+    assert json.loads((pinhole / "scene.json").read_text())["detail"] is False
+    for i in range(2):
+        plain, plain_depth, _, plain_K, plain_pose = load_view(pinhole, i)
+        rich, depth, _, K, pose = load_view(detailed, i)
+        np.testing.assert_array_equal(K, plain_K)
+        np.testing.assert_array_equal(pose, plain_pose)
+        np.testing.assert_allclose(depth, plain_depth, atol=1e-5)
+        assert not np.array_equal(rich, plain)

@@ -16,6 +16,8 @@ Methods:
                 camera for the shot (its defaults otherwise)
   blender       Blender's own tracker (``tools/track_blender.py``: detect, track, solve with its
                 defaults, the true focal typed in, focal and k1, k2 refined), run by ``--blender``
+  ...+nodal     ours or perturbed-D with the nodal (tripod) solve, as an artist picks it for a
+                tripod shot (``SolveOptions.nodal``)
 
 Scores: frames solved; after the similarity that maps the method's solved cameras onto the true
 ones (``geometry.fit_similarity``), rotation error (mean, degrees) and centre error relative to the
@@ -212,17 +214,17 @@ def run_feed_forward(shot: Shot, model) -> Solved:
     return _from_reconstruction(recon, time.perf_counter() - start)
 
 
-def run_ours(shot: Shot, model, lens: str) -> Solved:
+def run_ours(shot: Shot, model, lens: str, nodal: bool = False) -> Solved:
     from ..reconstruction.pipeline import reconstruct
     from ..solve.shot import SolveOptions
 
     start = time.perf_counter()
     recon = reconstruct([str(f) for f in shot.frames], model=model, gaussians=False, refine_cameras=True,
-                        solve_options=SolveOptions(lens=lens), max_views=len(shot.frames))
+                        solve_options=SolveOptions(lens=lens, nodal=nodal), max_views=len(shot.frames))
     return _from_reconstruction(recon, time.perf_counter() - start)
 
 
-def run_perturbed(shot: Shot, degrees: float, lens: str, seed: int = 0) -> Solved:
+def run_perturbed(shot: Shot, degrees: float, lens: str, seed: int = 0, nodal: bool = False) -> Solved:
     from ..solve.bundle import SolveError
     from ..solve.shot import solve_shot
 
@@ -237,7 +239,7 @@ def run_perturbed(shot: Shot, degrees: float, lens: str, seed: int = 0) -> Solve
     K[1, 1] *= 1 + degrees / 100
     start = time.perf_counter()
     try:
-        solve = solve_shot(_images(shot), c2w, np.repeat(K[None], len(c2w), 0), shot.depth, lens=lens)
+        solve = solve_shot(_images(shot), c2w, np.repeat(K[None], len(c2w), 0), shot.depth, lens=lens, nodal=nodal)
     except SolveError as e:
         return Solved(np.full_like(c2w, np.nan), K, seconds=time.perf_counter() - start, notes=[f"failed: {e}"])
     c2w = solve.c2w.copy()
@@ -316,12 +318,15 @@ def evaluate_shots(root: Path, methods: list[str], model=None, lens: str = "RADI
         results[label] = {"trajectory": scene.get("trajectory"), "distortion": list(shot.distortion),
                           "frames": len(shot.frames), "size": list(shot.size), "methods": {}}
         for method in methods:
+            base, nodal = method.removesuffix("+nodal"), method.endswith("+nodal")
+            if nodal and base != "ours" and not base.startswith("perturbed-"):
+                raise ValueError(f"{method!r}: only ours and perturbed-D take +nodal")
             if method == "feed-forward":
                 solved = run_feed_forward(shot, model)
-            elif method == "ours":
-                solved = run_ours(shot, model, lens)
-            elif method.startswith("perturbed-"):
-                solved = run_perturbed(shot, float(method.split("-", 1)[1]), lens)
+            elif base == "ours":
+                solved = run_ours(shot, model, lens, nodal)
+            elif base.startswith("perturbed-"):
+                solved = run_perturbed(shot, float(base.split("-", 1)[1]), lens, nodal=nodal)
             elif method == "colmap":
                 solved = run_colmap(shot)
             elif method == "blender":
@@ -365,7 +370,8 @@ def main(argv=None) -> int:
     parser.add_argument("shots", type=Path, help="a shot folder (tools/synth.py layout) or a folder of them")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--methods", default="feed-forward,ours,colmap",
-                        help="comma-separated: feed-forward, ours, perturbed-D (D degrees), colmap, blender")
+                        help="comma-separated: feed-forward, ours, perturbed-D (D degrees), colmap, blender; "
+                             "ours+nodal, perturbed-D+nodal: with the nodal (tripod) solve")
     parser.add_argument("--model", default=None, help="checkpoint folder or hub id (default: the bundled demo model)")
     parser.add_argument("--lens", default="RADIAL", help="our solve's lens model")
     parser.add_argument("--blender", default=None,
