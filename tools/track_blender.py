@@ -9,7 +9,7 @@ Run it inside Blender (or the repo's bpy launcher):
 
     WM_BPY_VENV=.venv tools/blender -b --factory-startup --python-exit-code 1 \\
         --python tools/track_blender.py -- FRAMES_DIR OUT.json \\
-        [--focal-px F] [--refine focal,k1,k2] [--keyframes auto|A,B]
+        [--focal-px F] [--refine focal,k1,k2] [--keyframes auto|A,B] [--detect THRESHOLD,MIN_DISTANCE]
 
 FRAMES_DIR  every *.png in the folder, sorted by name, is one frame (other files are ignored). The
             names must number a consecutive sequence (000000_rgb.png, 000001_rgb.png, ...), since
@@ -24,10 +24,12 @@ FRAMES_DIR  every *.png in the folder, sorted by name, is one frame (other files
 --keyframes `auto` (default) lets Blender choose the two initial keyframes
             (use_keyframe_selection, the usual artist choice); `A,B` fixes them, as 0-based frame
             indices like everything in the output.
+--detect    detect_features' threshold and minimum distance in px (default: its own, 0.5 and 120),
+            what an artist lowers on a plate where the defaults find a handful of features.
 
 Steps and settings. Everything is Blender's default except the camera above, the keyframes and the
-refinement: distortion model Polynomial with k1 = k2 = k3 = 0, detect_features with its defaults on
-the first frame, track_markers(backwards=False, sequence=True), solve_camera. Tracks that die are
+refinement: distortion model Polynomial with k1 = k2 = k3 = 0, detect_features (its defaults unless
+--detect) on the first frame, track_markers(backwards=False, sequence=True), solve_camera. Tracks that die are
 handled the way an artist would do it with the fewest clicks: when fewer than MIN_TRACKS_AT_END
 tracks reach the last frame, features are detected again on the middle frame and tracked backwards
 to the start and forwards to the end, once. The operators run in a CLIP_EDITOR: the largest area of
@@ -93,6 +95,9 @@ def parse_args(argv):
     parser.add_argument("--focal-px", type=float, help="focal length in pixels typed in")
     parser.add_argument("--refine", default="", help="comma-separated: " + ",".join(REFINE_FLAGS))
     parser.add_argument("--keyframes", default="auto", help="auto, or A,B (0-based frames)")
+    parser.add_argument("--detect", default="", metavar="THRESHOLD,MIN_DISTANCE",
+                        help="detect_features' threshold and minimum distance (px) instead of its defaults "
+                             "(0.5, 120), as an artist lowers them on a plate where the defaults find few features")
     args = parser.parse_args(argv)
 
     if not args.frames_dir.is_dir():
@@ -106,6 +111,11 @@ def parse_args(argv):
     unknown = [name for name in args.refine if name not in REFINE_FLAGS]
     if unknown:
         parser.error(f"unknown --refine name(s) {unknown}; known: {', '.join(REFINE_FLAGS)}")
+    try:
+        args.detect = dict(zip(("threshold", "min_distance"), (float(args.detect.split(",")[0]),
+                                                               int(args.detect.split(",")[1])))) if args.detect else {}
+    except (ValueError, IndexError):
+        parser.error(f"--detect {args.detect!r}: expected THRESHOLD,MIN_DISTANCE, e.g. 0.01,30")
     if args.keyframes != "auto":
         try:
             args.keyframes = [int(part) for part in args.keyframes.split(",")]
@@ -172,24 +182,24 @@ def tracks_reaching(tracks, frame):
     )
 
 
-def detect_and_track(clip, editor):
+def detect_and_track(clip, editor, detect):
     """Detect on the first frame and track forwards; re-detect on the middle frame if tracks die.
 
-    Returns how many tracks reached the last frame, for the settings. Operator failures raise
-    RuntimeError, as bpy.ops does.
+    ``detect``: detect_features' arguments (empty: its defaults). Returns how many tracks reached the
+    last frame, for the settings. Operator failures raise RuntimeError, as bpy.ops does.
     """
     n_frames = clip.frame_duration
     tracks = clip.tracking.objects.active.tracks
     with bpy.context.temp_override(**editor):
         go_to_frame(editor, 1)
-        bpy.ops.clip.detect_features()
+        bpy.ops.clip.detect_features(**detect)
         bpy.ops.clip.track_markers(backwards=False, sequence=True)
         reaching_end = tracks_reaching(tracks, n_frames)
         redetected = reaching_end < MIN_TRACKS_AT_END
         if redetected:
             middle = (n_frames + 1) // 2
             go_to_frame(editor, middle)
-            bpy.ops.clip.detect_features()  # selects only the new tracks, which are then tracked
+            bpy.ops.clip.detect_features(**detect)  # selects only the new tracks, which are then tracked
             bpy.ops.clip.track_markers(backwards=True, sequence=True)
             go_to_frame(editor, middle)
             bpy.ops.clip.track_markers(backwards=False, sequence=True)
@@ -247,12 +257,12 @@ def main():
         "distortion_model": tracking.camera.distortion_model,
         "refine": args.refine,
         "refine_flags": refine_flags,
-        "detect_features": "operator defaults",
+        "detect_features": args.detect or "operator defaults",
     }
     error = None
     start = time.perf_counter()
     try:
-        settings.update(detect_and_track(clip, editor))
+        settings.update(detect_and_track(clip, editor, args.detect))
         solve(editor)
     except RuntimeError as failure:
         error = str(failure).strip()

@@ -16,6 +16,8 @@ Methods:
                 camera for the shot (its defaults otherwise)
   blender       Blender's own tracker (``tools/track_blender.py``: detect, track, solve with its
                 defaults, the true focal typed in, focal and k1, k2 refined), run by ``--blender``
+  blender-tuned the same with detect_features' threshold and spacing lowered (``BLENDER_TUNED_DETECT``),
+                as an artist does where the defaults find a handful of features
   ...+nodal     ours or perturbed-D with the nodal (tripod) solve, as an artist picks it for a
                 tripod shot (``SolveOptions.nodal``)
 
@@ -53,6 +55,7 @@ from ..imageio import read_image
 STICK_GRID_PX = 16  # spacing of the true surface points in each frame
 REPO = Path(__file__).resolve().parents[2]
 TRACK_BLENDER = REPO / "tools" / "track_blender.py"
+BLENDER_TUNED_DETECT = "0.01,30"  # detect_features threshold, minimum distance px (defaults 0.5, 120)
 
 
 @dataclass
@@ -286,14 +289,15 @@ def run_colmap(shot: Shot) -> Solved:
     return Solved(c2w, K, (float(k1), float(k2)), seconds, [f"{len(models)} model(s)"])
 
 
-def run_blender(shot: Shot, blender: str) -> Solved:
+def run_blender(shot: Shot, blender: str, detect: str = "") -> Solved:
     S = len(shot.frames)
     with tempfile.TemporaryDirectory() as tmp:
         frames = _copy_frames(shot, Path(tmp) / "frames")
         out = Path(tmp) / "blender.json"
         done = subprocess.run([*blender.split(), "-b", "--factory-startup", "--python-exit-code", "1", "--python",
                                str(TRACK_BLENDER), "--", str(frames), str(out), "--focal-px", str(shot.K[0, 0]),
-                               "--refine", "focal,k1,k2"], capture_output=True, text=True)
+                               "--refine", "focal,k1,k2", *(["--detect", detect] if detect else [])],
+                              capture_output=True, text=True)
         if done.returncode != 0 or not out.is_file():
             raise RuntimeError(f"Blender's tracker did not run ({blender}): {done.stderr.strip()[-500:]}")
         result = json.loads(out.read_text())
@@ -331,6 +335,8 @@ def evaluate_shots(root: Path, methods: list[str], model=None, lens: str = "RADI
                 solved = run_colmap(shot)
             elif method == "blender":
                 solved = run_blender(shot, blender)
+            elif method == "blender-tuned":
+                solved = run_blender(shot, blender, BLENDER_TUNED_DETECT)
             else:
                 raise ValueError(f"unknown method {method!r}")
             results[label]["methods"][method] = score(shot, solved)
@@ -370,7 +376,7 @@ def main(argv=None) -> int:
     parser.add_argument("shots", type=Path, help="a shot folder (tools/synth.py layout) or a folder of them")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--methods", default="feed-forward,ours,colmap",
-                        help="comma-separated: feed-forward, ours, perturbed-D (D degrees), colmap, blender; "
+                        help="comma-separated: feed-forward, ours, perturbed-D (D degrees), colmap, blender, blender-tuned; "
                              "ours+nodal, perturbed-D+nodal: with the nodal (tripod) solve")
     parser.add_argument("--model", default=None, help="checkpoint folder or hub id (default: the bundled demo model)")
     parser.add_argument("--lens", default="RADIAL", help="our solve's lens model")
