@@ -19,6 +19,7 @@ _LAZY = {
     "reconstruct": "wm_core.reconstruction.pipeline",
     "ReconstructionError": "wm_core.reconstruction.run",
     "Reconstruction": "wm_core.reconstruction.result",
+    "MeshOptions": "wm_core.reconstruction.mesh",
 }
 
 __all__ = sorted(_LAZY) + ["ConfigError", "parse_config"]

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from .contract import LENS_MODELS, MAX_INPUT_SIZE, MAX_VIEWS, PREPROCESS_MODES, WINDOW_OVERLAP
 from .outdir import OutputFolder
+from .reconstruction.mesh import DEPTH_RANGE, MAX_POINTS, MIN_POINTS, MeshOptions
 from .reconstruction.result import COLMAP_POINTS, DEFAULT_FORMATS, FORMATS
 from .reconstruction.select import FilterOptions
 from .solve.shot import SolveOptions
@@ -135,6 +136,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fixed-focal", action="store_true", help="--refine-cameras: keep the focal length as started")
     p.add_argument("--nodal", action="store_true",
                    help="--refine-cameras: a nodal (tripod) shot: rotations and lens about one optical centre")
+    m = MeshOptions()
+    p.add_argument("--mesh", action="store_true",
+                   help="also write mesh.ply and mesh.glb: the watertight surface of the kept points by screened "
+                        "Poisson, oriented by the predicted normals, trimmed where the points end, vertex-coloured "
+                        "(2 or more views; needs pymeshlab)")
+    p.add_argument("--mesh-depth", type=_number(DEPTH_RANGE[0], high=DEPTH_RANGE[1], whole=True), default=m.depth,
+                   metavar="D", help=f"--mesh: octree depth, the finest cell 1/2^D of the scene (default {m.depth}; "
+                                     "each level up: up to 4x the time and memory)")
+    p.add_argument("--mesh-trim", type=_number(0, high=0.999), default=m.trim, metavar="Q",
+                   help=f"--mesh: remove the vertices below this quantile of Poisson's sampling density, where it "
+                        f"closed the surface without points (default {m.trim}; 0 keeps it watertight)")
+    p.add_argument("--mesh-triangles", type=_number(0, whole=True), default=m.triangles, metavar="N",
+                   help="--mesh: decimate to at most N triangles (default 0: as Poisson makes them)")
+    p.add_argument("--mesh-views", type=_number(0, whole=True), nargs="+", metavar="I",
+                   help="--mesh: only the points of these views (0-based, input order; default: all)")
+    p.add_argument("--mesh-max-points", type=_number(MIN_POINTS, whole=True), default=MAX_POINTS, metavar="N",
+                   help=f"--mesh: above N points, average them per voxel down to N first (default {MAX_POINTS}: "
+                        "bounds the time and memory)")
     p.add_argument("--formats", nargs="*", choices=FORMATS, default=list(DEFAULT_FORMATS), metavar="FORMAT",
                    help=f"files to write besides result.npz/json: {' '.join(FORMATS)} (default: all but "
                         "colmap-text; colmap is the binary COLMAP model, colmap-text adds its .txt files; none "
@@ -231,7 +250,10 @@ def main(argv=None) -> int:
             plan = plan_views(source, fps=args.fps, max_frames=args.max_frames, frames=args.frames)
             checks = dict(model=args.model, mode=args.mode, max_views=args.max_views, device=args.device,
                           dtype=args.dtype, gaussians=not args.no_gaussians, memory_limit_gib=args.memory_limit,
-                          offline=args.offline, refine_cameras=args.refine_cameras, window=args.window)
+                          offline=args.offline, refine_cameras=args.refine_cameras, window=args.window,
+                          mesh=MeshOptions(args.mesh_depth, args.mesh_trim, args.mesh_triangles,
+                                           None if args.mesh_views is None else tuple(args.mesh_views),
+                                           args.mesh_max_points) if args.mesh else None)
             size, checks["mode"] = preflight(plan, target_size=args.size, **checks)
             priors = load_priors(plan, cameras=args.cameras, depth=args.depth_dir, depth_scale=args.depth_scale)
             views = load_views(plan)

@@ -77,13 +77,14 @@ STAGES = {
     "heads": (0.5, 0.8),  # camera and dense heads (fraction = heads done)
     "merging": (0.8, 0.85),  # filters and the Gaussian voxel merge
     "solving": (0.85, 0.9),  # the camera solve (refine_cameras; skipped otherwise)
-    "writing": (0.9, 1.0),  # the result folder
+    "meshing": (0.9, 0.95),  # the Poisson surface (mesh; skipped otherwise)
+    "writing": (0.95, 1.0),  # the result folder
 }
 DONE = "done"
 
 # Scene roles (custom property ROLE on every object the add-on builds for a reconstruction).
 ROLE = "wm_role"
-ROLES = ("root", "points", "gaussians", "view_camera", "shot_camera", "depth")
+ROLES = ("root", "points", "gaussians", "view_camera", "shot_camera", "depth", "mesh")
 
 
 def overall_progress(stage: str, fraction: float) -> float:
@@ -112,7 +113,8 @@ class Request:
     (``--refine-cameras``; ``lens`` and ``solve_window``, None for the CLI's defaults, and ``nodal`` go
     with it only).
     ``window``: at most this many views per forward pass (``--window``: overlapping windows chained
-    into one shot).
+    into one shot). ``mesh``: the Poisson surface too (``--mesh``; ``mesh_depth``, ``mesh_trim``,
+    None for the CLI's defaults, go with it only).
     """
 
     inputs: list
@@ -136,6 +138,9 @@ class Request:
     solve_window: int | None = None
     nodal: bool = False
     window: int | None = None
+    mesh: bool = False
+    mesh_depth: int | None = None
+    mesh_trim: float | None = None
     extra: list = field(default_factory=list)  # further CLI options, as given
 
     def arguments(self) -> list[str]:
@@ -172,4 +177,10 @@ class Request:
             if self.solve_window is not None:
                 args += ["--solve-window", str(self.solve_window)]
             args += ["--nodal"] if self.nodal else []
+        if self.mesh:
+            args.append("--mesh")
+            if self.mesh_depth is not None:
+                args += ["--mesh-depth", str(self.mesh_depth)]
+            if self.mesh_trim is not None:
+                args += ["--mesh-trim", str(self.mesh_trim)]
         return args + list(map(str, self.extra))

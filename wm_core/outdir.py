@@ -26,7 +26,7 @@ from pathlib import Path
 from .contract import RESULT_SCHEMA
 
 RESULT_ENTRIES = frozenset({"result.json", "result.npz", "points.ply", "gaussians.ply", "cameras.json", "colmap",
-                            "depth", "normals"})  # every name output.write_outputs can create
+                            "depth", "normals", "mesh.ply", "mesh.glb"})  # every name output.write_outputs can create
 
 try:
     import fcntl

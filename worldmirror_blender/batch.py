@@ -4,7 +4,8 @@
         (--input DIR_OR_VIDEO | --clip NAME) --out result.blend \\
         [--priors-from-camera NAME | --priors-from-cameras A,B,...] \\
         [--use-poses/--no-use-poses] [--use-lenses/--no-use-lenses] [--model PATH_OR_HUB_ID] \\
-        [--refine-cameras [--lens MODEL] [--solve-window N] [--nodal]] [--export-dir DIR] [--python-exe PYTHON]
+        [--refine-cameras [--lens MODEL] [--solve-window N] [--nodal]] [--mesh] [--export-dir DIR] \\
+        [--python-exe PYTHON]
 
 The frames are --input (a folder of images or a video file) or --clip, a Movie Clip of the opened file
 (its image sequence or movie from the clip's start frame, as the panel's Movie Clip source); exactly one
@@ -17,7 +18,8 @@ is unmistakably one (``owner/name`` that is no local path); anything else is a l
 and --export-dir are checked before the job (a new or empty export folder, outside the input), and
 appear only once everything is written. --refine-cameras solves the cameras and one lens by bundle
 adjustment after the model (frames of one size; the root records the solve); with --clip the clip's
-tracking camera gets the solved lens and distortion, saved with it in --out. The opened .blend and
+tracking camera gets the solved lens and distortion, saved with it in --out. --mesh adds the Poisson
+surface of the points under the root (the panel's Mesh, its depth and trim). The opened .blend and
 the inputs are never written.
 Exit code 0 on success, 1 with one line on stderr otherwise.
 """
@@ -92,6 +94,8 @@ def parse(argv):
     p.add_argument("--nodal", action="store_true", help="--refine-cameras: a nodal (tripod) shot, one optical centre")
     p.add_argument("--solve-window", type=int, default=5, metavar="N",
                    help="--refine-cameras: match each frame with the next N frames (1 to 64)")
+    p.add_argument("--mesh", action="store_true",
+                   help="also build the Poisson surface of the points (2 or more views; pymeshlab in the worker)")
     p.add_argument("--export-dir", type=Path, help="also write gaussians.ply, cameras.json and a COLMAP model here")
     p.add_argument("--python-exe", default="", help="the worker Python (a Python with torch)")
     return p.parse_args(argv)
@@ -219,6 +223,7 @@ def main(argv) -> int:
     s.use_poses, s.use_lenses = args.use_poses, args.use_lenses
     s.refine_cameras, s.solve_lens, s.solve_window = args.refine_cameras, args.lens, args.solve_window
     s.solve_nodal = args.nodal
+    s.import_mesh = args.mesh
     cameras = ""
     if args.priors_from_camera:
         s.camera_priors, cameras = "SCENE_CAMERA", args.priors_from_camera

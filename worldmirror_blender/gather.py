@@ -201,7 +201,9 @@ def reconstruct_request(context, job: Job, out: Path, cameras_json: Path | None)
         lens=settings.solve_lens if settings.refine_cameras else None,
         solve_window=settings.solve_window if settings.refine_cameras else None,
         nodal=settings.refine_cameras and settings.solve_nodal,
-        window=settings.max_views if windowed(settings, len(job.names)) else None)
+        window=settings.max_views if windowed(settings, len(job.names)) else None, mesh=settings.import_mesh,
+        mesh_depth=settings.mesh_depth if settings.import_mesh else None,
+        mesh_trim=settings.mesh_trim if settings.import_mesh else None)
 
 
 def model_input_size(prefs) -> int | None:

@@ -55,7 +55,7 @@ class _Run:
             s = context.scene.worldmirror
             options = scene_build.ImportOptions(
                 points=s.import_points, gaussians=s.import_gaussians, cameras=s.import_cameras,
-                shot_camera=s.import_shot_camera, depth_meshes=s.import_depth_meshes, scale=s.scale,
+                shot_camera=s.import_shot_camera, depth_meshes=s.import_depth_meshes, mesh=s.import_mesh, scale=s.scale,
                 in_scene_frame=self.in_scene_frame, frames=self.job.scene_frames, clip_path=self.job.clip_path)
             selected = scene_model.root_of(context.active_object) if s.replace_selected else None
 

@@ -109,8 +109,13 @@ class WORLDMIRROR_PT_outputs(_Panel, bpy.types.Panel):
     def draw(self, context):
         s = context.scene.worldmirror
         col = self.layout.column(align=True)
-        for prop in ("import_points", "import_gaussians", "import_cameras", "import_shot_camera", "import_depth_meshes"):
+        for prop in ("import_points", "import_gaussians", "import_cameras", "import_shot_camera", "import_depth_meshes",
+                     "import_mesh"):
             col.prop(s, prop)
+        if s.import_mesh:
+            row = self.layout.row(align=True)
+            row.prop(s, "mesh_depth")
+            row.prop(s, "mesh_trim")
         self.layout.prop(s, "scale")
         self.layout.prop(s, "replace_selected")
         self.layout.prop(s, "refine_cameras")

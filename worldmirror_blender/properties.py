@@ -49,6 +49,17 @@ class WorldMirrorSettings(bpy.types.PropertyGroup):
     import_cameras: bpy.props.BoolProperty(name="Cameras", default=True)
     import_shot_camera: bpy.props.BoolProperty(name="Shot camera", default=True)
     import_depth_meshes: bpy.props.BoolProperty(name="Depth meshes", default=False)
+    import_mesh: bpy.props.BoolProperty(
+        name="Mesh", default=False,
+        description="One watertight surface of the points (screened Poisson oriented by the predicted normals, "
+                    "trimmed where the points end, vertex-coloured): slower; needs 2 or more views and pymeshlab "
+                    "in the worker Python")
+    mesh_depth: bpy.props.IntProperty(name="Mesh depth", default=9, min=5, max=12,
+                                      description="Octree depth: the finest cell is 1/2^depth of the scene (each "
+                                                  "level up: up to 4x the time and memory)")
+    mesh_trim: bpy.props.FloatProperty(name="Trim", default=0.1, min=0.0, max=0.999,
+                                       description="Remove the vertices below this quantile of the sampling density, "
+                                                   "where the surface was closed without points (0: watertight)")
     scale: bpy.props.FloatProperty(name="Scale", default=1.0, min=1e-6, description="Scale of results without poses")
     replace_selected: bpy.props.BoolProperty(name="Replace selected", description="Replace the selected reconstruction")
     refine_cameras: bpy.props.BoolProperty(

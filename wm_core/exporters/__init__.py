@@ -1,7 +1,9 @@
 """Exporters (numpy only; no torch, no bpy): files other tools read.
 
-* ``ply``: point clouds (``x y z red green blue confidence nx ny nz``) and 3D Gaussians in the
-  standard 3D Gaussian Splatting layout (write and read).
+* ``ply``: point clouds (``x y z red green blue confidence nx ny nz``), 3D Gaussians in the
+  standard 3D Gaussian Splatting layout (write and read) and vertex-coloured triangle meshes (write
+  and read).
+* ``glb``: a vertex-coloured triangle mesh as binary glTF (y up; through trimesh, imported there only).
 * ``cameras_json``: ``cameras.json`` (schema 1), K and camera-to-world per image (write and read).
 * ``colmap``: a COLMAP sparse model, binary (and text unless ``text=False``), PINHOLE cameras, one
   track element per point, optionally a seeded random subset of the points (``max_points``).
@@ -58,7 +60,9 @@ def checked_array(name, value, shape, dtype=np.float32):
 
 from .cameras_json import CamerasFileError, read_cameras_json, write_cameras_json  # noqa: E402
 from .colmap import write_colmap  # noqa: E402
-from .ply import read_gaussians_ply, write_gaussians_ply, write_points_ply  # noqa: E402
+from .glb import write_mesh_glb  # noqa: E402
+from .ply import (read_gaussians_ply, read_mesh_ply, write_gaussians_ply, write_mesh_ply,  # noqa: E402
+                  write_points_ply)
 
 __all__ = [
     "CamerasFileError",
@@ -66,8 +70,11 @@ __all__ = [
     "checked_array",
     "read_cameras_json",
     "read_gaussians_ply",
+    "read_mesh_ply",
     "write_cameras_json",
     "write_colmap",
     "write_gaussians_ply",
+    "write_mesh_glb",
+    "write_mesh_ply",
     "write_points_ply",
 ]

@@ -1,10 +1,15 @@
-"""PLY point clouds and 3D Gaussians (binary little-endian, packed numpy rows written at once).
+"""PLY point clouds, 3D Gaussians and surface meshes (binary little-endian, packed numpy rows
+written at once).
 
 Gaussian files use the 3D Gaussian Splatting layout that splat viewers read, all float32:
 ``x y z nx ny nz f_dc_0 f_dc_1 f_dc_2 opacity scale_0 scale_1 scale_2 rot_0 rot_1 rot_2 rot_3``
 with normals 0, ``scale_i = log(scale)``, ``opacity = logit(clip(alpha, 1e-6, 1 - 1e-6))``,
 ``rot_0..3`` = the unit quaternion w, x, y, z, and ``f_dc`` the SH degree-0 coefficients
 (colour = 0.5 + 0.28209479177387814 * f_dc).
+
+Mesh files (``write_mesh_ply`` / ``read_mesh_ply``): vertex ``x y z`` float, ``red green blue``
+uchar (sRGB); face ``vertex_indices`` as a uchar count (always 3) and int indices, counter-clockwise
+seen from outside (the side the surface normals point to), as MeshLab, Blender and CloudCompare read.
 """
 
 from pathlib import Path
@@ -32,17 +37,26 @@ _POINT = np.dtype([("xyz", "<f4", (3,)), ("rgb", "u1", (3,)), ("confidence", "<f
 _POINT_PROPS = ([("float", k) for k in "xyz"] + [("uchar", k) for k in ("red", "green", "blue")]
                 + [("float", k) for k in ("confidence", "nx", "ny", "nz")])
 _GAUSSIAN_ROW = ["x", "y", "z", "nx", "ny", "nz", *_GAUSSIAN_PROPS[3:]]  # all float32
+_MESH_VERTEX = np.dtype([("xyz", "<f4", (3,)), ("rgb", "u1", (3,))])
+_MESH_VERTEX_PROPS = [("float", k) for k in "xyz"] + [("uchar", k) for k in ("red", "green", "blue")]
+_MESH_FACE = np.dtype([("count", "u1"), ("vertices", "<i4", (3,))])
+_MESH_FACE_HEADER = ["element face {}", "property list uchar int vertex_indices"]
 
 
-def _write_vertex_ply(path, props, rows):
+def _write_vertex_ply(path, props, rows, faces=None):
     """Write ``rows`` (a C-contiguous array, one packed little-endian vertex per row) as the
-    vertex element of a binary PLY whose properties are ``props`` [(PLY type, name)], in order."""
+    vertex element of a binary PLY whose properties are ``props`` [(PLY type, name)], in order;
+    ``faces`` (packed ``_MESH_FACE`` rows) add the face element after it."""
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(rows)}"]
     header += [f"property {kind} {name}" for kind, name in props]
+    if faces is not None:
+        header += [_MESH_FACE_HEADER[0].format(len(faces)), _MESH_FACE_HEADER[1]]
     header.append("end_header\n")
     with atomic_open(path) as f:
         f.write("\n".join(header).encode("ascii"))
         f.write(rows)  # the array's buffer, no copy
+        if faces is not None:
+            f.write(faces)
 
 
 def write_points_ply(path, xyz, rgb, confidence, normals):
@@ -174,3 +188,51 @@ def read_gaussians_ply(path):
         "opacities": (0.5 + 0.5 * np.tanh(0.5 * v["opacity"])).astype(np.float32),  # sigmoid
         "sh_dc": cols("f_dc_", 3).astype(np.float32),
     }
+
+
+def write_mesh_ply(path, vertices, faces, colors):
+    """A triangle mesh (module docstring): vertices [V, 3], faces [F, 3] vertex indices (0 <= i < V),
+    colors [V, 3] uint8 sRGB."""
+    vertices = checked_array("vertices", vertices, (None, 3))
+    n = len(vertices)
+    faces = checked_array("faces", faces, (None, 3), np.int32)
+    if len(faces) and (faces.min() < 0 or faces.max() >= n):
+        raise ValueError(f"faces: vertex indices must lie in [0, {n}), got {faces.min()}..{faces.max()}")
+    rows = np.empty(n, _MESH_VERTEX)
+    rows["xyz"] = vertices
+    rows["rgb"] = checked_array("colors", colors, (n, 3), np.uint8)
+    face_rows = np.empty(len(faces), _MESH_FACE)
+    face_rows["count"] = 3
+    face_rows["vertices"] = faces
+    _write_vertex_ply(path, _MESH_VERTEX_PROPS, rows, face_rows)
+
+
+def read_mesh_ply(path):
+    """A mesh written by :func:`write_mesh_ply` -> (vertices float32 [V, 3], faces int32 [F, 3], colors
+    uint8 [V, 3]); ValueError naming the file for any other layout, truncated data, non-finite
+    vertices or face indices out of range."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            fmt, elements = _read_header(f)
+            layout = [(name, [p for p, _ in props]) for name, _, props in elements]
+            want = [("vertex", [k for _, k in _MESH_VERTEX_PROPS]), ("face", ["vertex_indices"])]
+            if fmt != "binary_little_endian" or layout != want:
+                raise ValueError("not a WorldMirror mesh (binary x y z red green blue vertices, triangle faces)")
+            (_, n, _), (_, m, _) = elements
+            data = f.read()
+        if len(data) != n * _MESH_VERTEX.itemsize + m * _MESH_FACE.itemsize:
+            raise ValueError(f"truncated or padded: {n} vertices and {m} faces expected")
+        rows = np.frombuffer(data, _MESH_VERTEX, count=n)
+        face_rows = np.frombuffer(data, _MESH_FACE, count=m, offset=n * _MESH_VERTEX.itemsize)
+        faces = face_rows["vertices"].astype(np.int32)
+        if (face_rows["count"] != 3).any():
+            raise ValueError("faces must be triangles")
+        if m and (faces.min() < 0 or faces.max() >= n):
+            raise ValueError(f"face vertex indices must lie in [0, {n})")
+        vertices = rows["xyz"].astype(np.float32)
+        if not np.isfinite(vertices).all():
+            raise ValueError("vertices have NaN or Inf")
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from e
+    return vertices, faces, rows["rgb"].copy()

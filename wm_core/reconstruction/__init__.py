@@ -9,7 +9,9 @@ frame out, one module per step (``reconstruct`` in ``pipeline.py`` runs them in 
    prior's median ratio as scale (only depth), or the first predicted camera as the origin;
 4. ``select``: the per-pixel filters, then the voxel merge of the kept Gaussians;
 5. ``result``: the :class:`Reconstruction` (numpy), its result folder (``result.npz`` +
-   ``result.json``, read back with the layout check or :class:`ResultError`) and every export.
+   ``result.json``, read back with the layout check or :class:`ResultError`) and every export;
+6. ``mesh`` (with ``reconstruct(mesh=MeshOptions(...))``): the screened Poisson surface of the kept
+   points, oriented by the predicted normals, density-trimmed, vertex-coloured (``mesh.ply``).
 
 Importing the package loads neither torch nor OpenCV (the Blender add-on reads results through
 it): only the result's names are here; ``wm_core.reconstruct`` is the front door to the pipeline.

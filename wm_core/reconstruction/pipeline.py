@@ -16,6 +16,7 @@ from ..preprocess import depth_to_original, inside_image
 from ..solve.bundle import SolveError
 from ..solve.shot import SolveOptions, solve_report, solve_shot
 from .frame import fit_frame, output_cameras
+from .mesh import MeshOptions, reconstruction_mesh
 from .prepare import ModelInputs, prepare
 from .result import Reconstruction
 from .run import (DEFAULT_MAX_VIEWS, Prediction, ReconstructionError, device_and_precision, get_model, preflight,
@@ -32,7 +33,7 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
                 pose_output: str = "aligned", intrinsics_output: str = "prior", gaussians: bool = True,
                 memory_limit_gib: float | None = None, offline: bool = False, window: int | None = None,
                 window_overlap: int = WINDOW_OVERLAP, refine_cameras: bool = False, solve_options: SolveOptions | None = None,
-                progress=None) -> Reconstruction:
+                mesh: MeshOptions | None = None, progress=None) -> Reconstruction:
     """Reconstruct a scene (see the package docstring).
 
     ``inputs``: folder, image paths, a video, arrays, or what ``inputs.plan_views`` / ``load_views``
@@ -63,7 +64,10 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     cameras and K become the solve's, points and depth stay the network's; ``info["solve"]`` holds
     the lens, its distortion and the per-frame errors (a solve that fails keeps the feed-forward
     cameras, with the reason there and in ``info["notes"]``).
-    ``progress(stage, fraction)`` reports "loading", "encoding", "heads", "merging", "solving".
+    ``mesh``: also make the watertight surface of the kept points, screened Poisson oriented by the
+    predicted normals, density-trimmed, vertex-coloured (``mesh.py``: octree depth, trim quantile, a
+    triangle budget, which views; 2 or more views) -> ``Reconstruction.mesh``, ``info["mesh"]``.
+    ``progress(stage, fraction)`` reports "loading", "encoding", "heads", "merging", "solving", "meshing".
     """
     solve_options = solve_options or SolveOptions()  # unknown options first, before the inputs
     if pose_output not in ("aligned", "prior") or intrinsics_output not in ("prior", "predicted"):
@@ -76,7 +80,8 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     report("loading", 0.0)
     plan = inputs if isinstance(inputs, (Views, ViewPlan)) else plan_views(inputs, fps=fps, max_frames=max_frames)
     checks = dict(model=model, mode=mode, max_views=max_views, device=device, dtype=dtype, gaussians=gaussians,
-                  memory_limit_gib=memory_limit_gib, offline=offline, refine_cameras=refine_cameras, window=window)
+                  memory_limit_gib=memory_limit_gib, offline=offline, refine_cameras=refine_cameras, window=window,
+                  mesh=mesh)
     target_size, mode = preflight(plan, target_size=target_size, **checks)
     priors = load_priors(plan, poses=poses if use_poses else None, intrinsics=intrinsics if use_intrinsics else None,
                          depth=depth if use_depth else None, cameras=cameras, depth_scale=depth_scale)
@@ -130,7 +135,10 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
         info["solve"] = solve
     if windows is not None:
         info["windows"] = windows
-    return _result(views, model_inputs, pred, sim, c2w, K, mask, merged, info)
+    recon = _result(views, model_inputs, pred, sim, c2w, K, mask, merged, info)
+    if mesh is not None:
+        recon.mesh, info["mesh"] = reconstruction_mesh(recon, mesh, report)
+    return recon
 
 
 def _refine_cameras(views: Views, model_inputs: ModelInputs, depth: np.ndarray, c2w: np.ndarray, K: np.ndarray,

@@ -26,6 +26,10 @@ Result folder (``formats`` picks the optional parts; ``result.npz``/``result.jso
 | ``colmap/sparse/0/*.txt`` | ``colmap-text`` only (not a default): the same model as COLMAP text files |
 | ``depth/<stem>.npy``, ``depth/<stem>.png`` | z-depth float32, and 16-bit PNG (metres per unit in result.json) |
 | ``normals/<stem>.png`` | camera-frame normals as (n + 1) / 2 * 255 |
+| ``mesh.ply``, ``mesh.glb`` | with a mesh (``reconstruct(mesh=...)``, ``--mesh``): the Poisson surface, vertex-coloured (``mesh.py``); the glb in glTF's y-up axes |
+
+The mesh is optional: a folder without ``mesh.ply`` (every folder written before it existed) loads
+with ``mesh`` None; ``result.json`` ``mesh`` holds how it was made.
 """
 
 from __future__ import annotations
@@ -38,7 +42,8 @@ from pathlib import Path
 import numpy as np
 
 from ..contract import RESULT_SCHEMA
-from ..exporters import write_cameras_json, write_colmap, write_gaussians_ply, write_points_ply
+from ..exporters import (read_mesh_ply, write_cameras_json, write_colmap, write_gaussians_ply, write_mesh_glb,
+                         write_mesh_ply, write_points_ply)
 from ..formats import colmap_image_names, output_stems
 from ..geometry import SH_C0
 
@@ -73,6 +78,17 @@ class ResultError(ValueError):
 
 
 @dataclass
+class SurfaceMesh:
+    """A vertex-coloured triangle mesh in the result frame and units: ``vertices`` [V, 3] float32,
+    ``faces`` [F, 3] int32 vertex indices, counter-clockwise seen from outside (the side the
+    surface normals point to), ``colors`` [V, 3] uint8 sRGB."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray
+
+
+@dataclass
 class Reconstruction:
     """Everything a reconstruction produced (see the module docstring for conventions).
 
@@ -85,7 +101,7 @@ class Reconstruction:
     (pixels kept by the filters: applied to points, meshes and Gaussians). Gaussians (N):
     ``gaussian_means`` [N, 3], ``gaussian_scales`` [N, 3], ``gaussian_quats`` [N, 4] (w, x, y, z),
     ``gaussian_opacities`` [N], ``gaussian_sh_dc`` [N, 3]. ``info``: frame, priors used, alignment,
-    options.
+    options. ``mesh``: the Poisson surface (:class:`SurfaceMesh`, ``mesh.ply`` of the folder) or None.
     """
 
     names: list
@@ -110,6 +126,7 @@ class Reconstruction:
     gaussian_opacities: np.ndarray
     gaussian_sh_dc: np.ndarray
     info: dict = field(default_factory=dict)
+    mesh: SurfaceMesh | None = None
 
     @property
     def processed_size(self) -> tuple:
@@ -139,7 +156,7 @@ class Reconstruction:
     def save(self, directory: Path, extra_files: dict | None = None) -> None:
         """Write ``result.npz`` and ``result.json`` into ``directory`` (which must exist)."""
         directory = Path(directory)
-        arrays = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("names", "info")}
+        arrays = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("names", "info", "mesh")}
         np.savez(directory / "result.npz", **arrays)
         meta = {
             "schema": RESULT_SCHEMA,
@@ -156,7 +173,8 @@ class Reconstruction:
     @classmethod
     def load(cls, directory: Path) -> "Reconstruction":
         """Read a result folder written by :meth:`save` (numpy only), every array checked against
-        ``LAYOUT``; ResultError naming the file otherwise (a tampered or truncated folder)."""
+        ``LAYOUT``, and its mesh when ``result.json`` lists one; ResultError naming the file otherwise
+        (a tampered or truncated folder)."""
         directory = Path(directory)
         try:
             meta = json.loads((directory / "result.json").read_text())
@@ -168,6 +186,8 @@ class Reconstruction:
             info = {k: v for k, v in meta.items() if k not in ("schema", "conventions", "names", "processed_size",
                                                               "num_gaussians", "num_points")}
             recon = cls(names=meta["names"], info=info, **arrays)
+            if isinstance(meta.get("files"), dict) and "mesh" in meta["files"]:
+                recon.mesh = SurfaceMesh(*read_mesh_ply(directory / "mesh.ply"))
         except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as e:
             raise ResultError(f"{directory}: not a readable WorldMirror result ({type(e).__name__}: {e})") from e
         recon._check(directory)
@@ -213,6 +233,7 @@ def write_outputs(recon: Reconstruction, directory: Path, formats=DEFAULT_FORMAT
     ``colmap-text`` writes the COLMAP model with its text files too (it implies ``colmap``).
     ``colmap_points``: at most this many points in the COLMAP model, a seeded uniformly random subset
     (0 = all; point3D_id = row in points.ply + 1 either way); points.ply keeps every point.
+    A reconstruction with a mesh writes ``mesh.ply`` and ``mesh.glb`` whatever ``formats`` say.
     """
     import cv2  # OpenCV only here: reading a result (the add-on) needs numpy alone
 
@@ -268,5 +289,10 @@ def write_outputs(recon: Reconstruction, directory: Path, formats=DEFAULT_FORMAT
         for stem, n in zip(stems, recon.normals_cam):
             write_normals_png(directory / "normals" / f"{stem}.png", n)
             files["normals"].append(f"normals/{stem}.png")
+    if recon.mesh is not None:
+        mesh = recon.mesh
+        write_mesh_ply(directory / "mesh.ply", mesh.vertices, mesh.faces, mesh.colors)
+        write_mesh_glb(directory / "mesh.glb", mesh.vertices, mesh.faces, mesh.colors)
+        files["mesh"], files["mesh_glb"] = "mesh.ply", "mesh.glb"
     recon.save(directory, extra_files=files)
     return files

@@ -70,9 +70,10 @@ def device_and_precision(device: str, dtype: str) -> tuple[torch.device, str]:
 def preflight(views, *, model=None, target_size: int | None = None, mode: str | None = None,
               max_views: int = DEFAULT_MAX_VIEWS, device: str = "cpu", dtype: str = "fp32", gaussians: bool = True,
               memory_limit_gib: float | None = None, offline: bool = False,
-              refine_cameras: bool = False, window: int | None = None) -> tuple[int, str]:
+              refine_cameras: bool = False, window: int | None = None, mesh=None) -> tuple[int, str]:
     """Every check that needs no decoded pixel and no loaded weight, before either: the view count, the
-    model folder and its configuration, the input size, one frame size for ``refine_cameras``, and the
+    model folder and its configuration, the input size, one frame size for ``refine_cameras``, the
+    ``mesh`` options (``mesh.MeshOptions.check``: 2 or more views, the library), and the
     memory the whole run needs (weights,
     decoded images and activations) against what is free. ``views``: a :class:`ViewPlan` (headers
     only) or decoded :class:`Views`. Returns the input size and the preprocessing mode the run will
@@ -94,6 +95,8 @@ def preflight(views, *, model=None, target_size: int | None = None, mode: str | 
     if refine_cameras and (S < 2 or len(set(views.sizes)) != 1):
         raise ReconstructionError(f"refine_cameras needs 2 or more frames of one size (one lens), got {S} frame(s) "
                                   f"of sizes {sorted(set(views.sizes))}")
+    if mesh is not None:
+        mesh.check(S)
     torch_device, precision = device_and_precision(device, dtype)
     weights = 0
     if isinstance(model, torch.nn.Module):

@@ -19,7 +19,7 @@ upgraded add-on whose groups change builds new ones instead of reusing old, inco
   (default 1: the splats as they are). The output stays a Gaussian-splat point cloud, which the
   render engines draw as their own.
 * Materials (emission, i.e. unlit: the colours already are the captured radiance):
-  "WorldMirror Point Colour v1" (``wm_color``), "WorldMirror Gaussian v1" (INSTANCER ``wm_color``,
+  "WorldMirror Point Colour v1" (``wm_color``; the points and the Poisson mesh), "WorldMirror Gaussian v1" (INSTANCER ``wm_color``,
   alpha = INSTANCER ``wm_opacity`` on front faces, transparent back faces so one splat is seen
   once; BLENDED in EEVEE), and ``image_material(path)`` "WorldMirror Image <image> v1" (Image
   Texture on the "UVMap" UV map).
@@ -259,7 +259,7 @@ def _emission_material(name):
 
 
 def point_material():
-    """"WorldMirror Point Colour": emission coloured by the ``wm_color`` attribute."""
+    """"WorldMirror Point Colour": emission coloured by the ``wm_color`` attribute (points and the mesh)."""
     material = bpy.data.materials.get(POINT_MATERIAL)
     if material is None:
         material, b, emission, _ = _emission_material(POINT_MATERIAL)

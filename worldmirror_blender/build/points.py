@@ -38,6 +38,11 @@ def linear_rgba(rgb):
     return out
 
 
+def srgb_u8_to_linear_rgba(rgb_u8):
+    """[N, 3] uint8 sRGB -> [N, 4] float32 linear RGBA, alpha 1 (what ``wm_color`` holds)."""
+    return linear_rgba(_SRGB_U8_TO_LINEAR[rgb_u8])
+
+
 def new_mesh(name, positions):
     """A new mesh datablock with ``len(positions)`` vertices at ``positions`` [N, 3]."""
     mesh = bpy.data.meshes.new(name)
@@ -103,7 +108,7 @@ def create_point_cloud(name, xyz, rgb_u8, confidence, normals, view_index, colle
     normals = core.exporters.checked_array("normals", normals, (n, 3))
     view_index = core.exporters.checked_array("view_index", view_index, (n,), np.int32)
     mesh = new_mesh(name, xyz)
-    add_attribute(mesh, "wm_color", "FLOAT_COLOR", "POINT", linear_rgba(_SRGB_U8_TO_LINEAR[rgb_u8]))
+    add_attribute(mesh, "wm_color", "FLOAT_COLOR", "POINT", srgb_u8_to_linear_rgba(rgb_u8))
     add_attribute(mesh, "wm_confidence", "FLOAT", "POINT", confidence)
     add_attribute(mesh, "wm_normal", "FLOAT_VECTOR", "POINT", normals)
     add_attribute(mesh, "wm_view", "INT", "POINT", view_index)

@@ -2,7 +2,8 @@
 
 Layout: a collection "WorldMirror <name>" holding a root empty "<name>" that parents everything:
 the point cloud, the Gaussians, a "Cameras" child collection (one camera per view, plus an animated
-shot camera for sequences) and a "Depth" child collection (one mesh per view). Objects carry the
+shot camera for sequences), a "Depth" child collection (one mesh per view) and, when the result has
+one, the Poisson surface "<name> Mesh" (``mesh.ply``, build/surface_mesh.py). Objects carry the
 result's own frame; the root maps it into the scene:
 
 * frame "prior" with priors taken from Blender cameras: the result already is in the scene's world
@@ -11,7 +12,7 @@ result's own frame; the root maps it into the scene:
   into Blender's (x, y, z) -> (x, z, −y): upright, Z up, looking along +Y, times a user scale.
 
 Every object has its role (``contract.ROLE``: "root", "points", "gaussians", "view_camera",
-"shot_camera", "depth"); the root also holds the result's metadata as JSON (``ROOT_TAG``; with the
+"shot_camera", "depth", "mesh"); the root also holds the result's metadata as JSON (``ROOT_TAG``; with the
 camera solve its ``solve`` section, or its error). The root
 and every object and collection made for it carry the same ``RECONSTRUCTION_ID``, so a
 reconstruction's parts are found however the user renames or moves them (scene_model.py). A result folder that does
@@ -37,6 +38,7 @@ from .cameras import create_shot_camera, create_view_camera
 from .depth_meshes import create_depth_mesh
 from .gaussians import create_gaussians
 from .points import create_point_cloud, new_object
+from .surface_mesh import create_surface_mesh
 
 OPENCV_TO_BLENDER_WORLD = np.array([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]])
 ROOT_TAG = "wm_reconstruction"  # the root's metadata (JSON)
@@ -52,6 +54,7 @@ class ImportOptions:
     cameras: bool = True
     shot_camera: bool = True
     depth_meshes: bool = True
+    mesh: bool = True  # the result's Poisson surface, when it has one
     scale: float = 1.0
     in_scene_frame: bool = False  # poses came from this scene's cameras: the result is in its world
     frames: list | None = None  # scene frame per view, for the shot camera of a sequence
@@ -149,4 +152,8 @@ def _build(context, recon, name: str, options: ImportOptions):
                                          recon.normals_world[i], recon.points_conf[i], _source_image(sources[i]), depth,
                                          image_transform=(*recon.transforms[i], w, h))
                 _parent(mesh, root)
+        if options.mesh and recon.mesh is not None:
+            surface = recon.mesh
+            _parent(create_surface_mesh(f"{name} Mesh", surface.vertices, surface.faces, surface.colors, collection),
+                    root)
     return root
