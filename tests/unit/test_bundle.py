@@ -39,13 +39,8 @@ def project(points, c2w):
     return F * xy + [W / 2, H / 2], cam[:, 2]
 
 
-@pytest.fixture(scope="module")
-def shot():
-    """16 frames orbiting 80 degrees around 600 points, observations with 0.3 px noise."""
-    rng = np.random.default_rng(0)
-    angles = np.radians(np.linspace(-40, 40, 16))
-    c2w = np.array([look_at(np.array([6 * np.sin(a), -0.5 + 0.3 * np.cos(3 * a), -6 * np.cos(a)])) for a in angles])
-    points = rng.uniform(-2, 2, (600, 3))
+def observe(points, c2w, rng) -> Tracks:
+    """Each point seen in every frame it projects into, with NOISE_PX of noise."""
     frame, track, xy = [], [], []
     for i, pose in enumerate(c2w):
         p, z = project(points, pose)
@@ -53,12 +48,22 @@ def shot():
         frame += [i] * len(seen)
         track += list(seen)
         xy.append(p[seen] + rng.normal(0, NOISE_PX, (len(seen), 2)))
+    return Tracks(np.array(frame), np.array(track), np.concatenate(xy))
+
+
+@pytest.fixture(scope="module")
+def shot():
+    """16 frames orbiting 80 degrees around 600 points, observations with 0.3 px noise."""
+    rng = np.random.default_rng(0)
+    angles = np.radians(np.linspace(-40, 40, 16))
+    c2w = np.array([look_at(np.array([6 * np.sin(a), -0.5 + 0.3 * np.cos(3 * a), -6 * np.cos(a)])) for a in angles])
+    tracks = observe(rng.uniform(-2, 2, (600, 3)), c2w, rng)
     start = c2w.copy()
     for i in range(len(c2w)):  # off by 3 degrees and 0.2 units (the orbit radius is 6)
         start[i, :3, :3] = rotation(rng.normal(size=3), 3.0) @ c2w[i, :3, :3]
         start[i, :3, 3] += rng.normal(0, 0.2, 3)
     K = np.tile(np.array([[F * 1.08, 0, W / 2], [0, F * 1.08, H / 2], [0, 0, 1]]), (len(c2w), 1, 1))  # 8 % off
-    return Tracks(np.array(frame), np.array(track), np.concatenate(xy)), c2w, start, K
+    return tracks, c2w, start, K
 
 
 def rotation_errors(solved, truth):
@@ -154,19 +159,13 @@ def pan():
         c2w[i, :3, 3] = centre
     directions = rng.normal(size=(800, 3)) * [0.6, 0.25, 0.0] + [0, 0, 1]
     points = centre + directions / np.linalg.norm(directions, axis=1, keepdims=True) * rng.uniform(3, 20, (800, 1))
-    frame, track, xy = [], [], []
-    for i, pose in enumerate(c2w):
-        p, z = project(points, pose)
-        seen = np.flatnonzero((z > 0) & (p[:, 0] > 0) & (p[:, 0] < W) & (p[:, 1] > 0) & (p[:, 1] < H))
-        frame += [i] * len(seen)
-        track += list(seen)
-        xy.append(p[seen] + rng.normal(0, NOISE_PX, (len(seen), 2)))
+    tracks = observe(points, c2w, rng)
     start = c2w.copy()
     for i in range(len(c2w)):
         start[i, :3, :3] = rotation(rng.normal(size=3), 3.0) @ c2w[i, :3, :3]
         start[i, :3, 3] += rng.normal(0, 0.2, 3)
     K = np.tile(np.array([[F * 1.08, 0, W / 2], [0, F * 1.08, H / 2], [0, 0, 1]]), (len(c2w), 1, 1))
-    return Tracks(np.array(frame), np.array(track), np.concatenate(xy)), c2w, start, K
+    return tracks, c2w, start, K
 
 
 def test_a_nodal_solve_keeps_one_optical_centre_and_finds_rotations_and_lens(pan):

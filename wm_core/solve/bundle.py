@@ -295,18 +295,24 @@ def _relocalize(rec, members: dict, point_of: dict, fixed: np.ndarray, threshold
     return moved
 
 
+def _unplaced(rec, members: dict, point_of: dict):
+    """(track id, its observations [(frame, point2D index)] not yet on a point) of every track
+    without a 3D point that keeps ``MIN_TRACK_LENGTH`` such observations."""
+    for t, obs in members.items():
+        if t in point_of and rec.exists_point3D(point_of[t]):
+            continue
+        obs = [(f, k) for f, k in obs if not rec.images[f + 1].points2D[k].has_point3D()]
+        if len(obs) >= MIN_TRACK_LENGTH:
+            yield t, obs
+
+
 def _triangulate(rec, members: dict, point_of: dict, options) -> None:
     """Triangulate every track without a 3D point from the current cameras (robustly: LO-RANSAC on
     the rays); its inlier observations become the point's track."""
     import pycolmap
 
     camera = rec.cameras[1]
-    for t, obs in members.items():
-        if t in point_of and rec.exists_point3D(point_of[t]):
-            continue
-        obs = [(f, k) for f, k in obs if not rec.images[f + 1].points2D[k].has_point3D()]
-        if len(obs) < MIN_TRACK_LENGTH:
-            continue
+    for t, obs in _unplaced(rec, members, point_of):
         points = np.array([rec.images[f + 1].points2D[k].xy for f, k in obs])
         poses = [rec.images[f + 1].cam_from_world() for f, _ in obs]
         found = pycolmap.estimate_triangulation(points, poses, [camera] * len(obs), options)
@@ -327,12 +333,7 @@ def _place_on_rays(rec, members: dict, point_of: dict, centre: np.ndarray, depth
     import pycolmap
 
     camera = rec.cameras[1]
-    for t, obs in members.items():
-        if t in point_of and rec.exists_point3D(point_of[t]):
-            continue
-        obs = [(f, k) for f, k in obs if not rec.images[f + 1].points2D[k].has_point3D()]
-        if len(obs) < MIN_TRACK_LENGTH:
-            continue
+    for t, obs in _unplaced(rec, members, point_of):
         rays = []
         for f, k in obs:
             xy = camera.cam_from_img(rec.images[f + 1].points2D[k].xy)
