@@ -48,6 +48,20 @@ def test_similarity_fit_recovers_the_prior_frame(name):
     assert sim.rotation_residual_deg < 1e-4 and sim.centre_residual < 1e-6
 
 
+def test_a_given_scale_survives_centres_that_barely_move_against_their_noise():
+    """Windows of a slow shot share frames whose centres move less than their noise: the
+    least-squares scale of those centres falls towards 0, a scale measured otherwise (the windows'
+    depths) is kept and the rotation and centres still land."""
+    prior = cameras(np.outer(np.linspace(0, 0.01, 8), [1.0, 0.2, 0.3]))  # 1 cm of a walk
+    predicted = INVERSE.cameras(prior)
+    predicted[:, :3, 3] += np.random.default_rng(3).normal(0, 0.01 / KNOWN.scale, (8, 3))  # noise as large as the motion
+    assert fit_similarity(predicted, prior).scale < 0.5 * KNOWN.scale
+    sim = fit_similarity(predicted, prior, scale=KNOWN.scale)
+    assert sim.scale == KNOWN.scale and sim.method == "rotations, given scale"
+    np.testing.assert_allclose(sim.R, KNOWN.R, atol=1e-9)
+    np.testing.assert_allclose(sim.cameras(predicted)[:, :3, 3].mean(axis=0), prior[:, :3, 3].mean(axis=0), atol=1e-9)
+
+
 @pytest.mark.parametrize("name,prior", [
     ("one view", cameras(np.array([[1.0, 2.0, 3.0]]))),
     ("nodal pan", cameras(np.tile([[0.5, 1.5, -2.0]], (5, 1)))),
