@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from plane_shot import K, homography, plane_shot, rotation_y
-from wm_core.solve.tracks import build_tracks
+from wm_core.solve.tracks import build_tracks, overlapping_pairs
 
 @pytest.fixture(scope="module")
 def shot():
@@ -57,6 +57,20 @@ def test_the_predicted_geometry_guides_the_matches(shot, plain):
     wrong = build_tracks(images, window=3, c2w=wrong_c2w, K=Ks, depth=depth, guide_px=5.0, max_features=1500)
     assert len(right.frame) > 0.9 * len(plain.frame)
     assert len(wrong.frame) < 0.1 * len(plain.frame)
+
+
+def test_frames_further_apart_are_paired_where_the_predicted_views_overlap():
+    """Window 1, offsets 2, 4 and 8 windows: the nine frames look the same way except the last,
+    turned 90 degrees, so every further pair is made but those with the last frame."""
+    W, H = 480, 270
+    grid = np.stack(np.meshgrid(np.linspace(10, W - 10, 12), np.linspace(10, H - 10, 8)), -1).reshape(-1, 2)
+    features = [(grid, None)] * 9
+    c2w = np.tile(np.eye(4), (9, 1, 1))
+    c2w[:, :3, 3] = np.outer(np.arange(9), [0.05, 0, 0])
+    c2w[8, :3, :3] = rotation_y(90)
+    depth = np.full((9, H, W), 5.0, np.float32)
+    pairs = overlapping_pairs(features, 1, c2w, np.stack([K] * 9), depth, (W, H))
+    assert pairs == [(a, a + m) for a in range(8) for m in (2, 4) if a + m < 8]
 
 
 def test_frames_of_different_sizes_are_refused(shot):

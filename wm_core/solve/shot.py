@@ -19,7 +19,7 @@ import numpy as np
 from ..contract import LENS_MODELS
 from ..geometry import distort_radial
 from .bundle import CameraSolve, SolveError, bundle_adjust
-from .tracks import align_tracks, chain_tracks, detect, match_pairs
+from .tracks import align_tracks, chain_tracks, detect, match_pairs, overlapping_pairs
 
 FIRST_GUIDE = 0.05  # of the image diagonal: feed-forward cameras are off by degrees
 GUIDES_PX = (16.0, 4.0)  # epipolar tolerance of the matches after each solve
@@ -64,7 +64,8 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
     H, W = np.shape(images[0])[:2]
     features = detect(images, max_features)
     guide = FIRST_GUIDE * float(np.hypot(W, H))
-    tracks = align_tracks(images, chain_tracks(features, match_pairs(features, window, c2w, K, depth, guide)))
+    far = overlapping_pairs(features, window, c2w, K, depth, (W, H))
+    tracks = align_tracks(images, chain_tracks(features, match_pairs(features, window, c2w, K, depth, guide, far)))
 
     positive = depth[np.isfinite(depth) & (depth > 0)]
     scene_depth = float(np.median(positive)) if positive.size else 1.0
@@ -79,7 +80,7 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
     for i, tolerance in enumerate(GUIDES_PX):
         solved_K = np.repeat(solve.lens.K[None], len(c2w), axis=0)
         tracks = align_tracks(images, chain_tracks(features, match_pairs(
-            features, window, solve.c2w, solved_K, guide_depth, tolerance + _distortion_px(solve, W, H))))
+            features, window, solve.c2w, solved_K, guide_depth, tolerance + _distortion_px(solve, W, H), far)))
         solve = bundle_adjust(tracks, solve.c2w, solved_K, (W, H), lens=lens, fixed_poses=fixed_poses,
                               fixed_intrinsics=fixed_intrinsics, refine_distortion=i == len(GUIDES_PX) - 1,
                               nodal=nodal, depth=scene_depth)

@@ -1,7 +1,9 @@
 """Feature tracks across a shot's frames (OpenCV SIFT), verified geometrically and guided by the
 predicted geometry, for :func:`wm_core.solve.bundle.bundle_adjust`.
 
-Pairs: each frame with the next ``window`` frames. A match is a mutual nearest neighbour that passes
+Pairs: each frame with the next ``window`` frames, and with the frames ``KEY_OFFSETS`` windows on
+where the predicted geometry says they overlap (``overlapping_pairs``: a long shot's frames tied
+across more than their neighbours, or it drifts). A match is a mutual nearest neighbour that passes
 Lowe's ratio test, an inlier of a RANSAC fundamental matrix, and, when predicted cameras and depth
 are given, lands within ``guide_px`` of where the predicted geometry moves its keypoint (lifted
 with the predicted depth, carried into the other frame by the predicted cameras); with cameras and
@@ -32,6 +34,8 @@ RANSAC_PX = 2.0  # fundamental-matrix inlier distance
 LK_WINDOW = 21  # px, the patch aligned by Lucas-Kanade
 LK_BACK_PX = 0.1  # forward-backward agreement an aligned observation must reach
 LK_MAX_SHIFT_PX = 3.0  # how far alignment may move a SIFT position
+KEY_OFFSETS = (2, 4, 8)  # in windows: the further frames each frame is matched with where they overlap
+KEY_OVERLAP = 0.5  # share of a frame's keypoints the predicted geometry must carry into the other frame
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
@@ -94,30 +98,48 @@ def epipolar_distances(xa: np.ndarray, xb: np.ndarray, K_a: np.ndarray, c2w_a: n
                                                                                1e-12)
 
 
-def match_pairs(features, window: int = 5, c2w=None, K=None, depth=None, guide_px: float | None = None) -> dict:
-    """{(a, b): [M, 2] keypoint index pairs} for each frame a and the next ``window`` frames b (see
-    the module docstring); the guide applies when ``c2w``, ``K`` and ``guide_px`` are given (by the
-    depth where ``depth`` is given, else by the epipolar lines)."""
-    guided = guide_px is not None and c2w is not None and K is not None
-    matches = {}
+def overlapping_pairs(features, window: int, c2w, K, depth, size: tuple[int, int]) -> list[tuple[int, int]]:
+    """The pairs (a, a + m * window), m in ``KEY_OFFSETS``, whose views overlap under the predicted
+    geometry: ``KEY_OVERLAP`` of a's keypoints land inside b's image of ``size`` (W, H)."""
+    W, H = size
+    pairs = []
     for a in range(len(features)):
-        for b in range(a + 1, min(len(features), a + 1 + window)):
-            (xa, da), (xb, db) = features[a], features[b]
-            pairs = _mutual_ratio_matches(da, db)
-            if len(pairs) >= 8:
-                _, inlier = cv2.findFundamentalMat(xa[pairs[:, 0]], xb[pairs[:, 1]], cv2.FM_RANSAC, RANSAC_PX, 0.999)
-                pairs = pairs[inlier.ravel().astype(bool)] if inlier is not None else pairs[:0]
-            else:
-                pairs = pairs[:0]
-            if guided and len(pairs) and depth is not None:
-                moved = predicted_positions(xa[pairs[:, 0]], depth[a], K[a], c2w[a], K[b], c2w[b])
-                with np.errstate(invalid="ignore"):
-                    pairs = pairs[np.linalg.norm(moved - xb[pairs[:, 1]], axis=1) <= guide_px]
-            elif guided and len(pairs):
-                pairs = pairs[epipolar_distances(xa[pairs[:, 0]], xb[pairs[:, 1]], K[a], c2w[a], K[b], c2w[b])
-                              <= guide_px]
-            if len(pairs):
-                matches[(a, b)] = pairs
+        for b in (a + m * window for m in KEY_OFFSETS):
+            if b >= len(features):
+                break
+            moved = predicted_positions(features[a][0], depth[a], K[a], c2w[a], K[b], c2w[b])
+            with np.errstate(invalid="ignore"):
+                inside = (moved[:, 0] >= 0) & (moved[:, 0] < W) & (moved[:, 1] >= 0) & (moved[:, 1] < H)
+            if len(inside) and inside.mean() >= KEY_OVERLAP:
+                pairs.append((a, b))
+    return pairs
+
+
+def match_pairs(features, window: int = 5, c2w=None, K=None, depth=None, guide_px: float | None = None,
+                extra_pairs=()) -> dict:
+    """{(a, b): [M, 2] keypoint index pairs} for each frame a and the next ``window`` frames b, and
+    the ``extra_pairs`` (see the module docstring); the guide applies when ``c2w``, ``K`` and
+    ``guide_px`` are given (by the depth where ``depth`` is given, else by the epipolar lines)."""
+    guided = guide_px is not None and c2w is not None and K is not None
+    near = [(a, b) for a in range(len(features)) for b in range(a + 1, min(len(features), a + 1 + window))]
+    matches = {}
+    for a, b in sorted(set(near) | set(extra_pairs)):
+        (xa, da), (xb, db) = features[a], features[b]
+        pairs = _mutual_ratio_matches(da, db)
+        if len(pairs) >= 8:
+            _, inlier = cv2.findFundamentalMat(xa[pairs[:, 0]], xb[pairs[:, 1]], cv2.FM_RANSAC, RANSAC_PX, 0.999)
+            pairs = pairs[inlier.ravel().astype(bool)] if inlier is not None else pairs[:0]
+        else:
+            pairs = pairs[:0]
+        if guided and len(pairs) and depth is not None:
+            moved = predicted_positions(xa[pairs[:, 0]], depth[a], K[a], c2w[a], K[b], c2w[b])
+            with np.errstate(invalid="ignore"):
+                pairs = pairs[np.linalg.norm(moved - xb[pairs[:, 1]], axis=1) <= guide_px]
+        elif guided and len(pairs):
+            pairs = pairs[epipolar_distances(xa[pairs[:, 0]], xb[pairs[:, 1]], K[a], c2w[a], K[b], c2w[b])
+                          <= guide_px]
+        if len(pairs):
+            matches[(a, b)] = pairs
     return matches
 
 
