@@ -120,16 +120,28 @@ def surface_points(shot: Shot, frame: int) -> tuple[np.ndarray, np.ndarray]:
     return cam @ shot.c2w[frame, :3, :3].T + shot.c2w[frame, :3, 3], pixels
 
 
-def stick_errors(shot: Shot, solved: Solved, sim: Similarity) -> np.ndarray:
+def _surfaces(shot: Shot, solved: Solved) -> list:
+    """(world points, pixels) of the true surface of each solved frame (``surface_points``)."""
+    return [surface_points(shot, frame) for frame in np.flatnonzero(solved.solved)]
+
+
+def _offsets(surfaces: list, solved: Solved, sim: Similarity) -> tuple[np.ndarray, np.ndarray]:
+    """(projected minus true pixel [N, 2], depth in the solved camera [N]) of the ``surfaces`` of the
+    solved frames, the true world placed in the solved one by ``sim`` (solved frame -> true frame)."""
+    offsets, depths = [], []
+    for camera, (points, pixels) in zip(sim.cameras(solved.c2w[solved.solved]), surfaces):
+        projected, z = project(points, solved.K, camera, solved.distortion)
+        offsets.append(projected - pixels)
+        depths.append(z)
+    return np.concatenate(offsets), np.concatenate(depths)
+
+
+def stick_errors(shot: Shot, solved: Solved, sim: Similarity, surfaces: list | None = None) -> np.ndarray:
     """The CG-stick error (px) of every true surface point of the solved frames, the true world placed
     in the solved one by ``sim`` (solved frame -> true frame); inf behind the solved camera."""
-    errors = []
-    for camera, frame in zip(sim.cameras(solved.c2w[solved.solved]), np.flatnonzero(solved.solved)):
-        points, pixels = surface_points(shot, frame)
-        projected, z = project(points, solved.K, camera, solved.distortion)
-        with np.errstate(invalid="ignore"):
-            errors.append(np.where(z > 0, np.linalg.norm(projected - pixels, axis=1), np.inf))
-    errors = np.concatenate(errors)
+    offsets, z = _offsets(_surfaces(shot, solved) if surfaces is None else surfaces, solved, sim)
+    with np.errstate(invalid="ignore"):
+        errors = np.where(z > 0, np.linalg.norm(offsets, axis=1), np.inf)
     return np.where(np.isfinite(errors), errors, np.inf)
 
 
@@ -139,19 +151,16 @@ def _similarity(start: Similarity, x: np.ndarray) -> Similarity:
                       method="CG placement")
 
 
-def cg_placement(shot: Shot, solved: Solved, start: Similarity, iterations: int = 30) -> Similarity:
+def cg_placement(shot: Shot, solved: Solved, start: Similarity, iterations: int = 30,
+                 surfaces: list | None = None) -> Similarity:
     """The similarity (solved frame -> true frame) under which the true surface sticks best: ``start``
     refined by Levenberg-Marquardt on the squared CG-stick errors of the points in front of every
-    solved camera (7 parameters, forward-difference Jacobian)."""
-    front = np.isfinite(stick_errors(shot, solved, start))
+    solved camera (7 parameters, forward-difference Jacobian); ``surfaces`` as ``_surfaces`` gives them."""
+    surfaces = _surfaces(shot, solved) if surfaces is None else surfaces
+    front = np.isfinite(stick_errors(shot, solved, start, surfaces))
 
     def residuals(x):
-        sim = _similarity(start, x)
-        out = []
-        for camera, frame in zip(sim.cameras(solved.c2w[solved.solved]), np.flatnonzero(solved.solved)):
-            points, pixels = surface_points(shot, frame)
-            out.append((project(points, solved.K, camera, solved.distortion)[0] - pixels).ravel())
-        return np.concatenate(out).reshape(-1, 2)[front].ravel()
+        return _offsets(surfaces, solved, _similarity(start, x))[0][front].ravel()
 
     x, damping = np.zeros(7), 1e-3
     r = residuals(x)
@@ -185,14 +194,15 @@ def score(shot: Shot, solved: Solved) -> dict:
     rotation = rotation_angle_deg(np.einsum("sji,sjk->sik", mapped[:, :3, :3], shot.c2w[ok, :3, :3]))
     centres = shot.c2w[:, :3, 3]
     length = float(np.linalg.norm(np.diff(centres, axis=0), axis=1).sum())
-    errors = stick_errors(shot, solved, cg_placement(shot, solved, sim))
+    surfaces = _surfaces(shot, solved)
+    errors = stick_errors(shot, solved, cg_placement(shot, solved, sim, surfaces=surfaces), surfaces)
     out.update(rotation_deg=float(rotation.mean()),
                centre_rel=float(np.linalg.norm(mapped[:, :3, 3] - centres[ok], axis=1).mean() / length)
                if length > 1e-6 * np.linalg.norm(centres, axis=1).max() + 1e-12 else None,
                focal_pct=float(100 * (solved.K[0, 0] / shot.K[0, 0] - 1)),
                k1_err=float(solved.distortion[0] - shot.distortion[0]),
                stick_mean_px=float(np.mean(errors)), stick_p95_px=float(np.percentile(errors, 95)),
-               stick_camera_fit_mean_px=float(np.mean(stick_errors(shot, solved, sim))))
+               stick_camera_fit_mean_px=float(np.mean(stick_errors(shot, solved, sim, surfaces))))
     return out
 
 

@@ -2,6 +2,10 @@
 then, for each tolerance of ``GUIDES_PX``, tracks guided again by the last solve's epipolar lines
 and another adjustment (the lens's distortion freed in the last), then a run-away check.
 
+Inputs are a reconstruction's frames in one frame of reference (``c2w`` OpenCV camera-to-world,
+``K`` and pixels in the pixel-centre convention of ``geometry``, z-depth in the units of ``c2w``);
+the solved cameras come back in that frame (``bundle.bundle_adjust``).
+
 A nodal (rotation-only, tripod) shot (``nodal``, the matchmover's tripod solve) gives triangulation
 no baseline, and a free adjustment invents parallax there: every adjustment then keeps one optical
 centre (``bundle.bundle_adjust(nodal=True)``) and the re-guided matches follow the rotations. It is
