@@ -20,6 +20,7 @@ _LAZY = {
     "ReconstructionError": "wm_core.reconstruction.run",
     "Reconstruction": "wm_core.reconstruction.result",
     "MeshOptions": "wm_core.reconstruction.mesh",
+    "RefineOptions": "wm_core.reconstruction.gaussian_refine",
 }
 
 __all__ = sorted(_LAZY) + ["ConfigError", "parse_config"]

@@ -3,7 +3,9 @@
 The output folder follows ``outdir.OutputFolder``: complete or absent, replacing only a previous
 result, one run per folder. Every check that needs no decoded pixel runs first (options, output
 folder, inputs from their headers, priors, model configuration, memory). Exit code 0 only on
-success, 130 on Ctrl-C, 128 + N on SIGTERM / SIGHUP (cleaned up like Ctrl-C); errors print one line
+success, 130 on Ctrl-C, 128 + N on SIGTERM / SIGHUP (cleaned up like Ctrl-C); a first Ctrl-C during
+``--refine-gaussians`` ends the refinement only, and the run writes its state so far (exit 0, with a
+note; ``RefineStop``). Errors print one line
 naming the file or value (with ``--json-progress``, as a JSON object ``{"error": ..., "type": ...}``).
 """
 
@@ -154,6 +156,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mesh-max-points", type=_number(MIN_POINTS, whole=True), default=MAX_POINTS, metavar="N",
                    help=f"--mesh: above N points, average them per voxel down to N first (default {MAX_POINTS}: "
                         "bounds the time and memory)")
+    p.add_argument("--refine-gaussians", type=_number(1, whole=True), default=None, metavar="N",
+                   help="refine the Gaussians by N iterations of 3DGS optimisation (L1 + D-SSIM, densify / prune) "
+                        "against the input views from the output cameras; one view per iteration (on the CPU about "
+                        "1 s each at the demo model's size; gsplat on CUDA). Ctrl-C ends it and keeps the state so far")
     p.add_argument("--formats", nargs="*", choices=FORMATS, default=list(DEFAULT_FORMATS), metavar="FORMAT",
                    help=f"files to write besides result.npz/json: {' '.join(FORMATS)} (default: all but "
                         "colmap-text; colmap is the binary COLMAP model, colmap-text adds its .txt files; none "
@@ -171,8 +177,10 @@ class Progress:
     def __init__(self, as_json: bool):
         self.as_json = as_json
         self.start = time.perf_counter()
+        self.stage = None
 
     def __call__(self, stage: str, fraction: float):
+        self.stage = stage
         if self.as_json:
             print(json.dumps({"stage": stage, "fraction": round(float(fraction), 4),
                               "elapsed": round(time.perf_counter() - self.start, 2)}), flush=True)
@@ -228,12 +236,39 @@ def _catch_termination() -> dict:
     return old
 
 
+class RefineStop:
+    """SIGINT (Ctrl-C, the add-on's Cancel while refining) during the "refining" stage asks the
+    Gaussian refinement to end after its current iteration, once; at any other time, or a second
+    time, it interrupts the run as usual (KeyboardInterrupt: nothing is written). Called, it
+    answers whether the refinement should end (the refinement polls it)."""
+
+    def __init__(self, progress: Progress):
+        self.progress, self.requested, self.noted = progress, False, False
+
+    def handle(self, signum, frame):
+        if self.progress.stage != "refining" or self.requested:
+            raise KeyboardInterrupt
+        self.requested = True  # no printing here: the handler may interrupt a print
+
+    def __call__(self) -> bool:
+        if self.requested and not self.noted:
+            self.noted = True
+            self.progress.note("ending the Gaussian refinement here (Ctrl-C again aborts the run)")
+        return self.requested
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     progress = Progress(args.json_progress)
     handlers = _catch_termination()
+    refine_stop = RefineStop(progress)
+    try:
+        handlers["SIGINT"] = signal.signal(signal.SIGINT, refine_stop.handle)
+    except ValueError:  # not the main thread
+        pass
     try:
         from .inputs import load_priors, load_views, plan_views
+        from .reconstruction.gaussian_refine import RefineOptions
         from .reconstruction.pipeline import reconstruct
         from .reconstruction.result import write_outputs
         from .reconstruction.run import preflight
@@ -253,7 +288,8 @@ def main(argv=None) -> int:
                           offline=args.offline, refine_cameras=args.refine_cameras, window=args.window,
                           mesh=MeshOptions(args.mesh_depth, args.mesh_trim, args.mesh_triangles,
                                            None if args.mesh_views is None else tuple(args.mesh_views),
-                                           args.mesh_max_points) if args.mesh else None)
+                                           args.mesh_max_points) if args.mesh else None,
+                          refine_gaussians=None if args.refine_gaussians is None else RefineOptions(args.refine_gaussians))
             size, checks["mode"] = preflight(plan, target_size=args.size, **checks)
             priors = load_priors(plan, cameras=args.cameras, depth=args.depth_dir, depth_scale=args.depth_scale)
             views = load_views(plan)
@@ -263,7 +299,7 @@ def main(argv=None) -> int:
                 filters=filters, voxel_size=args.voxel_size, pose_output=args.pose_output,
                 intrinsics_output=args.intrinsics_output, progress=progress,
                 solve_options=SolveOptions(args.solve_window, args.lens, args.fixed_focal, args.nodal),
-                window_overlap=args.window_overlap, **checks)
+                window_overlap=args.window_overlap, stop_refining=refine_stop, **checks)
             for note in recon.info["notes"]:
                 progress.note(note)
             progress("writing", 0.0)

@@ -75,10 +75,11 @@ STAGES = {
     "loading": (0.0, 0.2),  # inputs, priors, the model
     "encoding": (0.2, 0.5),  # encoder + aggregator
     "heads": (0.5, 0.8),  # camera and dense heads (fraction = heads done)
-    "merging": (0.8, 0.85),  # filters and the Gaussian voxel merge
-    "solving": (0.85, 0.9),  # the camera solve (refine_cameras; skipped otherwise)
-    "meshing": (0.9, 0.95),  # the Poisson surface (mesh; skipped otherwise)
-    "writing": (0.95, 1.0),  # the result folder
+    "merging": (0.8, 0.82),  # filters and the Gaussian voxel merge
+    "solving": (0.82, 0.86),  # the camera solve (refine_cameras; skipped otherwise)
+    "refining": (0.86, 0.93),  # the Gaussian refinement (refine_gaussians; skipped otherwise)
+    "meshing": (0.93, 0.96),  # the Poisson surface (mesh; skipped otherwise)
+    "writing": (0.96, 1.0),  # the result folder
 }
 DONE = "done"
 
@@ -114,7 +115,8 @@ class Request:
     with it only).
     ``window``: at most this many views per forward pass (``--window``: overlapping windows chained
     into one shot). ``mesh``: the Poisson surface too (``--mesh``; ``mesh_depth``, ``mesh_trim``,
-    None for the CLI's defaults, go with it only).
+    None for the CLI's defaults, go with it only). ``refine_gaussians``: that many iterations of
+    Gaussian refinement (``--refine-gaussians N``; None: none).
     """
 
     inputs: list
@@ -141,6 +143,7 @@ class Request:
     mesh: bool = False
     mesh_depth: int | None = None
     mesh_trim: float | None = None
+    refine_gaussians: int | None = None
     extra: list = field(default_factory=list)  # further CLI options, as given
 
     def arguments(self) -> list[str]:
@@ -183,4 +186,6 @@ class Request:
                 args += ["--mesh-depth", str(self.mesh_depth)]
             if self.mesh_trim is not None:
                 args += ["--mesh-trim", str(self.mesh_trim)]
+        if self.refine_gaussians is not None:
+            args += ["--refine-gaussians", str(self.refine_gaussians)]
         return args + list(map(str, self.extra))

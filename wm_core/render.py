@@ -173,8 +173,14 @@ def _gsplat_rasterization(*tensors):
     return rasterization
 
 
+def rasteriser(device) -> str:
+    """Which rasteriser ``render`` uses for tensors on ``device``: "gsplat" or "pytorch"."""
+    on_cuda = torch.device(device).type == "cuda"
+    return "gsplat" if on_cuda and _gsplat_rasterization(torch.empty(0, device=device)) is not None else "pytorch"
+
+
 def render(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near=0.01, far=1e10,
-           eps2d=0.3, background=None, tile_size=16, sh_degree=None):
+           eps2d=0.3, background=None, tile_size=16, sh_degree=None, return_meta=False):
     """Render N Gaussians into C cameras (conventions and exact formulas: module docstring).
 
     means [N,3], quats [N,4] (w,x,y,z, normalised here), scales [N,3] (linear), opacities [N] in
@@ -185,6 +191,9 @@ def render(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
     Returns ``rgb [C,H,W,3]``, ``expected_depth [C,H,W,1]`` = sum(w z) / max(alpha, 1e-10) (0 where
     nothing is drawn), ``alpha [C,H,W,1]`` = 1 - final transmittance. On CUDA with gsplat importable
     this calls gsplat instead (same conventions; its kernel caps alpha at 0.999 rather than 0.99).
+    With ``return_meta`` a fourth value, ``{"means2d": [C,N,2], "visible": [C,N] bool}``: the
+    projected means (pixels; their ``.grad`` is filled by a backward pass, the screen-space gradient
+    3DGS densifies by) and which Gaussians reach a pixel of each camera.
     """
     width, height, tile_size = int(width), int(height), int(tile_size)
     N = means.shape[0]
@@ -215,18 +224,26 @@ def render(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
     # ---- CUDA: gsplat (SPEC §8.3). Kept minimal; the PyTorch path below is the reference. ----
     rasterization = _gsplat_rasterization(means, quats, scales, opacities, colors, viewmats, Ks)
     if rasterization is not None:
-        out, alpha, _ = rasterization(
+        out, alpha, info = rasterization(
             means, quats, scales, opacities, colors if sh_degree is None else colors[:, None, :], viewmats, Ks,
-            width, height, near_plane=near, far_plane=far, eps2d=eps2d, sh_degree=sh_degree, packed=True,
+            width, height, near_plane=near, far_plane=far, eps2d=eps2d, sh_degree=sh_degree, packed=not return_meta,
             tile_size=tile_size, render_mode="RGB+ED", rasterize_mode="classic", camera_model="pinhole")
         rgb = out[..., :3] if bg is None else out[..., :3] + (1.0 - alpha) * bg[:, None, None, :]
-        return rgb, out[..., 3:4], alpha
+        if not return_meta:
+            return rgb, out[..., 3:4], alpha
+        means2d, radii = info["means2d"], info["radii"]  # unpacked: [C,N,2] and [C,N] or [C,N,2]
+        if means2d.requires_grad:
+            means2d.retain_grad()
+        visible = (radii > 0).all(-1) if radii.dim() == 3 else radii > 0
+        return rgb, out[..., 3:4], alpha, {"means2d": means2d, "visible": visible}
     # ---- end of the gsplat branch ----
 
     if sh_degree == 0:
         colors = torch.clamp_min(0.5 + SH_C0 * colors, 0.0)
     means2d, conics, cov2d, depths, valid = project_gaussians(
         means, quats, scales, viewmats, Ks, width, height, near, far, eps2d)
+    if return_meta and means2d.requires_grad:
+        means2d.retain_grad()
     valid = valid & (opacities >= ALPHA_MIN)[None, :] & torch.isfinite(opacities)[None, :]
 
     # Visible (camera, Gaussian) entries in increasing depth (stable: ties keep Gaussian order).
@@ -314,7 +331,11 @@ def render(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
     if bg is not None:
         rgb = rgb + t_final * bg[:, None, None, :]
     depth = flat[..., 3:4] / alpha.clamp_min(DEPTH_EPS)
-    return rgb, depth, alpha
+    if not return_meta:
+        return rgb, depth, alpha
+    visible = torch.zeros(C, N, dtype=torch.bool, device=means.device)
+    visible[cam_id[hit], gid[hit]] = True
+    return rgb, depth, alpha, {"means2d": means2d, "visible": visible}
 
 
-__all__ = ["render", "project_gaussians", "ALPHA_MAX", "ALPHA_MIN", "T_MIN"]
+__all__ = ["render", "rasteriser", "project_gaussians", "ALPHA_MAX", "ALPHA_MIN", "T_MIN"]

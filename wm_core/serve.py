@@ -8,7 +8,8 @@ Protocol, one JSON object per line. Requests on stdin:
 ``{"quit": true}`` ends the process. Replies on stdout: every line the CLI prints, with ``"id"``
 added, then ``{"id": ID, "exit": CODE, "model_loads": N, "model_cached": BOOL}`` (CODE as the CLI's
 exit code; N models loaded by this process so far; whether this request found its model loaded).
-The process exits on stdin EOF (a run in progress is interrupted and cleans up), on SIGTERM or SIGHUP
+The process exits on stdin EOF (a run in progress is interrupted, as by Ctrl-C, and cleans up; during
+a Gaussian refinement that ends the refinement and the run writes its result first), on SIGTERM or SIGHUP
 (likewise), after the idle timeout without a request, and on ``quit``. Anything else written to stdout (libraries, C code)
 goes to stderr, so stdout carries the protocol only.
 """

@@ -11,7 +11,9 @@ frame out, one module per step (``reconstruct`` in ``pipeline.py`` runs them in 
 5. ``result``: the :class:`Reconstruction` (numpy), its result folder (``result.npz`` +
    ``result.json``, read back with the layout check or :class:`ResultError`) and every export;
 6. ``mesh`` (with ``reconstruct(mesh=MeshOptions(...))``): the screened Poisson surface of the kept
-   points, oriented by the predicted normals, density-trimmed, vertex-coloured (``mesh.ply``).
+   points, oriented by the predicted normals, density-trimmed, vertex-coloured (``mesh.ply``);
+7. ``gaussian_refine`` (with ``reconstruct(refine_gaussians=N)``): the Gaussians optimised against
+   the input views by 3DGS's loss and density control, from the output cameras.
 
 Importing the package loads neither torch nor OpenCV (the Blender add-on reads results through
 it): only the result's names are here; ``wm_core.reconstruct`` is the front door to the pipeline.

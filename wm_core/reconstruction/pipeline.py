@@ -16,6 +16,7 @@ from ..preprocess import depth_to_original, inside_image
 from ..solve.bundle import SolveError
 from ..solve.shot import SolveOptions, solve_report, solve_shot
 from .frame import fit_frame, output_cameras
+from .gaussian_refine import RefineOptions, refine_gaussians as refine_splats
 from .mesh import MeshOptions, reconstruction_mesh
 from .prepare import ModelInputs, prepare
 from .result import Reconstruction
@@ -33,7 +34,8 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
                 pose_output: str = "aligned", intrinsics_output: str = "prior", gaussians: bool = True,
                 memory_limit_gib: float | None = None, offline: bool = False, window: int | None = None,
                 window_overlap: int = WINDOW_OVERLAP, refine_cameras: bool = False, solve_options: SolveOptions | None = None,
-                mesh: MeshOptions | None = None, progress=None) -> Reconstruction:
+                mesh: MeshOptions | None = None, refine_gaussians: int | RefineOptions | None = None,
+                stop_refining=None, progress=None) -> Reconstruction:
     """Reconstruct a scene (see the package docstring).
 
     ``inputs``: folder, image paths, a video, arrays, or what ``inputs.plan_views`` / ``load_views``
@@ -67,9 +69,16 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     ``mesh``: also make the watertight surface of the kept points, screened Poisson oriented by the
     predicted normals, density-trimmed, vertex-coloured (``mesh.py``: octree depth, trim quantile, a
     triangle budget, which views; 2 or more views) -> ``Reconstruction.mesh``, ``info["mesh"]``.
-    ``progress(stage, fraction)`` reports "loading", "encoding", "heads", "merging", "solving", "meshing".
+    ``refine_gaussians``: that many iterations (or ``RefineOptions``) of 3DGS optimisation of the kept
+    Gaussians against the input views from the output cameras (``gaussian_refine``: L1 + D-SSIM,
+    densify / prune; gsplat on CUDA) -> the refined Gaussians, ``info["gaussian_refinement"]``;
+    ``stop_refining()``, polled after every iteration, True ends it with the state so far.
+    ``progress(stage, fraction)`` reports "loading", "encoding", "heads", "merging", "solving", "refining",
+    "meshing".
     """
     solve_options = solve_options or SolveOptions()  # unknown options first, before the inputs
+    if refine_gaussians is not None and not isinstance(refine_gaussians, RefineOptions):
+        refine_gaussians = RefineOptions(refine_gaussians)
     if pose_output not in ("aligned", "prior") or intrinsics_output not in ("prior", "predicted"):
         raise ReconstructionError(f"pose_output must be aligned|prior and intrinsics_output prior|predicted, "
                                   f"got {pose_output!r}, {intrinsics_output!r}")
@@ -81,7 +90,7 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     plan = inputs if isinstance(inputs, (Views, ViewPlan)) else plan_views(inputs, fps=fps, max_frames=max_frames)
     checks = dict(model=model, mode=mode, max_views=max_views, device=device, dtype=dtype, gaussians=gaussians,
                   memory_limit_gib=memory_limit_gib, offline=offline, refine_cameras=refine_cameras, window=window,
-                  mesh=mesh)
+                  mesh=mesh, refine_gaussians=refine_gaussians)
     target_size, mode = preflight(plan, target_size=target_size, **checks)
     priors = load_priors(plan, poses=poses if use_poses else None, intrinsics=intrinsics if use_intrinsics else None,
                          depth=depth if use_depth else None, cameras=cameras, depth_scale=depth_scale)
@@ -136,6 +145,8 @@ def reconstruct(inputs, *, model=None, cameras=None, poses=None, intrinsics=None
     if windows is not None:
         info["windows"] = windows
     recon = _result(views, model_inputs, pred, sim, c2w, K, mask, merged, info)
+    if refine_gaussians is not None:
+        _refine_gaussians(recon, inside, refine_gaussians, torch_device, report, stop_refining)
     if mesh is not None:
         recon.mesh, info["mesh"] = reconstruction_mesh(recon, mesh, report)
     return recon
@@ -169,6 +180,21 @@ def _refine_cameras(views: Views, model_inputs: ModelInputs, depth: np.ndarray, 
     notes = [f"camera solve: {len(unsolved)} frame(s) kept too few tracks and keep their starting cameras: "
              f"{', '.join(unsolved[:5])}" + (" ..." if len(unsolved) > 5 else "")] if unsolved else []
     return solve.c2w, np.repeat(solve.lens.K[None], S, axis=0), solve_report(solve, options), notes
+
+
+def _refine_gaussians(recon: Reconstruction, inside: np.ndarray, options: RefineOptions, device, report,
+                      stop) -> None:
+    """Replace the result's Gaussians by their refinement (``gaussian_refine``), its report in ``info``."""
+    report("refining", 0.0)
+    fields = ("means", "scales", "quats", "opacities", "sh_dc")
+    refined, recon.info["gaussian_refinement"] = refine_splats(
+        {name: getattr(recon, f"gaussian_{name}") for name in fields}, recon.images, recon.c2w, recon.K_processed,
+        inside, options, device, progress=lambda fraction: report("refining", fraction), stop=stop)
+    for name in fields:
+        setattr(recon, f"gaussian_{name}", refined[name])
+    if recon.info["gaussian_refinement"]["stopped"]:
+        recon.info["notes"].append(f"Gaussian refinement {recon.info['gaussian_refinement']['stopped']}")
+    report("refining", 1.0)
 
 
 def _result(views: Views, model_inputs: ModelInputs, pred: Prediction, sim: Similarity, c2w: np.ndarray,

@@ -70,10 +70,12 @@ def device_and_precision(device: str, dtype: str) -> tuple[torch.device, str]:
 def preflight(views, *, model=None, target_size: int | None = None, mode: str | None = None,
               max_views: int = DEFAULT_MAX_VIEWS, device: str = "cpu", dtype: str = "fp32", gaussians: bool = True,
               memory_limit_gib: float | None = None, offline: bool = False,
-              refine_cameras: bool = False, window: int | None = None, mesh=None) -> tuple[int, str]:
+              refine_cameras: bool = False, window: int | None = None, mesh=None,
+              refine_gaussians=None) -> tuple[int, str]:
     """Every check that needs no decoded pixel and no loaded weight, before either: the view count, the
     model folder and its configuration, the input size, one frame size for ``refine_cameras``, the
-    ``mesh`` options (``mesh.MeshOptions.check``: 2 or more views, the library), and the
+    ``mesh`` options (``mesh.MeshOptions.check``: 2 or more views, the library), the
+    ``refine_gaussians`` options (``gaussian_refine.RefineOptions.check``, the Gaussian branch on), and the
     memory the whole run needs (weights,
     decoded images and activations) against what is free. ``views``: a :class:`ViewPlan` (headers
     only) or decoded :class:`Views`. Returns the input size and the preprocessing mode the run will
@@ -97,6 +99,11 @@ def preflight(views, *, model=None, target_size: int | None = None, mode: str | 
                                   f"of sizes {sorted(set(views.sizes))}")
     if mesh is not None:
         mesh.check(S)
+    if refine_gaussians is not None:
+        refine_gaussians.check()
+        if not gaussians:
+            raise ReconstructionError("refine_gaussians needs the Gaussians: it cannot run with gaussians=False "
+                                      "(--no-gaussians)")
     torch_device, precision = device_and_precision(device, dtype)
     weights = 0
     if isinstance(model, torch.nn.Module):
