@@ -21,7 +21,7 @@ from pathlib import Path
 
 from .contract import LENS_MODELS, MAX_INPUT_SIZE, MAX_VIEWS, PREPROCESS_MODES, WINDOW_OVERLAP
 from .outdir import OutputFolder
-from .reconstruction.mesh import DEPTH_RANGE, MAX_POINTS, MIN_POINTS, MeshOptions
+from .reconstruction.mesh import DEPTH_RANGE, MAX_POINTS, MIN_POINTS, NORMAL_SOURCES, MeshOptions
 from .reconstruction.result import COLMAP_POINTS, DEFAULT_FORMATS, FORMATS
 from .reconstruction.select import FilterOptions
 from .solve.shot import SolveOptions
@@ -156,6 +156,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mesh-max-points", type=_number(MIN_POINTS, whole=True), default=MAX_POINTS, metavar="N",
                    help=f"--mesh: above N points, average them per voxel down to N first (default {MAX_POINTS}: "
                         "bounds the time and memory)")
+    p.add_argument("--mesh-normals", choices=list(NORMAL_SOURCES), default=m.normals,
+                   help="--mesh: orient Poisson by the model's predicted normals (default) or by normals estimated "
+                        "from the points' neighbours (as tools without a normal-predicting model do)")
     p.add_argument("--refine-gaussians", type=_number(1, whole=True), default=None, metavar="N",
                    help="refine the Gaussians by N iterations of 3DGS optimisation (L1 + D-SSIM, densify / prune) "
                         "against the input views from the output cameras; one view per iteration (on the CPU about "
@@ -288,7 +291,7 @@ def main(argv=None) -> int:
                           offline=args.offline, refine_cameras=args.refine_cameras, window=args.window,
                           mesh=MeshOptions(args.mesh_depth, args.mesh_trim, args.mesh_triangles,
                                            None if args.mesh_views is None else tuple(args.mesh_views),
-                                           args.mesh_max_points) if args.mesh else None,
+                                           args.mesh_max_points, args.mesh_normals) if args.mesh else None,
                           refine_gaussians=None if args.refine_gaussians is None else RefineOptions(args.refine_gaussians))
             size, checks["mode"] = preflight(plan, target_size=args.size, **checks)
             priors = load_priors(plan, cameras=args.cameras, depth=args.depth_dir, depth_scale=args.depth_scale)

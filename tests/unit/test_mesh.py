@@ -12,7 +12,8 @@ from wm_core.cli import build_parser
 from wm_core.contract import Request
 from wm_core.outdir import previous_result_problem
 from wm_core.reconstruction import Reconstruction, ResultError
-from wm_core.reconstruction.mesh import MeshError, MeshOptions, poisson_mesh, reconstruction_mesh, voxel_average
+from wm_core.reconstruction.mesh import (MeshError, MeshOptions, depth_grid_quads, depth_meshes, estimated_normals,
+                                         poisson_mesh, reconstruction_mesh, voxel_average)
 from wm_core.reconstruction.result import write_outputs
 
 RNG = np.random.default_rng(0)
@@ -130,6 +131,42 @@ def test_a_reconstruction_mesh_uses_its_kept_points_within_the_budget():
     assert np.abs(np.linalg.norm(mesh.vertices, axis=1) - 1).max() < 0.05 and closed(mesh).volume > 0
 
 
+def test_estimated_normals_make_the_same_sphere_even_from_inverted_predictions():
+    recon = sphere_reconstruction(normal_sign=-1.0)  # the predicted normals are not read
+    mesh, info = reconstruction_mesh(recon, MeshOptions(depth=6, trim=0, normals="estimated"))
+    assert info["options"]["normals"] == "estimated" and info["normals_facing_camera"] > 0.95
+    assert np.abs(np.linalg.norm(mesh.vertices, axis=1) - 1).max() < 0.05 and closed(mesh).volume > 0
+
+
+def test_estimated_normals_fit_planes_and_face_the_camera():
+    rng = np.random.default_rng(2)
+    plane = np.column_stack([rng.uniform(-1, 1, (500, 2)), np.zeros(500)])  # z = 0, seen from z = 5 and z = -5
+    centres = np.where(np.arange(500)[:, None] < 250, [0, 0, 5.0], [0, 0, -5.0])
+    normals = estimated_normals(plane, centres)
+    np.testing.assert_allclose(normals[:250], [[0, 0, 1]] * 250, atol=1e-6)
+    np.testing.assert_allclose(normals[250:], [[0, 0, -1]] * 250, atol=1e-6)
+
+
+def test_depth_meshes_join_kept_pixels_within_the_edge_threshold_facing_the_camera():
+    depth = np.full((4, 5), 2.0)
+    depth[:, 3:] = 2.1  # a 5 % step between columns 2 and 3: no quad across it at 3 %
+    mask = np.ones((4, 5), bool)
+    mask[0, 0] = False
+    quads = depth_grid_quads(mask, depth)
+    assert quads.shape == (3, 4) and not quads[:, 2].any() and not quads[0, 0]
+    assert quads.sum() == 3 * 4 - 3 - 1 and depth_grid_quads(mask, depth, edge_threshold=0.06).sum() == 3 * 4 - 1
+    recon = sphere_reconstruction(size=8)
+    recon.depth[:] = 3.0
+    mesh = depth_meshes(recon, views=[0])
+    assert len(mesh.faces) == 2 * 7 * 7 and len(mesh.vertices) == 64 and mesh.faces.max() < 64
+    # pixels on a plane in front of the camera: every triangle's normal points back at it
+    v, u = np.mgrid[0:8, 0:8] + 0.5
+    recon.points[0] = np.stack([(u - 4) / 50 * 3, (v - 4) / 50 * 3, np.full((8, 8), 3.0)], -1) + [0, 0, -30]
+    tri = depth_meshes(recon, views=[0])
+    t = tri.vertices[tri.faces]
+    assert (np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])[:, 2] < 0).all()  # towards the camera at z = -30
+
+
 def test_normals_facing_away_from_their_cameras_are_refused():
     with pytest.raises(MeshError, match="face away from their cameras on 97 %"):
         reconstruction_mesh(sphere_reconstruction(normal_sign=-1.0), MeshOptions(depth=6))
@@ -143,6 +180,7 @@ def test_normals_facing_away_from_their_cameras_are_refused():
     (MeshOptions(triangles=-1), "triangles must be a whole number >= 0"),
     (MeshOptions(views=(0, 3)), r"views \[3\] are not view indices of this input \(0 to 1\)"),
     (MeshOptions(views=(1, 1)), "needs 2 or more views, got 1: the points of one view see one side"),
+    (MeshOptions(normals="guessed"), "normals must be one of predicted, estimated, got 'guessed'"),
 ])
 def test_bad_options_are_refused_naming_the_value(options, message):
     with pytest.raises(MeshError, match=message):

@@ -14,7 +14,10 @@ LPIPS-AlexNet when its weights are on the machine, and the run prints whether).
 Baselines: a flat plane at the median depth (constant depth, aligned the same way), identity
 poses, constant fronto-parallel normals (0, 0, -1), random Gaussians (as many as predicted,
 uniform in the predicted ones' bounding box, random colours and orientations). Writes ``metrics.json``, ``metrics.md`` and one
-bar chart per metric (``plots/<metric>.png``).
+bar chart per metric (``plots/<metric>.png``). With ``--mesh``, ``surfaces.md``: the three surfaces
+of ``surfaces.py`` scored against the true surface; with ``--refine-gaussians N ...``,
+``refinement.md``: the novel views after N iterations of Gaussian refinement (``evaluate_refinement``)
+with the refinement's wall time.
 """
 
 from __future__ import annotations
@@ -88,7 +91,8 @@ def score(recon, gt: dict, pred_depth=None, pred_c2w=None, pred_normals=None) ->
     return out
 
 
-def _points_metrics(recon, gt) -> dict:
+def paired_points(recon, gt) -> tuple[np.ndarray, np.ndarray]:
+    """(predicted, true) world points [N, 3] of the kept pixels with a true depth, pixel by pixel."""
     depth_gt = _gt_on_grid(recon, gt["depth"], 1)[..., 0]
     valid = (depth_gt > 0) & recon.mask
     W, H = recon.processed_size
@@ -99,8 +103,11 @@ def _points_metrics(recon, gt) -> dict:
         rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
         cam = (rays * depth_gt[i].ravel()).T
         gt_pts.append(cam @ gt["c2w"][i][:3, :3].T + gt["c2w"][i][:3, 3])
-    gt_pts = np.concatenate(gt_pts)[valid.ravel()]
-    pred = recon.points[valid].astype(np.float64)
+    return recon.points[valid].astype(np.float64), np.concatenate(gt_pts)[valid.ravel()]
+
+
+def _points_metrics(recon, gt) -> dict:
+    pred, gt_pts = paired_points(recon, gt)
     if len(pred) < 10:
         return {"acc": np.nan, "comp": np.nan}
     pick = np.random.default_rng(0).choice(len(pred), min(len(pred), 20000), replace=False)
@@ -207,6 +214,61 @@ def evaluate(data_root: Path, split: str, model, views: int = 4, max_scenes: int
             for name, rs in rows.items() if rs}
 
 
+def evaluate_surfaces(scenes: list, net, views: int, target_size: int | None = None, depth: int = 8) -> dict:
+    """``surfaces.SURFACES`` -> mean surface metrics over the scenes (``surfaces`` module docstring),
+    each reconstructed without priors and aligned by its paired points."""
+    from ..reconstruction.pipeline import reconstruct
+    from .surfaces import ground_truth_surface, score_surfaces
+
+    rows: dict = {}
+    for scene in scenes:
+        gt = load_scene(scene, views)
+        recon = reconstruct(gt["images"], model=net, target_size=target_size, gaussians=False)
+        for name, values in score_surfaces(recon, ground_truth_surface(gt), *paired_points(recon, gt), depth).items():
+            rows.setdefault(name, []).append(values)
+    return {name: {k: float(np.mean([r[k] for r in rs])) for k in rs[0]} for name, rs in rows.items()}
+
+
+def evaluate_refinement(scenes: list, net, views: int, counts: tuple, target_size: int | None = None,
+                        lpips=None) -> dict:
+    """{iterations: mean novel-view PSNR / SSIM (/ LPIPS), refinement seconds, Gaussians} over the
+    scenes, 0 being the feed-forward Gaussians: one refinement of max(counts) iterations per scene
+    from the predicted cameras (no priors), scored when it has done each count (the first N
+    iterations of a refinement are an N-iteration refinement, ``gaussian_refine``); the seconds
+    leave out the scoring."""
+    import time
+
+    from ..reconstruction.gaussian_refine import RefineOptions, refine_gaussians
+    from ..reconstruction.pipeline import reconstruct
+
+    rows: dict = {count: [] for count in (0, *counts)}
+    for scene in scenes:
+        gt = load_scene(scene, views)
+        recon = reconstruct(gt["images"], model=net, target_size=target_size, pose_output="aligned",
+                            intrinsics_output="predicted")
+        fields = ("means", "quats", "scales", "opacities", "sh_dc")
+        rows[0].append({**_novel_view_metrics(recon, gt, lpips=lpips), "seconds": 0.0,
+                        "gaussians": len(recon.gaussian_means)})
+        inside = np.stack([inside_image(view_transform(int(w), int(h), recon.processed_size, recon.info["options"]["mode"],
+                                                       recon.info["options"]["target_size"]), int(w), int(h))
+                           for w, h in recon.original_sizes])
+        clock = {"start": time.perf_counter(), "scoring": 0.0}
+
+        def score_counts(done, current):
+            if done in rows:
+                began = time.perf_counter()
+                gaussians = current()
+                rows[done].append({**_novel_view_metrics(recon, gt, gaussians, lpips),
+                                   "seconds": began - clock["start"] - clock["scoring"],
+                                   "gaussians": len(gaussians["means"])})
+                clock["scoring"] += time.perf_counter() - began
+                print(f"{scene.name}: {done} iterations {rows[done][-1]}", flush=True)
+
+        refine_gaussians({name: getattr(recon, f"gaussian_{name}") for name in fields}, recon.images, recon.c2w,
+                         recon.K_processed, inside, RefineOptions(max(counts)), on_iteration=score_counts)
+    return {count: {k: float(np.mean([r[k] for r in rs])) for k in rs[0]} for count, rs in rows.items() if rs}
+
+
 def write_report(results: dict, out: Path) -> None:
     """metrics.json, metrics.md (a table, best value per metric in bold) and plots/<metric>.png."""
     import matplotlib
@@ -235,6 +297,23 @@ def write_report(results: dict, out: Path) -> None:
         plt.close(fig)
 
 
+COUNTS = ("faces", "gaussians")  # columns that are sizes, not scores
+
+
+def write_table(rows: dict, path: Path, first: str, lower_is_better=frozenset()) -> None:
+    """A markdown table at ``path``: one row per key of ``rows`` ({name: {metric: value}}), the
+    best value of each score in bold (lower for ``lower_is_better``), ``first`` heading the names."""
+    keys = list(next(iter(rows.values())))
+    lines = [f"| {first} | " + " | ".join(f"{k}{' ↓' if k in lower_is_better else ''}" for k in keys) + " |",
+             "| --- |" + " --- |" * len(keys)]
+    best = {k: (min if k in lower_is_better else max)(r[k] for r in rows.values()) for k in keys}
+    bold = lambda k, v: len(rows) > 1 and k not in COUNTS and v == best[k]
+    for name, r in rows.items():
+        lines.append(f"| {name} | " + " | ".join(f"**{r[k]:.4g}**" if bold(k, r[k]) else f"{r[k]:.4g}" for k in keys)
+                     + " |")
+    path.write_text("\n".join(lines) + "\n")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m wm_core eval", description=__doc__.splitlines()[0])
     p.add_argument("--data", type=Path, required=True, help="dataset root (layout of wm_core/training/data.py)")
@@ -247,8 +326,36 @@ def main(argv=None) -> int:
                    help="model input size (multiple of 14; default: the size the model declares, as reconstruct)")
     p.add_argument("--priors", nargs="+", choices=list(PRIOR_SETS), default=list(PRIOR_SETS),
                    help="prior configurations to run (default all)")
+    p.add_argument("--mesh", action="store_true",
+                   help="also score the surfaces (surfaces.md): Poisson with the predicted normals, Poisson with "
+                        "normals estimated from the points, the per-view depth meshes")
+    p.add_argument("--mesh-depth", type=int, default=8, help="--mesh: Poisson octree depth (default 8)")
+    p.add_argument("--refine-gaussians", type=int, nargs="+", metavar="N",
+                   help="also score the novel views after refining the Gaussians for each N iterations "
+                        "(refinement.md; one refinement of the largest N per scene)")
     args = p.parse_args(argv)
+    if args.refine_gaussians and min(args.refine_gaussians) < 1:
+        p.error(f"--refine-gaussians: iteration counts must be >= 1, got {args.refine_gaussians}")
     results = evaluate(args.data, args.split, args.model, args.views, args.max_scenes, tuple(args.priors), args.size)
     write_report(results, args.out)
     print((args.out / "metrics.md").read_text())
+    if args.mesh or args.refine_gaussians:
+        from ..reconstruction.run import get_model, resolve_device
+        from ..training.losses import load_lpips
+
+        net = get_model(args.model, resolve_device("cpu"), "fp32")
+        scenes = scene_dirs(args.data, args.split)[:args.max_scenes]
+    if args.mesh:
+        from .surfaces import LOWER_IS_BETTER
+
+        rows = evaluate_surfaces(scenes, net, args.views, args.size, args.mesh_depth)
+        (args.out / "surfaces.json").write_text(json.dumps(rows, indent=1))
+        write_table(rows, args.out / "surfaces.md", "surface", LOWER_IS_BETTER)
+        print((args.out / "surfaces.md").read_text())
+    if args.refine_gaussians:
+        rows = evaluate_refinement(scenes, net, args.views, tuple(sorted(set(args.refine_gaussians))), args.size,
+                                   load_lpips("alex")[0])
+        (args.out / "refinement.json").write_text(json.dumps(rows, indent=1))
+        write_table(rows, args.out / "refinement.md", "iterations", {"lpips"})
+        print((args.out / "refinement.md").read_text())
     return 0

@@ -21,7 +21,7 @@ from ..geometry import rotation_angle_deg, rotmat_to_quat_wxyz
 __all__ = [
     "umeyama_sim3", "nearest_neighbors", "icp_point_to_point", "align_points",
     "pointmap_accuracy_completeness", "relative_pose_errors", "pose_auc", "rra_rta", "ate", "rpe",
-    "irls_scale", "depth_metrics", "normal_metrics", "psnr", "ssim",
+    "irls_scale", "depth_metrics", "align_transform", "normal_metrics", "psnr", "ssim",
 ]
 
 
@@ -236,23 +236,28 @@ def icp_point_to_point(src, dst, threshold: float, max_iter: int = 30,
     return T
 
 
-def align_points(pred, gt, icp_threshold: float | None = 0.1, icp_max_iter: int = 30):
-    """Align a predicted point map to the GT one as the official point-map protocol (SPEC §13).
+def align_transform(pred, gt, icp_threshold: float | None = 0.1, icp_max_iter: int = 30):
+    """The similarity (s, R [3,3], t [3]) that aligns a predicted point map to the GT one as the
+    official point-map protocol (SPEC §13): ``gt ≈ s R pred + t``.
 
     pred, gt: [N, 3] *paired* points (the valid pixels of the point maps, same pixel order).
     Step 1: Umeyama Sim(3) pred -> GT on the pairs. Step 2 (included by default, skipped with
     ``icp_threshold=None``): rigid point-to-point ICP (``icp_point_to_point``, identity init on
     the Sim(3)-aligned points, correspondences re-found by nearest neighbour) with the official
-    thresholds 0.1 (7-Scenes, NRGBD, metres) or 100 (DTU, millimetres). Returns pred in GT units,
-    [N, 3].
+    thresholds 0.1 (7-Scenes, NRGBD, metres) or 100 (DTU, millimetres), composed after it.
     """
     pred, gt = _points(pred, "pred"), _points(gt, "gt")
     s, R, t = umeyama_sim3(pred, gt)
-    out = s * pred @ R.T + t
     if icp_threshold is not None:
-        T = icp_point_to_point(out, gt, icp_threshold, max_iter=icp_max_iter)
-        out = out @ T[:3, :3].T + T[:3, 3]
-    return out
+        T = icp_point_to_point(s * pred @ R.T + t, gt, icp_threshold, max_iter=icp_max_iter)
+        R, t = T[:3, :3] @ R, T[:3, :3] @ t + T[:3, 3]
+    return s, R, t
+
+
+def align_points(pred, gt, icp_threshold: float | None = 0.1, icp_max_iter: int = 30):
+    """pred [N, 3] in GT units after ``align_transform`` (same arguments)."""
+    s, R, t = align_transform(pred, gt, icp_threshold, icp_max_iter)
+    return s * _points(pred, "pred") @ R.T + t
 
 
 def pointmap_accuracy_completeness(pred, gt):

@@ -198,15 +198,17 @@ def _psnr(rgb: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> float:
 
 
 def refine_gaussians(gaussians: dict, images: np.ndarray, c2w: np.ndarray, K: np.ndarray, inside: np.ndarray,
-                     options: RefineOptions, device: torch.device | str = "cpu", progress=None, stop=None
-                     ) -> tuple[dict, dict]:
+                     options: RefineOptions, device: torch.device | str = "cpu", progress=None, stop=None,
+                     on_iteration=None) -> tuple[dict, dict]:
     """Refine ``gaussians`` (the result's fields without the ``gaussian_`` prefix: means [N,3],
     scales [N,3] linear, quats [N,4] w x y z, opacities [N] in [0, 1], sh_dc [N,3]) against
     ``images`` [S,H,W,3] uint8 seen by ``c2w`` [S,4,4] and ``K`` [S,3,3] (processed grid), each
     compared inside ``inside`` [S,H,W] (module docstring).
 
     ``progress(fraction)`` after iteration batches; ``stop()`` polled after every iteration, True
-    ends the refinement there. Returns (the refined Gaussians, same fields; a report for
+    ends the refinement there; ``on_iteration(done, current)`` after every iteration, ``current()``
+    giving the Gaussians then (the first N iterations of a run are an N-iteration refinement: an
+    evaluation scores several counts in one run). Returns (the refined Gaussians, same fields; a report for
     ``info["gaussian_refinement"]``: iterations asked and done, why it stopped early (None when it
     did not), seconds, Gaussians before and after, densification counts, the mean training-view
     PSNR before and after, the loss of the first and last iterations, the rasteriser).
@@ -272,6 +274,8 @@ def refine_gaussians(gaussians: dict, images: np.ndarray, c2w: np.ndarray, K: np
                 counts = {k: counts[k] + round_counts[k] for k in counts}
                 grad_sum = torch.zeros(len(g), device=device)
                 seen = torch.zeros(len(g), device=device)
+        if on_iteration is not None:
+            on_iteration(done, g.numpy)
         if done % every == 0 or done == options.iterations:
             report(done / options.iterations)
         if stop is not None and done < options.iterations and stop():

@@ -60,6 +60,11 @@ LIBRARY = "pymeshlab==2025.7.post1"
 # same libgomp, so OMP_WAIT_POLICY cannot be changed any more; on this shared 2-core machine 2 threads
 # made Poisson 4-13x slower (3 000 points at depth 6: 10-37 s against 2.4-2.8 s on one).
 POISSON_THREADS = 1
+# The official relative depth-edge threshold (SPEC §10.2): the depth meshes' quads stop at it, and the
+# pixel filter (select.FilterOptions.depth_edge_threshold) defaults to it.
+DEPTH_EDGE_THRESHOLD = 0.03
+NORMAL_SOURCES = ("predicted", "estimated")  # MeshOptions.normals
+ESTIMATE_NEIGHBOURS = 10  # points per plane fit of the estimated normals (MeshLab's default)
 
 
 class MeshError(ValueError):
@@ -70,13 +75,16 @@ class MeshError(ValueError):
 class MeshOptions:
     """How the mesh is made (module docstring): octree ``depth``, ``trim`` quantile of the density in
     [0, 1), at most ``triangles`` faces (0: as Poisson makes them), ``views`` (0-based view indices,
-    None: all), at most ``max_points`` points into Poisson."""
+    None: all), at most ``max_points`` points into Poisson; ``normals``: "predicted" (the model's) or
+    "estimated" (fitted to each point's neighbours, ``estimated_normals``: the usual choice without
+    a normal-predicting model, kept for comparison)."""
 
     depth: int = 9
     trim: float = 0.1
     triangles: int = 0
     views: tuple | None = None
     max_points: int = MAX_POINTS
+    normals: str = "predicted"
 
     def check(self, num_views: int) -> None:
         """MeshError naming the first bad option, the library missing, or fewer than 2 views: the
@@ -93,6 +101,8 @@ class MeshOptions:
             raise MeshError(f"mesh trim must be a quantile in [0, 1), got {self.trim!r}")
         if not whole(self.triangles, 0):
             raise MeshError(f"mesh triangles must be a whole number >= 0 (0: no decimation), got {self.triangles!r}")
+        if self.normals not in NORMAL_SOURCES:
+            raise MeshError(f"mesh normals must be one of {', '.join(NORMAL_SOURCES)}, got {self.normals!r}")
         if not whole(self.max_points, MIN_POINTS):
             raise MeshError(f"mesh max_points must be a whole number >= {MIN_POINTS}, got {self.max_points!r}")
         views = range(num_views) if self.views is None else self.views
@@ -123,6 +133,8 @@ def reconstruction_mesh(recon: Reconstruction, options: MeshOptions, progress=No
     if len(points) < MIN_POINTS:
         raise MeshError(f"only {len(points)} kept points with normals in views {views}: too few for a surface "
                         "(loosen the filters or add views)")
+    if options.normals == "estimated":
+        normals = estimated_normals(points, centres)
     facing = float(np.mean(np.einsum("ij,ij->i", normals, centres - points) > 0))
     if facing < 0.5:
         raise MeshError(f"the predicted normals face away from their cameras on {100 * (1 - facing):.0f} % of the "
@@ -135,6 +147,52 @@ def reconstruction_mesh(recon: Reconstruction, options: MeshOptions, progress=No
             "voxel_size": voxel, "normals_facing_camera": facing, "trimmed_vertices": trimmed,
             "vertices": len(mesh.vertices), "faces": len(mesh.faces)}
     return mesh, info
+
+
+def estimated_normals(points, centres, neighbours: int = ESTIMATE_NEIGHBOURS) -> np.ndarray:
+    """Unit normals [N, 3] of ``points`` [N, 3] fitted to their ``neighbours`` nearest points
+    (MeshLab's plane fit), each turned towards the camera centre [N, 3] that saw its point: the
+    orientation the predicted normals carry."""
+    import pymeshlab
+
+    meshes = pymeshlab.MeshSet()
+    meshes.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(points, np.float64)))
+    meshes.compute_normal_for_point_clouds(k=neighbours, smoothiter=0, flipflag=False)
+    normals = meshes.current_mesh().vertex_normal_matrix()
+    normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    away = np.einsum("ij,ij->i", normals, np.asarray(centres) - points) < 0
+    normals[away] *= -1
+    return normals
+
+
+def depth_grid_quads(mask, depth, edge_threshold: float = DEPTH_EDGE_THRESHOLD) -> np.ndarray:
+    """[H-1, W-1] bool: the quads of one view's depth mesh (the add-on's depth meshes and
+    ``depth_meshes``). A quad joins pixels (r, c), (r+1, c), (r+1, c+1), (r, c+1) when all four are
+    kept (``mask`` [H, W]) with z-depth > 0 (``depth`` [H, W]) and their relative depth range
+    ``(max - min) / min`` is at most ``edge_threshold``."""
+    valid = np.asarray(mask, bool) & (np.asarray(depth) > 0)
+    corners = (np.s_[:-1, :-1], np.s_[1:, :-1], np.s_[1:, 1:], np.s_[:-1, 1:])  # tl, bl, br, tr
+    d = np.stack([depth[c] for c in corners])
+    quads = np.logical_and.reduce([valid[c] for c in corners])
+    return quads & (d.max(0) - d.min(0) <= edge_threshold * d.min(0))
+
+
+def depth_meshes(recon: Reconstruction, views=None) -> SurfaceMesh:
+    """The depth meshes of ``views`` (None: all) as one mesh: two triangles per quad of
+    ``depth_grid_quads`` on each view's kept pixels, vertices at ``recon.points`` (a vertex per
+    pixel, unused ones kept), coloured by the pixels; faces counter-clockwise seen from the camera."""
+    vertices, faces, colors, offset = [], [], [], 0
+    for i in range(len(recon.names)) if views is None else views:
+        h, w = recon.mask[i].shape
+        r, c = np.nonzero(depth_grid_quads(recon.mask[i], recon.depth[i]))
+        tl, bl, br, tr = (rr * w + cc + offset for rr, cc in ((r, c), (r + 1, c), (r + 1, c + 1), (r, c + 1)))
+        # image x right, y down, camera looking along +z: tl -> bl -> br turns counter-clockwise seen from it
+        faces.append(np.concatenate([np.stack([tl, bl, br], 1), np.stack([tl, br, tr], 1)]))
+        vertices.append(recon.points[i].reshape(-1, 3))
+        colors.append(recon.images[i].reshape(-1, 3))
+        offset += h * w
+    return SurfaceMesh(np.concatenate(vertices).astype(np.float32), np.concatenate(faces).astype(np.int32),
+                       np.concatenate(colors))
 
 
 def voxel_average(points, normals, colors, max_points: int):

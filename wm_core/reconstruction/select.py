@@ -18,6 +18,8 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+from .mesh import DEPTH_EDGE_THRESHOLD
+
 _KERNEL = np.ones((3, 3), np.uint8)
 _OFFSETS = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)]
 # The mask outputs in the order the official pipeline reads them (first present; logits get a sigmoid).
@@ -30,7 +32,7 @@ class FilterOptions:
 
     confidence_percentile: float | None = None  # per view, of the point confidence; 0 keeps all (1.0: 10, 2.0: 0)
     edge_filter: bool = True
-    depth_edge_threshold: float = 0.03  # relative 3x3 depth range
+    depth_edge_threshold: float = DEPTH_EDGE_THRESHOLD  # relative 3x3 depth range
     normal_edge_threshold_deg: float | None = None  # 1.0: 5 degrees, 2.0: 1 degree
     min_depth: float = 0.0  # in model units (before any scale alignment)
     depth_mask: bool = True  # models with a mask channel (2.0): drop invalid and sky pixels

@@ -1,9 +1,9 @@
 """Per-view depth meshes: a grid mesh over the processed pixels (bpy + numpy).
 
-Vertex (row, col) of view s sits at ``points[row, col]`` (world, result frame). A quad joins
-pixels (r, c), (r+1, c), (r+1, c+1), (r, c+1) (wound to face the camera) when all four are kept
-by ``mask`` with depth > 0 and their relative depth range ``(max - min) / min`` is at most
-``depth_edge_threshold`` (0.03, the official edge threshold, SPEC §10.2); vertices no face uses
+Vertex (row, col) of view s sits at ``points[row, col]`` (world, result frame). The quads are
+``wm_core.reconstruction.mesh.depth_grid_quads`` (pixels (r, c), (r+1, c), (r+1, c+1), (r, c+1), all
+kept with depth > 0 and a relative depth range at most ``depth_edge_threshold``, 0.03, the official
+edge threshold, SPEC §10.2), wound to face the camera; vertices no face uses
 are dropped. UV map "UVMap" puts each vertex on its pixel centre: on the processed grid,
 u = (col + 0.5) / W, v = 1 - (row + 0.5) / H; or, given ``image_transform`` = (sx, sy, tx, ty, width,
 height) of the view (x_processed = s * x_original + t), on the ORIGINAL image, so the source file
@@ -19,7 +19,8 @@ from .points import add_attribute, new_mesh, new_object
 
 
 def create_depth_mesh(name, points, mask, depth, normals_world, confidence, image_path, collection,
-                      depth_edge_threshold=0.03, image_transform=None):
+                      depth_edge_threshold=core.reconstruction.mesh.DEPTH_EDGE_THRESHOLD,
+                      image_transform=None):
     """A depth-mesh object (module docstring). points [H, W, 3], mask [H, W] bool, depth [H, W]
     z-depth, normals_world [H, W, 3], confidence [H, W]; ``image_path``: the view's image on the
     processed grid (e.g. the output's colmap/images/), textured through ``nodes.image_material``,
@@ -34,11 +35,8 @@ def create_depth_mesh(name, points, mask, depth, normals_world, confidence, imag
     normals_world = check("normals_world", normals_world, (h, w, 3))
     confidence = check("confidence", confidence, (h, w))
 
-    valid = mask & (depth > 0)
+    faces = core.reconstruction.mesh.depth_grid_quads(mask, depth, depth_edge_threshold)
     corners = (np.s_[:-1, :-1], np.s_[1:, :-1], np.s_[1:, 1:], np.s_[:-1, 1:])  # tl, bl, br, tr
-    d = np.stack([depth[c] for c in corners])
-    faces = np.logical_and.reduce([valid[c] for c in corners])
-    faces &= d.max(0) - d.min(0) <= depth_edge_threshold * d.min(0)
 
     used = np.zeros((h, w), bool)
     for c in corners:
