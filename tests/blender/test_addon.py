@@ -53,7 +53,7 @@ def test_extension_is_installed_from_the_zip(addon):
     assert (installed / "wm_core" / "contract.py").is_file()
     assert (installed / "worldmirror_blender" / "build" / "scene.py").is_file()  # the add-on's build package
     for development_only in ("tests", "tools", "build", "dist", "data", "runs", "wm_core/training",
-                             "wm_core/evaluation", "wm_core/bench.py", "wm_core/render.py"):
+                             "wm_core/evaluation", "wm_core/bench.py"):
         assert not (installed / development_only).exists(), development_only
     worker = os.environ["WORLDMIRROR_PYTHON"]
     for command, code, said in (("train", 2, "not part of this installation"), ("reconstruct", 0, "--out")):

@@ -764,7 +764,7 @@ def test_batch_failure_after_exports_removes_them(addon, prefs, empty_scene, two
 
 # 8. The zip of a dirty checkout --------------------------------------------------------------------------
 
-DEVELOPMENT_ONLY_ENGINE = ("wm_core/training/", "wm_core/evaluation/", "wm_core/bench.py", "wm_core/render.py")
+DEVELOPMENT_ONLY_ENGINE = ("wm_core/training/", "wm_core/evaluation/", "wm_core/bench.py")
 
 
 def test_zip_of_a_checkout_ships_no_build_artefacts(tmp_path):
@@ -784,6 +784,7 @@ def test_zip_of_a_checkout_ships_no_build_artefacts(tmp_path):
     names = zipfile.ZipFile(zip_path).namelist()
     assert "worldmirror_blender/build/scene.py" in names and "wm_core/contract.py" in names
     assert "wm_core/cli.py" in names and "wm_core/serve.py" in names  # the worker's commands
+    assert "wm_core/render.py" in names  # the rasteriser of --refine-gaussians
     assert "requirements/worker.txt" in names  # what Set up runtime installs
     assert not [n for n in names if n.split("/")[0] in ("build", "dist", "data", "runs", "configs")
                 or ".egg-info" in n or n.startswith(("requirements/bpy", "requirements/dev"))]

@@ -8,9 +8,8 @@ import torch
 from wm_core.evaluation import metrics
 from wm_core.reconstruction.gaussian_refine import (GRAD_THRESHOLD, MIN_OPACITY, PERCENT_DENSE, SPLIT_SHRINK,
                                                     RefineError, RefineOptions, _densify, _Gaussians,
-                                                    refine_gaussians, view_order)
+                                                    photometric_loss, refine_gaussians, ssim_map, view_order)
 from wm_core.render import render
-from wm_core.training.losses import photometric_loss, ssim_map
 
 W, H = 48, 36
 

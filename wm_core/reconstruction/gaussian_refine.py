@@ -13,7 +13,7 @@ The optimisation is 3DGS's:
 * parameters: means, log scales, quaternions (w, x, y, z, normalised by the renderer), opacity
   logits, SH DC; Adam (eps 1e-15) at 3DGS's learning rates, the means' scaled by the scene extent
   (``scene_extent``) and decayed exponentially over 3DGS's 30 000-iteration horizon;
-* loss: ``training.losses.photometric_loss``, 0.8 L1 + 0.2 (1 - SSIM);
+* loss: ``photometric_loss``, 0.8 L1 + 0.2 (1 - SSIM), SSIM as the evaluation's ``metrics.ssim``;
 * one view per iteration, every view once per epoch in a seeded random order;
 * densify and prune (``densify``, 3DGS's adaptive density control): from iteration
   ``DENSIFY_FROM`` every ``DENSIFY_EVERY``, the Gaussians whose mean screen-space gradient (pixels
@@ -37,8 +37,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+import torch.nn.functional as F
+
 from ..render import rasteriser, render
-from ..training.losses import photometric_loss
 
 LEARNING_RATES = {"quats": 1e-3, "log_scales": 5e-3, "opacity_logits": 0.05, "sh_dc": 2.5e-3}  # 3DGS
 MEANS_LR = (1.6e-4, 1.6e-6)  # x scene extent: 3DGS's start and end over its horizon
@@ -74,6 +75,39 @@ class RefineOptions:
         if self.max_gaussians is not None and (not isinstance(self.max_gaussians, int) or self.max_gaussians < 1):
             raise RefineError(f"refine_gaussians: max_gaussians must be a whole number >= 1 or None, "
                               f"got {self.max_gaussians!r}")
+
+
+def ssim_map(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Per-pixel SSIM [N,H,W,C] of images [N,H,W,C] in [0, 1], the formula of the evaluation's
+    ``metrics.ssim`` (11x11 Gaussian window, sigma 1.5, per channel, zero padding, C1 = 0.01²,
+    C2 = 0.03²), differentiable."""
+    size, sigma = 11, 1.5
+    g = torch.exp(-((torch.arange(size, dtype=pred.dtype, device=pred.device) - size // 2) ** 2) / (2 * sigma ** 2))
+    g = g / g.sum()
+    channels = pred.shape[-1]
+
+    def blur(x):  # [N,C,H,W], separable, 'same' with zero padding
+        x = F.conv2d(x, g.view(1, 1, size, 1).expand(channels, 1, size, 1), padding=(size // 2, 0), groups=channels)
+        return F.conv2d(x, g.view(1, 1, 1, size).expand(channels, 1, 1, size), padding=(0, size // 2), groups=channels)
+
+    p, t = pred.permute(0, 3, 1, 2), gt.permute(0, 3, 1, 2)
+    mu_p, mu_t = blur(p), blur(t)
+    s_pp, s_tt, s_pt = blur(p * p) - mu_p ** 2, blur(t * t) - mu_t ** 2, blur(p * t) - mu_p * mu_t
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    smap = (2 * mu_p * mu_t + c1) * (2 * s_pt + c2) / ((mu_p ** 2 + mu_t ** 2 + c1) * (s_pp + s_tt + c2))
+    return smap.permute(0, 2, 3, 1)
+
+
+def photometric_loss(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, ssim_weight: float = 0.2) -> torch.Tensor:
+    """3DGS's image loss ``(1 - w) L1 + w (1 - SSIM)`` of pred/gt [N,H,W,3] in [0, 1] over mask [N,H,W]
+    pixels (both images multiplied by the mask first, as the evaluation's SSIM; L1 averaged over
+    channels)."""
+    m = mask[..., None].to(pred.dtype)
+    pred, gt = pred * m, gt * m
+    count = m.sum() * pred.shape[-1]
+    l1 = ((pred - gt).abs() * m).sum() / count.clamp_min(1)
+    dssim = ((1.0 - ssim_map(pred, gt)) * m).sum() / count.clamp_min(1)
+    return (1.0 - ssim_weight) * l1 + ssim_weight * dssim
 
 
 def scene_extent(c2w: np.ndarray, means: np.ndarray) -> float:

@@ -14,8 +14,6 @@ Choices per term (where paper and official code differ):
   SPEC ODDITY-T4);
 * normals: the angle loss mean(acos(cos)) on valid pixels; pseudo-normals from depth (plane fit by
   neighbour cross products) where a dataset has no normals;
-* refining Gaussians (``reconstruction/gaussian_refine.py``): 3DGS's own ``photometric_loss``,
-  L1 + D-SSIM (weight 0.2) with the evaluation's SSIM;
 * 3DGS: masked RGB L1 over context and novel views (+ LPIPS-VGG, weight 0.05, only when its weights
   are on this machine: ``load_lpips``), GS-depth regression (0.1), and the depth-gradient
   consistency (0.1) against the detached depth head on its top-30 % confidence pixels.
@@ -155,39 +153,6 @@ def masked_l1(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> torch
     if not mask.any():
         return (pred * 0).sum()
     return (pred - gt).abs().sum(-1)[mask].mean()
-
-
-def ssim_map(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
-    """Per-pixel SSIM [N,H,W,C] of images [N,H,W,C] in [0, 1], the formula of the evaluation's
-    ``metrics.ssim`` (11x11 Gaussian window, sigma 1.5, per channel, zero padding, C1 = 0.01²,
-    C2 = 0.03²), differentiable."""
-    size, sigma = 11, 1.5
-    g = torch.exp(-((torch.arange(size, dtype=pred.dtype, device=pred.device) - size // 2) ** 2) / (2 * sigma ** 2))
-    g = g / g.sum()
-    channels = pred.shape[-1]
-
-    def blur(x):  # [N,C,H,W], separable, 'same' with zero padding
-        x = F.conv2d(x, g.view(1, 1, size, 1).expand(channels, 1, size, 1), padding=(size // 2, 0), groups=channels)
-        return F.conv2d(x, g.view(1, 1, 1, size).expand(channels, 1, 1, size), padding=(0, size // 2), groups=channels)
-
-    p, t = pred.permute(0, 3, 1, 2), gt.permute(0, 3, 1, 2)
-    mu_p, mu_t = blur(p), blur(t)
-    s_pp, s_tt, s_pt = blur(p * p) - mu_p ** 2, blur(t * t) - mu_t ** 2, blur(p * t) - mu_p * mu_t
-    c1, c2 = 0.01 ** 2, 0.03 ** 2
-    smap = (2 * mu_p * mu_t + c1) * (2 * s_pt + c2) / ((mu_p ** 2 + mu_t ** 2 + c1) * (s_pp + s_tt + c2))
-    return smap.permute(0, 2, 3, 1)
-
-
-def photometric_loss(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, ssim_weight: float = 0.2) -> torch.Tensor:
-    """3DGS's image loss ``(1 - w) L1 + w (1 - SSIM)`` of pred/gt [N,H,W,3] in [0, 1] over mask [N,H,W]
-    pixels (both images multiplied by the mask first, as the evaluation's SSIM; L1 averaged over
-    channels)."""
-    m = mask[..., None].to(pred.dtype)
-    pred, gt = pred * m, gt * m
-    count = m.sum() * pred.shape[-1]
-    l1 = ((pred - gt).abs() * m).sum() / count.clamp_min(1)
-    dssim = ((1.0 - ssim_map(pred, gt)) * m).sum() / count.clamp_min(1)
-    return (1.0 - ssim_weight) * l1 + ssim_weight * dssim
 
 
 def depth_gradient_consistency(rendered: torch.Tensor, reference: torch.Tensor, conf: torch.Tensor,
