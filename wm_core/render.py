@@ -1,9 +1,11 @@
 """Differentiable 3D Gaussian splatting rasteriser in plain PyTorch (CPU path; gsplat on CUDA), used
-by training (rendered views as a loss) and evaluation (novel views).
+by the Gaussian refinement (``reconstruction/gaussian_refine.py``), training (rendered views as a
+loss) and evaluation (novel views).
 
 ``render`` draws 3D Gaussians into C pinhole cameras and returns RGB, expected depth and alpha.
 Gradients reach every floating-point input (means, quats, scales, opacities, colors, viewmats, Ks,
-background) through ordinary autograd; nothing here has a hand-written backward.
+background) through autograd; only the compositing of a chunk of tiles (``_Composite``) has its
+backward written out.
 
 Conventions (those of the gsplat call in SPEC §8.3):
 
@@ -48,9 +50,10 @@ Tiles are composited in vectorised chunks of at most ``CHUNK_ELEMENTS`` pixel-Ga
 ``log(opacity) - 0.5 d^T Sigma2d^-1 d`` for all [tiles, tile_pixels, K] pairs is one float64 matrix
 product (the quadratic form expanded about each tile's centre, so float32 renders lose nothing to
 the expansion), then alpha, transmittance (``cumprod`` along K) and the weighted sums follow in
-the input dtype. With gradients and more than ``CHECKPOINT_ABOVE`` pairs in a frame, every chunk is
-recomputed in the backward pass (activation checkpointing), so memory stays at about one chunk's
-intermediates plus the per-Gaussian tensors.
+the input dtype. The backward pass recomputes each chunk's forward from its per-tile inputs and
+applies the compositing's gradient formulas directly (``_Composite``), so memory stays at about one
+chunk's intermediates plus the per-Gaussian tensors whatever the image, and a backward costs about
+two forwards.
 """
 
 from __future__ import annotations
@@ -58,7 +61,6 @@ from __future__ import annotations
 import math
 
 import torch
-from torch.utils.checkpoint import checkpoint
 
 from .geometry import SH_C0
 from .models.cameras import quat_xyzw_to_rotmat
@@ -69,7 +71,6 @@ LOG_ALPHA_MIN = math.log(ALPHA_MIN)
 T_MIN = 1e-4  # stop when T * (1 - alpha) < T_MIN (3DGS; gsplat stops at <= 1e-4)
 DEPTH_EPS = 1e-10  # gsplat's clamp of alpha in the expected-depth normalisation
 CHUNK_ELEMENTS = 1 << 21  # pixel-Gaussian pairs composited per vectorised chunk
-CHECKPOINT_ABOVE = 1 << 23  # with gradients, recompute chunks in backward above this many pairs
 
 
 def project_gaussians(means, quats, scales, viewmats, Ks, width, height, near=0.01, far=1e10, eps2d=0.3):
@@ -136,20 +137,19 @@ def _log_alpha_coefficients(offset, conics, log_opac):
     return torch.stack([-0.5 * a, -0.5 * c, -b, a * m + b * n, b * m + c * n, const], dim=-1)
 
 
-def _composite(pixfeat, coef, feats):
-    """Front-to-back compositing of one chunk of B tiles (module docstring, step 2).
-
-    pixfeat [P,6] (``_pixel_features``); per tile its K Gaussians in depth order: coef [B,K,6]
-    (``_log_alpha_coefficients``; padding has a constant of -1e4) and feats [B,K,F] (what is
-    composited: rgb and z). Returns ``(sum_i w_i feats_i [B,P,F], T_final [B,P])``.
-    """
+def _composite_parts(pixfeat, coef, feats):
+    """The forward quantities of one chunk (``_Composite``): alpha, the unclamped exp, which pairs pass
+    the 1/255 test, T before each Gaussian, the early-stop mask (None when no pixel stops), the
+    weights and T_final, all [B,P,K] but T_final [B,P]."""
     log_alpha = torch.matmul(pixfeat, coef.transpose(1, 2)).to(feats.dtype)  # [B,P,K]
-    # (clamped below before exp: far-off pairs would otherwise make float denormals, which are slow)
-    alpha = torch.exp(log_alpha.clamp(min=LOG_ALPHA_MIN)).clamp(max=ALPHA_MAX)
-    alpha = torch.where(log_alpha >= LOG_ALPHA_MIN, alpha, 0.0)
+    inside = log_alpha >= LOG_ALPHA_MIN
+    # (clamped before exp: far-off pairs would otherwise make float denormals, which are slow)
+    raw = torch.exp(log_alpha.clamp(min=LOG_ALPHA_MIN))
+    alpha = torch.where(inside, raw.clamp(max=ALPHA_MAX), 0.0)
     trans = torch.cumprod(1.0 - alpha, dim=-1)  # T after each Gaussian, were none stopped
     before = torch.cat([torch.ones_like(trans[..., :1]), trans[..., :-1]], dim=-1)
     weights = alpha * before
+    keep = None
     if bool((trans[..., -1] < T_MIN).any()):
         # early stop: trans never increases, so what 3DGS composites is the prefix trans >= T_MIN
         keep = trans >= T_MIN
@@ -159,7 +159,43 @@ def _composite(pixfeat, coef, feats):
         t_final = torch.where(n_kept[..., 0] > 0, last, 1.0)
     else:
         t_final = trans[..., -1]
-    return weights @ feats, t_final
+    return alpha, raw, inside, before, keep, weights, t_final
+
+
+class _Composite(torch.autograd.Function):
+    """Front-to-back compositing of one chunk of B tiles (module docstring, step 2).
+
+    pixfeat [P,6] (``_pixel_features``); per tile its K Gaussians in depth order: coef [B,K,6]
+    (``_log_alpha_coefficients``; padding has a constant of -1e4) and feats [B,K,F] (what is
+    composited: rgb and z). Returns ``(sum_i w_i feats_i [B,P,F], T_final [B,P])``.
+
+    The backward is written out and recomputes the forward from the inputs, so no [B,P,K]
+    intermediate outlives its chunk. With w_i = a_i T_i over the composited Gaussians,
+    out = sum_i w_i f_i and T_final = prod_i (1 - a_i), given the output gradients g and g_T:
+    dL/df_i = w_i g; with c_i = f_i . g, dL/da_i = c_i T_i - (sum_{j>i} c_j w_j + g_T T_final) / (1 - a_i);
+    dL/dlog a_i = a_i dL/da_i where a_i is neither clamped at ALPHA_MAX nor below 1/255; the
+    coefficients' gradient is pixfeat^T (dL/dlog a) (log a is linear in them).
+    """
+
+    @staticmethod
+    def forward(ctx, pixfeat, coef, feats):
+        _, _, _, _, _, weights, t_final = _composite_parts(pixfeat, coef, feats)
+        ctx.save_for_backward(pixfeat, coef, feats)
+        return weights @ feats, t_final
+
+    @staticmethod
+    def backward(ctx, g_out, g_final):
+        pixfeat, coef, feats = ctx.saved_tensors
+        alpha, raw, inside, before, keep, weights, t_final = _composite_parts(pixfeat, coef, feats)
+        g_feats = weights.transpose(1, 2) @ g_out  # [B,K,F]
+        c = g_out @ feats.transpose(1, 2)  # [B,P,K]
+        cw = c * weights
+        later = cw.sum(-1, keepdim=True) - torch.cumsum(cw, dim=-1)  # sum over j > i
+        g_alpha = c * before - (later + (g_final * t_final)[..., None]) / (1.0 - alpha)
+        live = inside & (raw < ALPHA_MAX) if keep is None else inside & (raw < ALPHA_MAX) & keep
+        g_log = torch.where(live, g_alpha * alpha, 0.0)
+        g_coef = g_log.transpose(1, 2).to(pixfeat.dtype) @ pixfeat  # [B,K,6]
+        return None, g_coef, g_feats
 
 
 def _gsplat_rasterization(*tensors):
@@ -288,9 +324,6 @@ def render(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
     ly = torch.arange(P, device=means.device) // tile_size
     lx = torch.arange(P, device=means.device) % tile_size
     m2d64, con64, logop64 = m2d.double(), con.double(), torch.log(opa).double()
-    total_pairs = int(tile_counts.sum()) * P if len(tile_counts) else 0
-    use_ckpt = torch.is_grad_enabled() and total_pairs > CHECKPOINT_ABOVE and any(
-        t.requires_grad for t in (means, quats, scales, opacities, colors, viewmats, Ks))
 
     pixel_ids, values = [], []
     counts_sorted = tile_counts[by_size].tolist()
@@ -311,10 +344,7 @@ def render(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
             in_img = (px < width) & (py < height)
         coef = _log_alpha_coefficients(m2d64[idx] - centre[:, None, :], con64[idx],
                                        torch.where(inside, logop64[idx], -1e4))
-        if use_ckpt:
-            out, t_final = checkpoint(_composite, pixfeat, coef, feats[idx], use_reentrant=False)
-        else:
-            out, t_final = _composite(pixfeat, coef, feats[idx])
+        out, t_final = _Composite.apply(pixfeat, coef, feats[idx])
         pixel_ids.append(((t_cam[:, None] * height + py) * width + px)[in_img])
         values.append(torch.cat([out, t_final[..., None]], dim=-1)[in_img])
 

@@ -199,8 +199,8 @@ def test_gradients_match_dense_reference(dtype, rtol):
         assert err <= rtol * scale, f"{name}: max error {err:.3g} vs max |grad| {scale:.3g}"
 
 
-def test_chunking_and_checkpointing_change_nothing(monkeypatch):
-    """One tile per chunk (no padding), a few tiles per chunk (padding), and recomputation in backward."""
+def test_chunking_changes_nothing(monkeypatch):
+    """One tile per chunk (no padding) and a few tiles per chunk (padding) against one chunk."""
     import wm_core.render as rasterizer
 
     args = scene(9, n=40)
@@ -212,9 +212,8 @@ def test_chunking_and_checkpointing_change_nothing(monkeypatch):
         return [o.detach() for o in out] + [i.grad for i in inputs]
 
     base = run()
-    for chunk, ckpt_above in [(1, 1 << 40), (20000, 1 << 40), (20000, 0)]:  # [1,K] chunks; [5-7,K]
+    for chunk in (1, 20000):  # [1,K] chunks; [5-7,K]
         monkeypatch.setattr(rasterizer, "CHUNK_ELEMENTS", chunk)
-        monkeypatch.setattr(rasterizer, "CHECKPOINT_ABOVE", ckpt_above)
         for a, b in zip(run(), base):
             close(a, b, 1e-5 * max(1.0, b.abs().max().item()))
 
