@@ -3,9 +3,9 @@
 The output folder follows ``outdir.OutputFolder``: complete or absent, replacing only a previous
 result, one run per folder. Every check that needs no decoded pixel runs first (options, output
 folder, inputs from their headers, priors, model configuration, memory). Exit code 0 only on
-success, 130 on Ctrl-C, 128 + N on SIGTERM / SIGHUP (cleaned up like Ctrl-C); a first Ctrl-C during
-``--refine-gaussians`` ends the refinement only, and the run writes its state so far (exit 0, with a
-note; ``RefineStop``). Errors print one line
+success, 130 on Ctrl-C, 128 + N on SIGTERM / SIGHUP (cleaned up like Ctrl-C); a first Ctrl-C once
+``--refine-gaussians`` has begun ends the refinement only, and the run writes its state so far (exit
+0, with a note; ``RefineStop``). Errors print one line
 naming the file or value (with ``--json-progress``, as a JSON object ``{"error": ..., "type": ...}``).
 """
 
@@ -180,10 +180,10 @@ class Progress:
     def __init__(self, as_json: bool):
         self.as_json = as_json
         self.start = time.perf_counter()
-        self.stage = None
+        self.refining_began = False  # a "refining" stage was reported (RefineStop)
 
     def __call__(self, stage: str, fraction: float):
-        self.stage = stage
+        self.refining_began = self.refining_began or stage == "refining"
         if self.as_json:
             print(json.dumps({"stage": stage, "fraction": round(float(fraction), 4),
                               "elapsed": round(time.perf_counter() - self.start, 2)}), flush=True)
@@ -240,16 +240,17 @@ def _catch_termination() -> dict:
 
 
 class RefineStop:
-    """SIGINT (Ctrl-C, the add-on's Cancel while refining) during the "refining" stage asks the
-    Gaussian refinement to end after its current iteration, once; at any other time, or a second
-    time, it interrupts the run as usual (KeyboardInterrupt: nothing is written). Called, it
-    answers whether the refinement should end (the refinement polls it)."""
+    """The first SIGINT (Ctrl-C, the add-on's Cancel while refining) once the "refining" stage has
+    begun asks the Gaussian refinement to end after its current iteration (a no-op when it has
+    already ended: the run completes either way, so a Cancel that arrives late loses nothing);
+    before it, or a second time, SIGINT interrupts the run as usual (KeyboardInterrupt: nothing is
+    written). Called, it answers whether the refinement should end (the refinement polls it)."""
 
     def __init__(self, progress: Progress):
         self.progress, self.requested, self.noted = progress, False, False
 
     def handle(self, signum, frame):
-        if self.progress.stage != "refining" or self.requested:
+        if not self.progress.refining_began or self.requested:
             raise KeyboardInterrupt
         self.requested = True  # no printing here: the handler may interrupt a print
 

@@ -4,8 +4,8 @@
         (--input DIR_OR_VIDEO | --clip NAME) --out result.blend \\
         [--priors-from-camera NAME | --priors-from-cameras A,B,...] \\
         [--use-poses/--no-use-poses] [--use-lenses/--no-use-lenses] [--model PATH_OR_HUB_ID] \\
-        [--refine-cameras [--lens MODEL] [--solve-window N] [--nodal]] [--mesh] [--export-dir DIR] \\
-        [--python-exe PYTHON]
+        [--refine-cameras [--lens MODEL] [--solve-window N] [--nodal]] [--mesh] [--refine-gaussians N] \\
+        [--export-dir DIR] [--python-exe PYTHON]
 
 The frames are --input (a folder of images or a video file) or --clip, a Movie Clip of the opened file
 (its image sequence or movie from the clip's start frame, as the panel's Movie Clip source); exactly one
@@ -19,8 +19,10 @@ and --export-dir are checked before the job (a new or empty export folder, outsi
 appear only once everything is written. --refine-cameras solves the cameras and one lens by bundle
 adjustment after the model (frames of one size; the root records the solve); with --clip the clip's
 tracking camera gets the solved lens and distortion, saved with it in --out. --mesh adds the Poisson
-surface of the points under the root (the panel's Mesh, its depth and trim). The opened .blend and
-the inputs are never written.
+surface of the points under the root (the panel's Mesh, its depth and trim). --refine-gaussians N
+(a whole number >= 1) optimises the Gaussians for N iterations against the input images after the
+model (the panel's Refine Gaussians; slow on a CPU: 1 s or more per iteration for 77 000 Gaussians);
+the root records the refinement's report. The opened .blend and the inputs are never written.
 Exit code 0 on success, 1 with one line on stderr otherwise.
 """
 
@@ -96,6 +98,8 @@ def parse(argv):
                    help="--refine-cameras: match each frame with the next N frames (1 to 64)")
     p.add_argument("--mesh", action="store_true",
                    help="also build the Poisson surface of the points (2 or more views; pymeshlab in the worker)")
+    p.add_argument("--refine-gaussians", type=int, metavar="N",
+                   help="optimise the Gaussians for N iterations against the images (N >= 1; slow on a CPU)")
     p.add_argument("--export-dir", type=Path, help="also write gaussians.ply, cameras.json and a COLMAP model here")
     p.add_argument("--python-exe", default="", help="the worker Python (a Python with torch)")
     return p.parse_args(argv)
@@ -203,6 +207,8 @@ def main(argv) -> int:
     clip = movie_clip(args.clip) if args.clip is not None else None
     if not 1 <= args.solve_window <= 64:
         raise ValueError(f"--solve-window {args.solve_window}: expected 1 to 64 frames")
+    if args.refine_gaussians is not None and args.refine_gaussians < 1:
+        raise ValueError(f"--refine-gaussians {args.refine_gaussians}: expected a whole number of iterations >= 1")
     check_targets(args, source_path(args, clip))
     addon = enable_addon()
     model = addon.preferences.model_choice(args.model) if args.model else None
@@ -224,6 +230,9 @@ def main(argv) -> int:
     s.refine_cameras, s.solve_lens, s.solve_window = args.refine_cameras, args.lens, args.solve_window
     s.solve_nodal = args.nodal
     s.import_mesh = args.mesh
+    s.refine_gaussians = args.refine_gaussians is not None
+    if s.refine_gaussians:
+        s.refine_iterations = args.refine_gaussians
     cameras = ""
     if args.priors_from_camera:
         s.camera_priors, cameras = "SCENE_CAMERA", args.priors_from_camera

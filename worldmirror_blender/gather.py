@@ -91,6 +91,9 @@ def gather_job(context, cached: bool = False) -> Job:
     """The images to reconstruct for the scene's WorldMirror settings; GatherError explains what is
     missing. ``cached``: folders as listed when they last changed (poll and draw)."""
     s = context.scene.worldmirror
+    if s.refine_gaussians and not s.import_gaussians:
+        raise GatherError("Refine Gaussians refines the imported Gaussians: tick Gaussians under Outputs, or untick "
+                          "Refine Gaussians")
     if s.source == "FOLDER":
         folder = Path(bpy.path.abspath(s.folder))
         if not s.folder or not folder.is_dir():
@@ -203,7 +206,8 @@ def reconstruct_request(context, job: Job, out: Path, cameras_json: Path | None)
         nodal=settings.refine_cameras and settings.solve_nodal,
         window=settings.max_views if windowed(settings, len(job.names)) else None, mesh=settings.import_mesh,
         mesh_depth=settings.mesh_depth if settings.import_mesh else None,
-        mesh_trim=settings.mesh_trim if settings.import_mesh else None)
+        mesh_trim=settings.mesh_trim if settings.import_mesh else None,
+        refine_gaussians=settings.refine_iterations if settings.refine_gaussians else None)  # Gaussians on: gather_job checks
 
 
 def model_input_size(prefs) -> int | None:
@@ -252,6 +256,16 @@ def estimate(num_views: int, prefs) -> str:
         return f"~{4 * fp32[0]:.0f} s on a 2-core CPU (full model, bf16 emulated: ~4x fp32), ~{bf16[1]:.1f} GB RAM"
     seconds, memory = fp32 if precision == "fp32" else bf16
     return f"~{seconds:.0f} s on a 2-core CPU (full model, {precision}), ~{memory:.1f} GB RAM"
+
+
+def refine_estimate(iterations: int) -> str:
+    """The Gaussian refinement's time on a CPU, at least: about 1 s per iteration for 77 000 Gaussians
+    (the demo model's six examples/images views on 2 free cores; 3 to 17 s on cores shared with other
+    work), growing with the Gaussians, which the run has yet to make (the full model makes many more
+    per view)."""
+    minutes = iterations / 60
+    length = f"~{minutes:.0f} min" if minutes >= 1 else f"~{iterations} s"
+    return f"+ refining {iterations} iterations: {length} or more on a CPU per 77 000 Gaussians"
 
 
 def clip_distortion_warning(clip, refine_cameras: bool = False) -> str | None:

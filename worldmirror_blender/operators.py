@@ -22,6 +22,7 @@ from .core import contract
 from .preferences import HUB_OFFLINE_NOTE, preferences
 
 _RUNNING: dict = {}  # scene name -> the operator's run state (one reconstruction per scene at a time)
+STOPPING_REFINEMENT = "stopping the refinement (Cancel again discards the run)"
 
 
 class _Run:
@@ -65,8 +66,14 @@ class _Run:
             root = build() if selected is None else scene_model.replace(selected, context.scene, build)
         finally:
             self.cleanup()
-        self.notes = self._solve_notes(root)
+        self.notes = self._solve_notes(root) + self._refinement_notes(root)
         return root
+
+    @staticmethod
+    def _refinement_notes(root) -> list[tuple[str, str]]:
+        """After the import: (report type, message) on the Gaussian refinement (its panel line)."""
+        summary = scene_model.refinement_summary(root)
+        return [] if summary is None else [("INFO", summary)]
 
     def _solve_notes(self, root) -> list[tuple[str, str]]:
         """After the import: (report type, message) on the camera solve; a Movie Clip source gets the
@@ -144,7 +151,9 @@ class WORLDMIRROR_OT_reconstruct(bpy.types.Operator):
         settings = context.scene.worldmirror
         stage, fraction = event.get("stage"), event.get("fraction", 0)
         if stage is not None and stage != contract.DONE:
-            settings.status = f"{stage} {100 * fraction:.0f}%"
+            run = _RUNNING.get(context.scene.name)
+            stopping = stage == "refining" and run is not None and run.worker.stop_requested
+            settings.status = f"{stage} {100 * fraction:.0f}%" + (f": {STOPPING_REFINEMENT}" if stopping else "")
             settings.progress = contract.overall_progress(stage, fraction)
             if bpy.app.background:
                 print(f"WorldMirror: {settings.status}", flush=True)
@@ -221,7 +230,8 @@ class WORLDMIRROR_OT_reconstruct(bpy.types.Operator):
 
 
 class WORLDMIRROR_OT_cancel(bpy.types.Operator):
-    """Stop the running reconstruction (the scene stays as it was)"""
+    """Stop the running reconstruction (the scene stays as it was); while it refines the Gaussians, end
+    the refinement and import what it has made so far (Cancel again to stop the run)"""
 
     bl_idname = "worldmirror.cancel"
     bl_label = "Cancel"
@@ -234,8 +244,12 @@ class WORLDMIRROR_OT_cancel(bpy.types.Operator):
         return True
 
     def execute(self, context):
-        _RUNNING[context.scene.name].worker.cancel()
-        context.scene.worldmirror.status = "cancelled"
+        run = _RUNNING[context.scene.name].worker
+        if run.stage == "refining" and not run.stop_requested:
+            run.stop_refining()  # the run goes on to write and import the Gaussians refined so far
+        else:
+            run.cancel()
+        context.scene.worldmirror.status = "cancelled" if run.cancelled else STOPPING_REFINEMENT
         return {"FINISHED"}
 
 

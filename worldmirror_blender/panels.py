@@ -46,6 +46,8 @@ class WORLDMIRROR_PT_main(_Panel, bpy.types.Panel):
             target = f"{size} px model input" if size else "the model's own input size"
             layout.label(text=f"{len(job.names)} views -> {target}", icon="IMAGE_DATA")
             layout.label(text=gather.estimate(len(job.names), prefs), icon="TIME")
+            if s.refine_gaussians:
+                layout.label(text=gather.refine_estimate(s.refine_iterations), icon="TIME")
         except gather.GatherError as e:
             layout.label(text=str(e), icon="INFO")
         layout.label(text=f"Model: {model_info.model_label(preferences(context))}", icon="OUTLINER_DATA_LIGHTPROBE")
@@ -109,8 +111,14 @@ class WORLDMIRROR_PT_outputs(_Panel, bpy.types.Panel):
     def draw(self, context):
         s = context.scene.worldmirror
         col = self.layout.column(align=True)
-        for prop in ("import_points", "import_gaussians", "import_cameras", "import_shot_camera", "import_depth_meshes",
-                     "import_mesh"):
+        col.prop(s, "import_points")
+        col.prop(s, "import_gaussians")
+        row = col.row(align=True)
+        row.active = s.import_gaussians  # it refines the Gaussians the import shows
+        row.prop(s, "refine_gaussians")
+        if s.refine_gaussians:
+            row.prop(s, "refine_iterations")
+        for prop in ("import_cameras", "import_shot_camera", "import_depth_meshes", "import_mesh"):
             col.prop(s, prop)
         if s.import_mesh:
             row = self.layout.row(align=True)
@@ -148,6 +156,9 @@ class WORLDMIRROR_PT_live(_Panel, bpy.types.Panel):
             box.label(text=solve[0], icon="ERROR" if failed else "CON_CAMERASOLVER")
             for line in solve[1:]:
                 box.label(text=line)
+        refinement = scene_model.refinement_summary(root)
+        if refinement:
+            layout.box().label(text=refinement, icon="SHADERFX")
         for obj in root.children_recursive:
             for md in obj.modifiers:
                 if md.type == "NODES" and md.node_group and md.node_group.name.startswith("WorldMirror"):

@@ -46,6 +46,14 @@ class WorldMirrorSettings(bpy.types.PropertyGroup):
 
     import_points: bpy.props.BoolProperty(name="Points", default=True)
     import_gaussians: bpy.props.BoolProperty(name="Gaussians", default=True)
+    refine_gaussians: bpy.props.BoolProperty(
+        name="Refine Gaussians", default=False,
+        description="After the model, optimise the Gaussians against the input images (3D Gaussian splatting's "
+                    "loss, one view per iteration) for sharper splats: slow on a CPU, 1 s or more per iteration for "
+                    "77 000 Gaussians. Cancel while refining keeps the Gaussians refined so far")
+    refine_iterations: bpy.props.IntProperty(
+        name="Iterations", default=1000, min=1, soft_max=30000,
+        description="Refinement iterations (one input view each); 1000 to 3000 in the WorldMirror paper")
     import_cameras: bpy.props.BoolProperty(name="Cameras", default=True)
     import_shot_camera: bpy.props.BoolProperty(name="Shot camera", default=True)
     import_depth_meshes: bpy.props.BoolProperty(name="Depth meshes", default=False)

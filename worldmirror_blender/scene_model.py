@@ -61,6 +61,17 @@ def solve_summary(root, worst: int = 3) -> list[str]:
     return lines
 
 
+def refinement_summary(root) -> str | None:
+    """One line on the Gaussian refinement of the reconstruction under ``root`` (iterations asked
+    for, mean training-view PSNR before and after, where it stopped early); None without one."""
+    report = metadata(root).get("gaussian_refinement")
+    if not isinstance(report, dict):
+        return None
+    asked, done = report["iterations"], report["iterations_done"]
+    line = f"Gaussians refined: {asked} iterations, PSNR {report['psnr_before']:.1f} -> {report['psnr_after']:.1f} dB"
+    return line + (f" (stopped after {done})" if done < asked else "")
+
+
 def first_with_role(root, role, what: str):
     """The first object under ``root`` with ``role``; ValueError naming ``what`` it lacks."""
     found = children_with_role(root, role)

@@ -126,14 +126,16 @@ def _end_process(process: subprocess.Popen, grace: float = 5.0) -> None:
 class _Run:
     """One reconstruction as the operator sees it: poll it (UI) or wait for it (background mode).
     ``returncode`` is set once every event of the run is queued (the CLI's exit code, negative for a
-    signal)."""
+    signal); ``stage``: the latest stage polled (None before the first)."""
 
     def __init__(self, python: Path):
         self.python = python
         self.events: queue.Queue = queue.Queue()
         self.done: dict | None = None
         self.error: str | None = None
+        self.stage: str | None = None
         self.cancelled = False
+        self.stop_requested = False
         self.returncode: int | None = None
         self._stderr: list[str] = []
 
@@ -149,6 +151,8 @@ class _Run:
                 event = self.events.get_nowait()
             except queue.Empty:
                 break
+            if "stage" in event:
+                self.stage = event["stage"]
             if event.get("stage") == contract.DONE:
                 self.done = event
             elif "error" in event:
@@ -183,6 +187,19 @@ class _Run:
                               "requirements/worker.txt installed")
         tail = "; ".join(self._stderr[-3:]) or "no output"
         raise WorkerError(f"the worker exited with code {code}: {tail}")
+
+    def _interrupt(self, process: subprocess.Popen) -> None:
+        """Ask ``process`` to end the Gaussian refinement after its current iteration and write the
+        result (the CLI's first SIGINT once the "refining" stage has begun, ``wm_core.cli.RefineStop``;
+        after the refinement it changes nothing). Before it SIGINT ends the run with nothing written,
+        as a second one does. Windows has
+        no SIGINT for a child process: there this is :meth:`cancel`."""
+        if os.name == "nt":
+            self.cancel()
+            return
+        self.stop_requested = True
+        if process.poll() is None:
+            process.send_signal(signal.SIGINT)
 
     def wait(self, on_event=None) -> None:
         """Block until the run ends, passing events to ``on_event``; then read ``outcome()``."""
@@ -225,6 +242,11 @@ class WorkerRun(_Run):
         self.cancelled = True
         _end_process(self.process)
 
+    def stop_refining(self):
+        """End the Gaussian refinement after its current iteration; the run then writes its result
+        (``_Run._interrupt``: SIGINT to the child; on Windows, :meth:`cancel`)."""
+        self._interrupt(self.process)
+
 
 class ResidentRun(_Run):
     """One reconstruction on the resident worker; ``model_cached`` says whether it found its model loaded."""
@@ -240,6 +262,13 @@ class ResidentRun(_Run):
         self.cancelled = True
         if self.owner.process is self.process:
             self.owner.kill()
+
+    def stop_refining(self):
+        """End the Gaussian refinement after its current iteration; the run then writes its result and
+        the worker stays (``_Run._interrupt``: SIGINT to the serve process, which runs the CLI in its
+        main thread; on Windows, :meth:`cancel`)."""
+        if self.owner.process is self.process:
+            self._interrupt(self.process)
 
 
 class ResidentWorker:

@@ -5,6 +5,7 @@ and its reading of the protocol (events, done, error, exit codes) from a stand-i
 Every test ends the processes it started.
 """
 
+import json
 import os
 import signal
 import sys
@@ -116,6 +117,26 @@ def test_cancel_ends_the_worker(resident, tmp_path):
     assert run.process.poll() is not None and not resident.alive
     with pytest.raises(worker.WorkerError, match="cancelled"):
         run.outcome()
+
+
+@pytest.mark.parametrize("on_resident", [False, True], ids=["own process", "resident worker"])
+def test_stop_refining_writes_the_gaussians_refined_so_far(resident, on_resident, tmp_path):
+    request = contract.Request(inputs=IMAGES, out=str(tmp_path / "a"), formats=[], refine_gaussians=100,
+                               extra=["--size", "140"])
+    run = resident.submit(PYTHON, request) if on_resident else worker.WorkerRun(PYTHON, request)
+    try:  # an iteration done (100 iterations report after each one)
+        wait_for(lambda: any(e.get("stage") == "refining" and e["fraction"] > 0 for e in run.poll()), TIMEOUT_S)
+        assert run.stage == "refining"
+        run.stop_refining()
+        events = finish(run)
+    finally:
+        if not run.finished:
+            run.cancel()
+    assert run.stop_requested and run.outcome()["out"] == str(tmp_path / "a")
+    assert any("ending the Gaussian refinement here" in e.get("note", "") for e in events)
+    report = json.loads((tmp_path / "a" / "result.json").read_text())["gaussian_refinement"]
+    assert 1 <= report["iterations_done"] < report["iterations"] == 100
+    assert resident.alive == on_resident  # the resident worker stays for the next run
 
 
 def test_another_key_or_python_starts_a_new_worker(resident, tmp_path):

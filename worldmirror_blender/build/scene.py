@@ -13,7 +13,8 @@ result's own frame; the root maps it into the scene:
 
 Every object has its role (``contract.ROLE``: "root", "points", "gaussians", "view_camera",
 "shot_camera", "depth", "mesh"); the root also holds the result's metadata as JSON (``ROOT_TAG``; with the
-camera solve its ``solve`` section, or its error). The root
+camera solve its ``solve`` section, or its error; with a Gaussian refinement its
+``gaussian_refinement`` report). The root
 and every object and collection made for it carry the same ``RECONSTRUCTION_ID``, so a
 reconstruction's parts are found however the user renames or moves them (scene_model.py). A result folder that does
 not hold what ``reconstruction.Reconstruction`` describes raises ResultError naming the folder
@@ -123,7 +124,8 @@ def _build(context, recon, name: str, options: ImportOptions):
                                      "priors_used": recon.info.get("priors_used"), "model": recon.info.get("model"),
                                      "dtype": recon.info.get("options", {}).get("dtype"),
                                      "num_gaussians": int(len(recon.gaussian_means)),
-                                     "solve": recon.info.get("solve")},
+                                     "solve": recon.info.get("solve"),
+                                     "gaussian_refinement": recon.info.get("gaussian_refinement")},
                                     default=float)
         if options.points:
             xyz, rgb, conf, normals, index = recon.masked_points()
