@@ -99,6 +99,11 @@ def test_given_intrinsics_stay_fixed(shot):
     solve = bundle_adjust(tracks, start, K, (W, H), fixed_intrinsics=True)
     np.testing.assert_allclose(solve.lens.K, K[0])
     assert rotation_errors(solve.c2w, truth).max() < 0.1
+    # the focal alone held (8 % off): the principal point still starts at the image centre, the distortion is solved
+    start_K = np.tile(np.array([[F * 1.08, 0, W / 2 + 7], [0, F * 1.08, H / 2 + 7], [0, 0, 1]]), (len(truth), 1, 1))
+    held = bundle_adjust(tracks, start, start_K, (W, H), refine_focal=False)
+    np.testing.assert_allclose(held.lens.K, [[F * 1.08, 0, W / 2], [0, F * 1.08, H / 2], [0, 0, 1]])
+    assert held.lens.distortion["k1"] != 0.0
 
 
 def test_wrong_matches_are_rejected(shot):
@@ -173,9 +178,10 @@ def test_a_nodal_solve_keeps_one_optical_centre_and_finds_rotations_and_lens(pan
     solve = bundle_adjust(tracks, start, K, (W, H), nodal=True, depth=8.0)
     assert solve.nodal and solve.solved.all()
     centres = solve.c2w[:, :3, 3]
-    assert np.linalg.norm(centres - centres.mean(axis=0), axis=1).max() < 0.01 * 8.0  # one centre (prior: 1e-3 depth)
+    # one centre (prior: 1e-6 depth; at 1e-3 the centres spread by 1.3e-3)
+    assert np.linalg.norm(centres - centres.mean(axis=0), axis=1).max() < 1e-5 * 8.0
     world = np.einsum("sij,skj->sik", solve.c2w[:, :3, :3], truth[:, :3, :3])  # solved = world @ true, one world
-    assert rotation_angle_deg(np.einsum("ji,sjk->sik", world[0], world)).max() < 0.1  # measured 0.07
+    assert rotation_angle_deg(np.einsum("ji,sjk->sik", world[0], world)).max() < 0.1  # measured 0.09
     assert abs(solve.lens.params["f"] / F - 1) < 0.005 and abs(solve.lens.distortion["k1"] - K1) < 0.01
     assert solve.rms_px < 1.5 * NOISE_PX * np.sqrt(2)
     with pytest.raises(SolveError, match="not with given poses"):

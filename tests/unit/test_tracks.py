@@ -47,6 +47,21 @@ def test_tracks_are_geometrically_right(shot, plain):
     assert np.percentile(errors, 95) < 1.0 and np.median(errors) < 0.3
 
 
+def test_observations_align_where_the_frame_turns_about_its_axis(shot):
+    """The plane's frames rolled 4 degrees a frame more about the optical axis (each image turned
+    about the principal point through the exact homography): a patch that turns with the frame
+    biases an alignment that only shifts it (the first frame's patch unwarped measured a median of
+    0.14 px and a p95 of 0.54 px here); warped by the pair's homography, 0.013 and 0.030 px."""
+    images, c2w, _ = shot
+    rolled_images, rolled = [], c2w.copy()
+    for i, image in enumerate(images):
+        rolled[i, :3, :3] = c2w[i, :3, :3] @ cv2.Rodrigues(np.array([0.0, 0.0, np.radians(4.0 * i)]))[0]
+        turn = homography(rolled[i]) @ np.linalg.inv(homography(c2w[i]))
+        rolled_images.append(cv2.warpPerspective(image, turn, image.shape[1::-1], flags=cv2.INTER_LINEAR))
+    errors = transfer_errors(build_tracks(rolled_images, window=4, max_features=1500), rolled)
+    assert np.median(errors) < 0.05 and np.percentile(errors, 95) < 0.2, (np.median(errors), np.percentile(errors, 95))
+
+
 def test_the_predicted_geometry_guides_the_matches(shot, plain):
     images, c2w, depth = shot
     Ks = np.stack([K] * len(images))

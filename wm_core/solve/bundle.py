@@ -125,13 +125,14 @@ def _c2w(cam_from_world) -> np.ndarray:
 
 def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[int, int], *, lens: str = "RADIAL",
                   fixed_poses=None, fixed_intrinsics: bool = False, refine_principal_point: bool = False,
-                  refine_distortion: bool = True, thresholds_px=ROUND_THRESHOLDS_PX,
+                  refine_focal: bool = True, refine_distortion: bool = True, thresholds_px=ROUND_THRESHOLDS_PX,
                   loss_scale_px: float = 1.0, nodal: bool = False, depth: float = 1.0) -> CameraSolve:
     """Refine the cameras ``c2w`` [S, 4, 4] and intrinsics ``K`` [S, 3, 3] (their medians start the one
     shared lens) of frames of ``size`` (W, H) from ``tracks``. ``fixed_poses`` [S] bool keeps those
     poses as given (user priors); ``fixed_intrinsics`` keeps focal and principal point (the distortion
     is still solved unless ``lens`` has none or ``refine_distortion`` is off: then it stays 0, as a
-    start whose focal is far off needs, or the distortion soaks up the focal's error). One round per
+    start whose focal is far off needs, or the distortion soaks up the focal's error); ``refine_focal``
+    off keeps the focal as started (the principal point still starts at the image centre). One round per
     entry of ``thresholds_px``: triangulate the tracks that have no point, bundle-adjust, drop
     observations farther than the threshold. ``nodal``: one optical centre for every frame (the
     median of the start's; not with ``fixed_poses``), tracks placed at ``depth`` (the caller's units)
@@ -183,7 +184,7 @@ def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[in
 
     options = pycolmap.BundleAdjustmentOptions()
     options.print_summary = False
-    options.refine_focal_length = not fixed_intrinsics
+    options.refine_focal_length = refine_focal and not fixed_intrinsics
     options.refine_principal_point = refine_principal_point and not fixed_intrinsics
     options.refine_extra_params = refine_distortion and lens != "SIMPLE_PINHOLE"
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
@@ -230,7 +231,11 @@ def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[in
         rounds=len(thresholds_px), terminations=terminations, nodal=nodal)
 
 
-NODAL_CENTRE_STD = 1e-3  # of the track depth: how far a nodal solve's position prior lets a centre move
+# Of the track depth: how far a nodal solve's position prior lets a centre move. The tracks' depths are free,
+# so a centre that moves gives every track a parallax to fit its noise with (at 1e-3 the benchmark's nodal
+# plate fitted 0.13 px where its true cameras leave 0.21, the focal 1.7 % off); at 1e-6 a track a tenth of
+# the depth away sees 0.005 px of parallax at a focal of 500 px.
+NODAL_CENTRE_STD = 1e-6
 NODAL_TRUST_RADIUS = 1e6  # Ceres' default 1e16 lets the rank-deficient steps fail Cholesky hundreds of times
 
 

@@ -1,6 +1,10 @@
 """A shot's camera solve: tracks guided by the predicted geometry and a pinhole bundle adjustment,
 then, for each tolerance of ``GUIDES_PX``, tracks guided again by the last solve's epipolar lines
-and another adjustment (the lens's distortion freed in the last), then a run-away check.
+and another adjustment (the lens's distortion freed in the last), then a run-away check. The first
+adjustment keeps the starting focal where its tracks reach under ``MIN_FOCAL_COVERAGE`` of the frame
+(a poor prediction guides matches in a corner only, which fix the focal no better than a narrower
+lens: on the 3-frame plane of the tests it ran from -5 % to +31 % and the later solves stayed at
++19 %; held, they found it to 0.2 %, and to 2 % on every run of 3 to 5 of the plane's frames).
 
 Inputs are a reconstruction's frames in one frame of reference (``c2w`` OpenCV camera-to-world,
 ``K`` and pixels in the pixel-centre convention of ``geometry``, z-depth in the units of ``c2w``);
@@ -29,6 +33,8 @@ FIRST_GUIDE = 0.05  # of the image diagonal: feed-forward cameras are off by deg
 GUIDES_PX = (16.0, 4.0)  # epipolar tolerance of the matches after each solve
 MAX_FOCAL_CHANGE = 3.0  # a solved focal further than this factor from the start has run away
 MAX_DISTORTION = 0.1  # of the image diagonal: the most a solved distortion may move the corners
+COVERAGE_CELLS = 4  # the frame cut into 4 x 4 cells to measure how much of it tracks reach
+MIN_FOCAL_COVERAGE = 0.5  # share of those cells the first tracks must reach for the first solve to refine the focal
 
 
 @dataclass(frozen=True)
@@ -73,8 +79,10 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
 
     positive = depth[np.isfinite(depth) & (depth > 0)]
     scene_depth = float(np.median(positive)) if positive.size else 1.0
+    coverage = _coverage(tracks, W, H)
     solve = bundle_adjust(tracks, c2w, K, (W, H), lens=lens, fixed_poses=fixed_poses,
-                          fixed_intrinsics=fixed_intrinsics, refine_distortion=False, nodal=nodal, depth=scene_depth)
+                          fixed_intrinsics=fixed_intrinsics, refine_focal=coverage >= MIN_FOCAL_COVERAGE,
+                          refine_distortion=False, nodal=nodal, depth=scene_depth)
 
     # From the network's start (focal off by tens of per cent) the distortion waits for the last solve;
     # each solve's epipolar lines then guide the matches (not the network's depth: the solve knows
@@ -90,8 +98,16 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
                               nodal=nodal, depth=scene_depth)
     final = solve
     final.notes.append(f"tracks: {len(np.unique(tracks.track))} over {len(c2w)} frames (window {window})")
+    if coverage < MIN_FOCAL_COVERAGE:
+        final.notes.append(f"the first solve kept the starting focal: its tracks reached {coverage:.0%} of the frame")
     _check_lens(final, float(np.median(K[:, 0, 0])), W, H)
     return final
+
+
+def _coverage(tracks, W: int, H: int) -> float:
+    """Share of the frame's ``COVERAGE_CELLS`` x ``COVERAGE_CELLS`` cells that hold an observation."""
+    cells = np.clip((tracks.xy / [W, H] * COVERAGE_CELLS).astype(int), 0, COVERAGE_CELLS - 1)
+    return len(np.unique(cells[:, 0] * COVERAGE_CELLS + cells[:, 1])) / COVERAGE_CELLS ** 2
 
 
 def _check_lens(solve: CameraSolve, start_focal: float, W: int, H: int) -> None:
