@@ -230,12 +230,12 @@ def evaluate_surfaces(scenes: list, net, views: int, target_size: int | None = N
 
 
 def evaluate_refinement(scenes: list, net, views: int, counts: tuple, target_size: int | None = None,
-                        lpips=None) -> dict:
+                        lpips=None, densify: bool = True) -> dict:
     """{iterations: mean novel-view PSNR / SSIM (/ LPIPS), refinement seconds, Gaussians} over the
     scenes, 0 being the feed-forward Gaussians: one refinement of max(counts) iterations per scene
     from the predicted cameras (no priors), scored when it has done each count (the first N
     iterations of a refinement are an N-iteration refinement, ``gaussian_refine``); the seconds
-    leave out the scoring."""
+    leave out the scoring; ``densify`` as ``RefineOptions``."""
     import time
 
     from ..reconstruction.gaussian_refine import RefineOptions, refine_gaussians
@@ -265,7 +265,8 @@ def evaluate_refinement(scenes: list, net, views: int, counts: tuple, target_siz
                 print(f"{scene.name}: {done} iterations {rows[done][-1]}", flush=True)
 
         refine_gaussians({name: getattr(recon, f"gaussian_{name}") for name in fields}, recon.images, recon.c2w,
-                         recon.K_processed, inside, RefineOptions(max(counts)), on_iteration=score_counts)
+                         recon.K_processed, inside, RefineOptions(max(counts), densify=densify),
+                         on_iteration=score_counts)
     return {count: {k: float(np.mean([r[k] for r in rs])) for k in rs[0]} for count, rs in rows.items() if rs}
 
 
@@ -333,6 +334,7 @@ def main(argv=None) -> int:
     p.add_argument("--refine-gaussians", type=int, nargs="+", metavar="N",
                    help="also score the novel views after refining the Gaussians for each N iterations "
                         "(refinement.md; one refinement of the largest N per scene)")
+    p.add_argument("--no-densify", action="store_true", help="--refine-gaussians: without clone / split / prune")
     args = p.parse_args(argv)
     if args.refine_gaussians and min(args.refine_gaussians) < 1:
         p.error(f"--refine-gaussians: iteration counts must be >= 1, got {args.refine_gaussians}")
@@ -354,7 +356,7 @@ def main(argv=None) -> int:
         print((args.out / "surfaces.md").read_text())
     if args.refine_gaussians:
         rows = evaluate_refinement(scenes, net, args.views, tuple(sorted(set(args.refine_gaussians))), args.size,
-                                   load_lpips("alex")[0])
+                                   load_lpips("alex")[0], densify=not args.no_densify)
         (args.out / "refinement.json").write_text(json.dumps(rows, indent=1))
         write_table(rows, args.out / "refinement.md", "iterations", {"lpips"})
         print((args.out / "refinement.md").read_text())
