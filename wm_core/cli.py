@@ -161,8 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "from the points' neighbours (as tools without a normal-predicting model do)")
     p.add_argument("--refine-gaussians", type=_number(1, whole=True), default=None, metavar="N",
                    help="refine the Gaussians by N iterations of 3DGS optimisation (L1 + D-SSIM, densify / prune) "
-                        "against the input views from the output cameras; one view per iteration (on the CPU about "
-                        "1 s each at the demo model's size; gsplat on CUDA). Ctrl-C ends it and keeps the state so far")
+                        "against the input views from the output cameras; one view per iteration (on a 2-core CPU 1-3 s "
+                        "each at the demo model's size; gsplat on CUDA). Ctrl-C ends it and keeps the state so far")
     p.add_argument("--formats", nargs="*", choices=FORMATS, default=list(DEFAULT_FORMATS), metavar="FORMAT",
                    help=f"files to write besides result.npz/json: {' '.join(FORMATS)} (default: all but "
                         "colmap-text; colmap is the binary COLMAP model, colmap-text adds its .txt files; none "
