@@ -19,11 +19,32 @@ def run_summary(run: Path) -> dict:
             "final": state["history"][-1] if state["history"] else {}}
 
 
+def applications_section(folder: Path) -> str:
+    """The paper's two applications measured on the held-out split (``eval --mesh --refine-gaussians``)."""
+    surfaces, refinement = (folder / "surfaces.md").read_text(), (folder / "refinement.md").read_text()
+    return f"""
+## Applications: meshes and refined Gaussians
+
+`python -m wm_core eval --data data/synth --split test --model wm_core/assets/default_model --views 4 --priors none
+--mesh --refine-gaussians 250 1000 --max-scenes 3 --out runs/default_eval_applications`.
+
+Surfaces (`wm_core/evaluation/surfaces.py`), aligned to the truth by the point-map alignment; Poisson at octree
+depth 8; distances in scene units:
+
+{surfaces}
+Novel views after refining the predicted Gaussians against the 4 input views from the predicted cameras
+(`--refine-gaussians N`; seconds: the refinement's wall time on this machine's CPU, one thread):
+
+{refinement}"""
+
+
 def main():
     geometry, gaussians = run_summary(REPO / "runs/default_geometry"), run_summary(REPO / "runs/default_gaussians")
     config = json.loads((DEFAULT_MODEL_DIR / "config.json").read_text())
     params = __import__("wm_core").verify_checkpoint(DEFAULT_MODEL_DIR)
     table = (REPO / "runs/default_eval/metrics.md").read_text()
+    extras = REPO / "runs/default_eval_applications"
+    applications = applications_section(extras) if (extras / "surfaces.md").is_file() else ""
     shutil.copy(REPO / "runs/default_geometry/loss_curves.png", DEFAULT_MODEL_DIR / "loss_curves.png")
     card = f"""# WorldMirror demo model (bundled default)
 
@@ -82,7 +103,7 @@ within noise of best everywhere — the direction the paper reports. Novel views
 11.9 vs 9.7 dB without priors, 13.6 dB with all priors) but stay blurry: the Gaussian stage is short and the
 model small. Intrinsics alone barely change anything
 here, as every view shares one lens that the model already predicts well.
-"""
+{applications}"""
     (DEFAULT_MODEL_DIR / "MODEL_CARD.md").write_text(card)
     print(card)
 
