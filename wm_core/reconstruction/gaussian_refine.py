@@ -69,10 +69,11 @@ class RefineOptions:
     seed: int = 0
 
     def check(self) -> None:
-        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or self.iterations < 1:
+        whole = lambda value: not isinstance(value, bool) and isinstance(value, (int, np.integer)) and value >= 1
+        if not whole(self.iterations):
             raise RefineError(f"refine_gaussians: the iteration count must be a whole number >= 1, "
                               f"got {self.iterations!r}")
-        if self.max_gaussians is not None and (not isinstance(self.max_gaussians, int) or self.max_gaussians < 1):
+        if self.max_gaussians is not None and not whole(self.max_gaussians):
             raise RefineError(f"refine_gaussians: max_gaussians must be a whole number >= 1 or None, "
                               f"got {self.max_gaussians!r}")
 
@@ -318,7 +319,7 @@ def refine_gaussians(gaussians: dict, images: np.ndarray, c2w: np.ndarray, K: np
     seconds = time.perf_counter() - started
     refined = g.numpy()
     return refined, {
-        "iterations": options.iterations, "iterations_done": done, "stopped": stopped,
+        "iterations": int(options.iterations), "iterations_done": done, "stopped": stopped,
         "seconds": round(seconds, 2), "gaussians_before": start_count, "gaussians_after": len(g),
         "densify": options.densify, **counts, "psnr_before": round(psnr_before, 3),
         "psnr_after": round(training_psnr(), 3), "loss_first": first_loss, "loss_last": last_loss,
