@@ -249,9 +249,8 @@ def evaluate_refinement(scenes: list, net, views: int, counts: tuple, target_siz
         fields = ("means", "quats", "scales", "opacities", "sh_dc")
         rows[0].append({**_novel_view_metrics(recon, gt, lpips=lpips), "seconds": 0.0,
                         "gaussians": len(recon.gaussian_means)})
-        inside = np.stack([inside_image(view_transform(int(w), int(h), recon.processed_size, recon.info["options"]["mode"],
-                                                       recon.info["options"]["target_size"]), int(w), int(h))
-                           for w, h in recon.original_sizes])
+        inside = np.stack([inside_image(ViewTransform(*tf, recon.processed_size), int(w), int(h))
+                           for tf, (w, h) in zip(recon.transforms, recon.original_sizes)])
         clock = {"start": time.perf_counter(), "scoring": 0.0}
 
         def score_counts(done, current):

@@ -36,9 +36,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-
 import torch.nn.functional as F
 
+from ..models.cameras import quat_xyzw_to_rotmat
 from ..render import rasteriser, render
 
 LEARNING_RATES = {"quats": 1e-3, "log_scales": 5e-3, "opacity_logits": 0.05, "sh_dc": 2.5e-3}  # 3DGS
@@ -188,14 +188,6 @@ class _Gaussians:
                     "sh_dc": to(sh_dc)}
 
 
-def _quat_rotations(quats: torch.Tensor) -> torch.Tensor:
-    """[N,3,3] rotations of (w, x, y, z) quaternions of any norm."""
-    w, x, y, z = (quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)).unbind(-1)
-    return torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], dim=-1).reshape(-1, 3, 3)
-
-
 def _densify(g: _Gaussians, mean_grad: torch.Tensor, extent: float, limit: int, generator: torch.Generator) -> dict:
     """One round of clone / split / prune (module docstring); returns the counts."""
     with torch.no_grad():
@@ -209,7 +201,7 @@ def _densify(g: _Gaussians, mean_grad: torch.Tensor, extent: float, limit: int, 
         clones = {name: t[small] for name, t in p.items()}
         scales = torch.exp(p["log_scales"][large]).repeat(2, 1)
         offsets = torch.randn(scales.shape, generator=generator, device=scales.device) * scales
-        rotations = _quat_rotations(p["quats"][large]).repeat(2, 1, 1)
+        rotations = quat_xyzw_to_rotmat(p["quats"][large][:, [1, 2, 3, 0]]).repeat(2, 1, 1)  # ours are w, x, y, z
         halves = {name: t[large].repeat(2, *([1] * (t.dim() - 1))) for name, t in p.items()}
         halves["means"] = halves["means"] + (rotations @ offsets[..., None])[..., 0]
         halves["log_scales"] = torch.log(scales / SPLIT_SHRINK)
