@@ -48,9 +48,10 @@ def lens_image(texture, c2w, k1: float, k2: float):
     return cv2.remap(texture, texel[..., 0], texel[..., 1], cv2.INTER_LINEAR)
 
 
-def plane_shot(frames: int = 5, k1: float = 0.0, k2: float = 0.0):
-    """(images [frames] uint8 RGB, c2w [frames, 4, 4], depth [frames, H, W]) of a dolly-and-pan, seen
-    through the radial lens k1, k2 (none by default: exact homographies)."""
+def plane_shot(frames: int = 5, k1: float = 0.0, k2: float = 0.0, nodal: bool = False):
+    """(images [frames] uint8 RGB, c2w [frames, 4, 4], depth [frames, H, W]) of a dolly-and-pan (a pan
+    about the origin if ``nodal``), seen through the radial lens k1, k2 (none by default: exact
+    homographies)."""
     rng = np.random.default_rng(0)
     noise = sum(cv2.resize(rng.uniform(0, 255, (s, s, 3)).astype(np.float32), (TEXTURE, TEXTURE),
                            interpolation=cv2.INTER_CUBIC) for s in (40, 150, 600))
@@ -58,7 +59,7 @@ def plane_shot(frames: int = 5, k1: float = 0.0, k2: float = 0.0):
     c2w = np.tile(np.eye(4), (frames, 1, 1))
     for i in range(frames):
         c2w[i, :3, :3] = rotation_y(-6 + 3 * i)
-        c2w[i, :3, 3] = [0.25 * i - 0.5, 0.05 * i, 0.1 * i]
+        c2w[i, :3, 3] = 0.0 if nodal else [0.25 * i - 0.5, 0.05 * i, 0.1 * i]
     if k1 or k2:
         images = [lens_image(texture, p, k1, k2) for p in c2w]
     else:

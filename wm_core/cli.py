@@ -136,8 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lens", choices=list(LENS_MODELS), default="RADIAL",
                    help="--refine-cameras: lens model (default RADIAL: f, cx, cy, k1, k2)")
     p.add_argument("--fixed-focal", action="store_true", help="--refine-cameras: keep the focal length as started")
-    p.add_argument("--nodal", action="store_true",
-                   help="--refine-cameras: a nodal (tripod) shot: rotations and lens about one optical centre")
+    p.add_argument("--nodal", action=argparse.BooleanOptionalAction, default=None,
+                   help="--refine-cameras: a nodal (tripod) shot, rotations and lens about one optical centre "
+                        "(--no-nodal: a free camera; default: detected from the tracks)")
     m = MeshOptions()
     p.add_argument("--mesh", action="store_true",
                    help="also write mesh.ply and mesh.glb: the watertight surface of the kept points by screened "

@@ -111,8 +111,8 @@ class Request:
     ``model``: a checkpoint folder or Hugging Face id (None: the bundled demo model). ``frames``: for one
     video input, the 0-based frame indices as a range. ``formats``: files besides result.npz/json
     (None: the CLI's default set; [] writes only the result files). ``refine_cameras``: the camera solve
-    (``--refine-cameras``; ``lens`` and ``solve_window``, None for the CLI's defaults, and ``nodal`` go
-    with it only).
+    (``--refine-cameras``; ``lens`` and ``solve_window``, None for the CLI's defaults, and ``nodal``,
+    None to detect it, go with it only).
     ``window``: at most this many views per forward pass (``--window``: overlapping windows chained
     into one shot). ``mesh``: the Poisson surface too (``--mesh``; ``mesh_depth``, ``mesh_trim``,
     None for the CLI's defaults, go with it only). ``refine_gaussians``: that many iterations of
@@ -138,7 +138,7 @@ class Request:
     refine_cameras: bool = False
     lens: str | None = None
     solve_window: int | None = None
-    nodal: bool = False
+    nodal: bool | None = None
     window: int | None = None
     mesh: bool = False
     mesh_depth: int | None = None
@@ -179,7 +179,7 @@ class Request:
                 args += ["--lens", self.lens]
             if self.solve_window is not None:
                 args += ["--solve-window", str(self.solve_window)]
-            args += ["--nodal"] if self.nodal else []
+            args += {True: ["--nodal"], False: ["--no-nodal"], None: []}[self.nodal]
         if self.mesh:
             args.append("--mesh")
             if self.mesh_depth is not None:

@@ -4,7 +4,7 @@
         (--input DIR_OR_VIDEO | --clip NAME) --out result.blend \\
         [--priors-from-camera NAME | --priors-from-cameras A,B,...] \\
         [--use-poses/--no-use-poses] [--use-lenses/--no-use-lenses] [--model PATH_OR_HUB_ID] \\
-        [--refine-cameras [--lens MODEL] [--solve-window N] [--nodal]] [--mesh] [--refine-gaussians N] \\
+        [--refine-cameras [--lens MODEL] [--solve-window N] [--[no-]nodal]] [--mesh] [--refine-gaussians N] \\
         [--export-dir DIR] [--python-exe PYTHON]
 
 The frames are --input (a folder of images or a video file) or --clip, a Movie Clip of the opened file
@@ -93,7 +93,9 @@ def parse(argv):
     p.add_argument("--refine-cameras", action="store_true",
                    help="solve the cameras and one lens by bundle adjustment (frames of one size)")
     p.add_argument("--lens", choices=LENS_MODELS, default="RADIAL", help="--refine-cameras: the lens model")
-    p.add_argument("--nodal", action="store_true", help="--refine-cameras: a nodal (tripod) shot, one optical centre")
+    p.add_argument("--nodal", action=argparse.BooleanOptionalAction, default=None,
+                   help="--refine-cameras: a nodal (tripod) shot, one optical centre (--no-nodal: a free camera; "
+                        "default: detected)")
     p.add_argument("--solve-window", type=int, default=5, metavar="N",
                    help="--refine-cameras: match each frame with the next N frames (1 to 64)")
     p.add_argument("--mesh", action="store_true",
@@ -228,7 +230,7 @@ def main(argv) -> int:
         s.folder, s.video = (str(args.input.resolve()), "") if args.input.is_dir() else ("", str(args.input.resolve()))
     s.use_poses, s.use_lenses = args.use_poses, args.use_lenses
     s.refine_cameras, s.solve_lens, s.solve_window = args.refine_cameras, args.lens, args.solve_window
-    s.solve_nodal = args.nodal
+    s.solve_motion = next(motion for motion, nodal in addon.gather.NODAL_OF_MOTION.items() if nodal is args.nodal)
     s.import_mesh = args.mesh
     s.refine_gaussians = args.refine_gaussians is not None
     if s.refine_gaussians:

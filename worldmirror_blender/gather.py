@@ -15,6 +15,8 @@ from .core import config as config_module
 from .core import contract, exporters, formats
 from .preferences import preferences
 
+NODAL_OF_MOTION = {"AUTO": None, "NODAL": True, "FREE": False}  # the solve_motion setting -> Request.nodal
+
 
 class GatherError(ValueError):
     """Nothing usable to reconstruct, with the reason for the user."""
@@ -203,7 +205,7 @@ def reconstruct_request(context, job: Job, out: Path, cameras_json: Path | None)
         frames=job.video_frames, refine_cameras=settings.refine_cameras,
         lens=settings.solve_lens if settings.refine_cameras else None,
         solve_window=settings.solve_window if settings.refine_cameras else None,
-        nodal=settings.refine_cameras and settings.solve_nodal,
+        nodal=NODAL_OF_MOTION[settings.solve_motion] if settings.refine_cameras else None,
         window=settings.max_views if windowed(settings, len(job.names)) else None, mesh=settings.import_mesh,
         mesh_depth=settings.mesh_depth if settings.import_mesh else None,
         mesh_trim=settings.mesh_trim if settings.import_mesh else None,

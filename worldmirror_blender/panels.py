@@ -131,7 +131,7 @@ class WORLDMIRROR_PT_outputs(_Panel, bpy.types.Panel):
             col = self.layout.column(align=True)
             col.prop(s, "solve_lens")
             col.prop(s, "solve_window")
-            col.prop(s, "solve_nodal")
+            col.prop(s, "solve_motion")
 
 
 class WORLDMIRROR_PT_live(_Panel, bpy.types.Panel):

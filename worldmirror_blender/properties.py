@@ -85,10 +85,14 @@ class WorldMirrorSettings(bpy.types.PropertyGroup):
                ("SIMPLE_PINHOLE", "Pinhole", "Focal length and optical centre, no distortion")])
     solve_window: bpy.props.IntProperty(name="Match window", default=5, min=1, max=64,
                                         description="The camera solve matches each frame with the next N frames")
-    solve_nodal: bpy.props.BoolProperty(
-        name="Nodal (tripod)", default=False,
-        description="The camera only turned about one point (a tripod pan or tilt): solve rotations and lens "
-                    "about one optical centre (not with camera priors' poses)")
+    solve_motion: bpy.props.EnumProperty(
+        name="Camera motion", default="AUTO",
+        description="How the camera moved, for the camera solve",
+        items=[("AUTO", "Detect", "Solve a nodal shot as one where a fit about one optical centre explains the "
+                                  "tracks as well as a free camera does"),
+               ("NODAL", "Nodal (tripod)", "The camera only turned about one point (a tripod pan or tilt): solve "
+                                           "rotations and lens about one optical centre (not with camera priors' poses)"),
+               ("FREE", "Free", "The camera moved: solve positions too")])
 
     status: bpy.props.StringProperty(name="Status", default="")
     progress: bpy.props.FloatProperty(name="Progress", subtype="FACTOR", min=0, max=1)

@@ -73,13 +73,15 @@ def test_request_arguments_carry_the_solve_options(addon):
     assert contract.Request(inputs=["a.png"], out="out", nodal=True).arguments() == plain  # with the solve only
     assert contract.Request(inputs=["a.png"], out="out", refine_cameras=True, nodal=True).arguments() == \
         [*plain, "--refine-cameras", "--nodal"]
+    assert contract.Request(inputs=["a.png"], out="out", refine_cameras=True, nodal=False).arguments() == \
+        [*plain, "--refine-cameras", "--no-nodal"]
 
 
 def test_refine_cameras_setting_reaches_the_worker_command_line(addon, empty_scene, plane_frames, tmp_path):
     gather, worker = addon_module("gather"), addon_module("worker")
     s = empty_scene.worldmirror
     assert s.refine_cameras is False and s.solve_lens == "RADIAL" and s.solve_window == 5  # the defaults
-    assert s.solve_nodal is False
+    assert s.solve_motion == "AUTO"
     s.source, s.folder = "FOLDER", str(plane_frames)
     job = gather.gather_job(bpy.context)
 
@@ -88,7 +90,13 @@ def test_refine_cameras_setting_reaches_the_worker_command_line(addon, empty_sce
         return worker.reconstruct_command(Path(WORKER), request)
 
     assert "--refine-cameras" not in command()
-    s.refine_cameras, s.solve_lens, s.solve_window, s.solve_nodal = True, "OPENCV", 3, True
+    s.refine_cameras = True
+    cmd = command()
+    assert cli_parse(cmd[cmd.index("reconstruct") + 1:cmd.index("--json-progress")])["nodal"] is None  # detected
+    s.solve_motion = "FREE"
+    cmd = command()
+    assert cli_parse(cmd[cmd.index("reconstruct") + 1:cmd.index("--json-progress")])["nodal"] is False
+    s.solve_lens, s.solve_window, s.solve_motion = "OPENCV", 3, "NODAL"
     cmd = command()
     assert cmd[cmd.index("--lens") + 1] == "OPENCV" and cmd[cmd.index("--solve-window") + 1] == "3"
     parsed = cli_parse(cmd[cmd.index("reconstruct") + 1:cmd.index("--json-progress")])
@@ -102,7 +110,7 @@ def test_refine_cameras_setting_reaches_the_worker_command_line(addon, empty_sce
     bpy.ops.wm.read_homefile(use_empty=True)
     bpy.ops.wm.open_mainfile(filepath=str(path))
     s = bpy.context.scene.worldmirror
-    assert (s.refine_cameras, s.solve_lens, s.solve_window, s.solve_nodal) == (True, "OPENCV", 3, True)
+    assert (s.refine_cameras, s.solve_lens, s.solve_window, s.solve_motion) == (True, "OPENCV", 3, "NODAL")
 
 
 def view_lenses_match_the_solve(root, solve):

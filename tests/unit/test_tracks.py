@@ -113,3 +113,37 @@ def test_solve_shot_from_cameras_off_by_degrees(shot):
     aligned = fit_similarity(solve.c2w, c2w).cameras(solve.c2w)
     errors = rotation_angle_deg(np.einsum("sij,skj->sik", aligned[:, :3, :3], c2w[:, :3, :3]))
     assert errors.max() < 0.1 and solve.solved.all() and solve.rms_px < 0.5, (errors, solve.rms_px)
+    assert not solve.nodal and any(n.startswith("not a nodal shot: a nodal fit kept") for n in solve.notes)
+
+
+def test_solve_options_refuse_a_nodal_that_is_not_a_choice():
+    from wm_core.solve.bundle import SolveError
+    from wm_core.solve.shot import SolveOptions
+
+    assert SolveOptions().nodal is None  # detected
+    with pytest.raises(SolveError, match="nodal must be True, False or None"):
+        SolveOptions(nodal="yes")
+
+
+def test_solve_shot_detects_a_nodal_pan_and_solves_it_about_one_centre():
+    """The same pan without the dolly: a fit about one optical centre explains its tracks as well as a
+    free one, so the solve is nodal (every centre the same) and its rotations are right."""
+    from wm_core.geometry import rotation_angle_deg
+    from wm_core.solve.shot import solve_shot
+
+    images, c2w, depth = plane_shot(nodal=True)
+    rng = np.random.default_rng(3)
+    start = c2w.copy()
+    for i in range(len(images)):
+        axis = rng.normal(size=3)
+        start[i, :3, :3] = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(2.0))[0] @ c2w[i, :3, :3]
+        start[i, :3, 3] = rng.normal(scale=0.05, size=3)  # a prediction's centres scatter
+    Ks = np.stack([K] * len(images))
+    solve = solve_shot(images, start, Ks, depth, window=3, lens="SIMPLE_PINHOLE", fixed_intrinsics=True,
+                       max_features=1500)
+    assert solve.nodal and any(n.startswith("a nodal shot: a nodal fit kept") for n in solve.notes), solve.notes
+    np.testing.assert_allclose(solve.c2w[:, :3, 3], solve.c2w[:1, :3, 3].repeat(len(images), 0), atol=1e-5)
+    relative = np.einsum("ij,sjk->sik", solve.c2w[0, :3, :3].T, solve.c2w[:, :3, :3])  # to the first frame
+    truth = np.einsum("ij,sjk->sik", c2w[0, :3, :3].T, c2w[:, :3, :3])
+    errors = rotation_angle_deg(np.einsum("sij,skj->sik", relative, truth))
+    assert errors.max() < 0.1 and solve.solved.all() and solve.rms_px < 0.5, (errors, solve.rms_px)

@@ -19,7 +19,8 @@ Methods:
   blender-tuned the same with detect_features' threshold and spacing lowered (``BLENDER_TUNED_DETECT``),
                 as an artist does where the defaults find a handful of features
   ...+nodal     ours or perturbed-D with the nodal (tripod) solve, as an artist picks it for a
-                tripod shot (``SolveOptions.nodal``)
+                tripod shot (``SolveOptions.nodal``); without it the solve detects a nodal shot
+  ...+free      ours or perturbed-D with a free camera, never nodal
 
 Scores: frames solved; after the similarity that maps the method's solved cameras onto the true
 ones (``geometry.fit_similarity``), rotation error (mean, degrees) and centre error relative to the
@@ -56,6 +57,7 @@ STICK_GRID_PX = 16  # spacing of the true surface points in each frame
 REPO = Path(__file__).resolve().parents[2]
 TRACK_BLENDER = REPO / "tools" / "track_blender.py"
 BLENDER_TUNED_DETECT = "0.01,30"  # detect_features threshold, minimum distance px (defaults 0.5, 120)
+MOTIONS = {"nodal": True, "free": False}  # method suffix -> SolveOptions.nodal (none: detected)
 
 
 @dataclass
@@ -216,6 +218,7 @@ def _from_reconstruction(recon, seconds: float) -> Solved:
     if solve is not None:
         notes.append(f"solve rms {solve['rms_px']:.3f} px" if "rms_px" in solve else
                      f"failed: {solve['error']} (the feed-forward cameras are kept)")
+        notes += [n for n in solve.get("notes", []) if "nodal shot" in n]  # what the detection decided
     return Solved(np.array(recon.c2w), np.array(recon.K[0]), (d.get("k1", 0.0), d.get("k2", 0.0)), seconds, notes)
 
 
@@ -227,7 +230,7 @@ def run_feed_forward(shot: Shot, model) -> Solved:
     return _from_reconstruction(recon, time.perf_counter() - start)
 
 
-def run_ours(shot: Shot, model, lens: str, nodal: bool = False) -> Solved:
+def run_ours(shot: Shot, model, lens: str, nodal: bool | None = None) -> Solved:
     from ..reconstruction.pipeline import reconstruct
     from ..solve.shot import SolveOptions
 
@@ -237,7 +240,7 @@ def run_ours(shot: Shot, model, lens: str, nodal: bool = False) -> Solved:
     return _from_reconstruction(recon, time.perf_counter() - start)
 
 
-def run_perturbed(shot: Shot, degrees: float, lens: str, seed: int = 0, nodal: bool = False) -> Solved:
+def run_perturbed(shot: Shot, degrees: float, lens: str, seed: int = 0, nodal: bool | None = None) -> Solved:
     from ..solve.bundle import SolveError
     from ..solve.shot import solve_shot
 
@@ -258,7 +261,8 @@ def run_perturbed(shot: Shot, degrees: float, lens: str, seed: int = 0, nodal: b
     c2w = solve.c2w.copy()
     c2w[~solve.solved] = np.nan
     d = solve.lens.distortion
-    return Solved(c2w, solve.lens.K, (d["k1"], d["k2"]), time.perf_counter() - start, [f"solve rms {solve.rms_px:.3f} px"])
+    return Solved(c2w, solve.lens.K, (d["k1"], d["k2"]), time.perf_counter() - start,
+                  [f"solve rms {solve.rms_px:.3f} px", *(n for n in solve.notes if "nodal shot" in n)])
 
 
 def _copy_frames(shot: Shot, folder: Path) -> Path:
@@ -332,9 +336,10 @@ def evaluate_shots(root: Path, methods: list[str], model=None, lens: str = "RADI
         results[label] = {"trajectory": scene.get("trajectory"), "distortion": list(shot.distortion),
                           "frames": len(shot.frames), "size": list(shot.size), "methods": {}}
         for method in methods:
-            base, nodal = method.removesuffix("+nodal"), method.endswith("+nodal")
-            if nodal and base != "ours" and not base.startswith("perturbed-"):
-                raise ValueError(f"{method!r}: only ours and perturbed-D take +nodal")
+            base, _, motion = method.partition("+")
+            if motion and (motion not in MOTIONS or base != "ours" and not base.startswith("perturbed-")):
+                raise ValueError(f"{method!r}: only ours and perturbed-D take +nodal or +free")
+            nodal = MOTIONS.get(motion)
             if method == "feed-forward":
                 solved = run_feed_forward(shot, model)
             elif base == "ours":
@@ -387,7 +392,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--methods", default="feed-forward,ours,colmap",
                         help="comma-separated: feed-forward, ours, perturbed-D (D degrees), colmap, blender, blender-tuned; "
-                             "ours+nodal, perturbed-D+nodal: with the nodal (tripod) solve")
+                             "ours+nodal, perturbed-D+nodal: with the nodal (tripod) solve (+free: never nodal; "
+                             "neither: detected)")
     parser.add_argument("--model", default=None, help="checkpoint folder or hub id (default: the bundled demo model)")
     parser.add_argument("--lens", default="RADIAL", help="our solve's lens model")
     parser.add_argument("--blender", default=None,

@@ -10,12 +10,17 @@ Inputs are a reconstruction's frames in one frame of reference (``c2w`` OpenCV c
 ``K`` and pixels in the pixel-centre convention of ``geometry``, z-depth in the units of ``c2w``);
 the solved cameras come back in that frame (``bundle.bundle_adjust``).
 
-A nodal (rotation-only, tripod) shot (``nodal``, the matchmover's tripod solve) gives triangulation
-no baseline, and a free adjustment invents parallax there: every adjustment then keeps one optical
-centre (``bundle.bundle_adjust(nodal=True)``) and the re-guided matches follow the rotations. It is
-the caller's choice, as in Blender's tracker: comparing a nodal with a free fit of the first
-adjustment did not tell the shots apart (on the benchmark's walk the nodal fit kept 99 % of the
-observations at a lower error: tracks over 5 frames see too little parallax).
+A nodal (rotation-only, tripod) shot gives triangulation no baseline, and a free adjustment invents
+parallax there: a nodal solve keeps one optical centre in every adjustment
+(``bundle.bundle_adjust(nodal=True)``) and the re-guided matches follow the rotations. ``nodal``
+None (the default) detects it, as a model selection: the first adjustment is run free and nodal
+from the same start on the same tracks, and the shot is nodal where the nodal fit keeps at least
+``NODAL_KEPT`` of the free fit's observations (inside the same outlier thresholds) at an RMS within
+``NODAL_RMS`` of it (a factor and a tenth of a pixel: on the tests' plane the free fit kept the
+tracks that triangulate at 0.01 px, the nodal fit 132 % of them at 0.02 px). On the benchmark's shots the nodal fit kept 121 % of the free one's
+observations at 0.038 against 0.036 px on the nodal pan-tilt, and 33 % (0.89 against 0.14 px) and
+37 % (0.86 against 0.18 px) on the walks: parallax a free fit explains and one centre cannot.
+True or False is the caller's choice (Blender's tracker calls it Tripod); given poses are never nodal.
 """
 
 from __future__ import annotations
@@ -35,24 +40,29 @@ MAX_FOCAL_CHANGE = 3.0  # a solved focal further than this factor from the start
 MAX_DISTORTION = 0.1  # of the image diagonal: the most a solved distortion may move the corners
 COVERAGE_CELLS = 4  # the frame cut into 4 x 4 cells to measure how much of it tracks reach
 MIN_FOCAL_COVERAGE = 0.5  # share of those cells the first tracks must reach for the first solve to refine the focal
+NODAL_KEPT = 0.9  # a shot is nodal where a nodal first fit keeps this share of the free fit's observations
+NODAL_RMS = 1.25, 0.1  # ... at an RMS at most this factor of the free fit's plus these px
 
 
 @dataclass(frozen=True)
 class SolveOptions:
     """The matchmover's knobs: frames matched with the next ``window`` frames, the ``lens`` model
     (``contract.LENS_MODELS``), ``fixed_focal`` (keep the focal and principal point as started),
-    ``nodal`` (a rotation-only, tripod shot: one optical centre; see the module docstring)."""
+    ``nodal`` (a rotation-only, tripod shot, one optical centre: True, False, or None to detect it;
+    see the module docstring)."""
 
     window: int = 5
     lens: str = "RADIAL"
     fixed_focal: bool = False
-    nodal: bool = False
+    nodal: bool | None = None
 
     def __post_init__(self):
         if isinstance(self.window, bool) or not isinstance(self.window, int) or not 1 <= self.window <= 64:
             raise SolveError(f"solve window must be a whole number of frames in 1..64, got {self.window!r}")
         if self.lens not in LENS_MODELS:
             raise SolveError(f"unknown lens model {self.lens!r}; expected one of {list(LENS_MODELS)}")
+        if self.nodal not in (None, True, False):
+            raise SolveError(f"nodal must be True, False or None (detect), got {self.nodal!r}")
 
 
 def solve_report(solve: CameraSolve, options: SolveOptions) -> dict:
@@ -68,9 +78,10 @@ def solve_report(solve: CameraSolve, options: SolveOptions) -> dict:
 
 def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, window: int = 5, lens: str = "RADIAL",
                fixed_poses=None, fixed_intrinsics: bool = False, max_features: int = 4000,
-               nodal: bool = False) -> CameraSolve:
+               nodal: bool | None = None) -> CameraSolve:
     """Solve the cameras of ``images`` (S frames of one size) from the predicted ``c2w`` [S, 4, 4],
-    ``K`` [S, 3, 3] and ``depth`` [S, H, W] (see the module docstring; ``nodal`` not with given poses)."""
+    ``K`` [S, 3, 3] and ``depth`` [S, H, W] (see the module docstring; ``nodal`` True not with given
+    poses, None detects it where no pose is given)."""
     H, W = np.shape(images[0])[:2]
     features = detect(images, max_features)
     guide = FIRST_GUIDE * float(np.hypot(W, H))
@@ -80,9 +91,15 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
     positive = depth[np.isfinite(depth) & (depth > 0)]
     scene_depth = float(np.median(positive)) if positive.size else 1.0
     coverage = _coverage(tracks, W, H)
-    solve = bundle_adjust(tracks, c2w, K, (W, H), lens=lens, fixed_poses=fixed_poses,
-                          fixed_intrinsics=fixed_intrinsics, refine_focal=coverage >= MIN_FOCAL_COVERAGE,
-                          refine_distortion=False, nodal=nodal, depth=scene_depth)
+    first = dict(lens=lens, fixed_poses=fixed_poses, fixed_intrinsics=fixed_intrinsics,
+                 refine_focal=coverage >= MIN_FOCAL_COVERAGE, refine_distortion=False, depth=scene_depth)
+    detection = None
+    if nodal is None and fixed_poses is not None and np.any(fixed_poses):
+        nodal = False
+    if nodal is None:
+        solve, nodal, detection = _detect_nodal(tracks, c2w, K, (W, H), first)
+    else:
+        solve = bundle_adjust(tracks, c2w, K, (W, H), nodal=nodal, **first)
 
     # From the network's start (focal off by tens of per cent) the distortion waits for the last solve;
     # each solve's epipolar lines then guide the matches (not the network's depth: the solve knows
@@ -98,10 +115,36 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
                               nodal=nodal, depth=scene_depth)
     final = solve
     final.notes.append(f"tracks: {len(np.unique(tracks.track))} over {len(c2w)} frames (window {window})")
+    if detection is not None:
+        final.notes.append(detection)
     if coverage < MIN_FOCAL_COVERAGE:
         final.notes.append(f"the first solve kept the starting focal: its tracks reached {coverage:.0%} of the frame")
     _check_lens(final, float(np.median(K[:, 0, 0])), W, H)
     return final
+
+
+def _detect_nodal(tracks, c2w, K, size, options: dict) -> tuple[CameraSolve, bool, str]:
+    """(the first solve, whether the shot is nodal, why): the first adjustment (``options``) run free and
+    nodal, compared as in the module docstring; a shot whose tracks do not triangulate free is nodal
+    where the nodal fit runs."""
+    free = tripod = failure = None
+    try:
+        free = bundle_adjust(tracks, c2w, K, size, nodal=False, **options)
+    except SolveError as e:
+        failure = e
+    try:
+        tripod = bundle_adjust(tracks, c2w, K, size, nodal=True, **options)
+    except SolveError:
+        if free is None:
+            raise failure from None
+        return free, False, "not a nodal shot: a nodal fit failed"
+    if free is None:
+        return tripod, True, f"a nodal shot: a free fit failed ({failure})"
+    kept = tripod.observations.sum() / max(free.observations.sum(), 1)
+    nodal = bool(kept >= NODAL_KEPT and tripod.rms_px <= NODAL_RMS[0] * free.rms_px + NODAL_RMS[1])
+    why = (f"{'a nodal' if nodal else 'not a nodal'} shot: a nodal fit kept {kept:.0%} of a free fit's "
+           f"observations at {tripod.rms_px:.3f} px against {free.rms_px:.3f} px")
+    return (tripod if nodal else free), nodal, why
 
 
 def _coverage(tracks, W: int, H: int) -> float:
