@@ -4,6 +4,7 @@ with exact z-depth, camera-frame normals and cameras per view.
 Run:  tools/blender -b --python-exit-code 1 --python tools/synth.py -- --out DATA_DIR
           --scenes N --views V --seed S [--split train|test] [--width 256 --height 192 --samples 4]
           [--trajectory orbit|walk|handheld|forward|nodal] [--k1 K1 --k2 K2] [--denoise] [--detail]
+          [--known-surface sphere|box]
 
 Seed spaces: scene k (0 <= k < 1000) of a run with --seed S (0 <= S < 10**6) is built from the
 integer seed S*1000 + k for --split train and TEST_SEED_OFFSET + S*1000 + k (TEST_SEED_OFFSET =
@@ -13,10 +14,36 @@ scene seed is also Cycles' sampling seed: the same seed gives the same files. A 
 kind is drawn from TRAJECTORIES unless --trajectory forces one of SHOT_KINDS (which adds "nodal",
 a pan and tilt about a fixed camera centre); neither option changes what other seeds produce.
 
+Known surfaces (--known-surface sphere|box): instead of a room or an open scene, ONE textured
+primitive of recorded place and size on sky (no ground: every surface pixel is the shape, so
+the views' surface can be scored against the analytic shape), lit by a sun and the sky, seen
+by a ring of cameras looking at its centre (``known_surface_ring``: even azimuths from a random
+start, elevations alternating above and below it, each at the distance where the silhouette spans
+KNOWN_FILL of the half width or height, so every view holds the whole shape, large). Centre,
+size, rotation, material, lights, lens and ring are drawn from the scene seed's Generator in this
+mode's own order (a seed's known surface shares nothing with its room or open scene, and runs
+without the option are unchanged); --trajectory does not apply, --k1 --k2, --detail and
+--denoise do. The sky check of the other scenes (a view must be at least half surface) becomes:
+the shape covers at least KNOWN_MIN_COVERAGE of every view and touches no border pixel (sky
+around it is the point: a ground would be surface that is not the shape). Shapes, in world
+coordinates (Blender's world, which is the world of the OpenCV c2w poses: cv_from_blender changes
+the camera axes only), recorded as Blender holds them (float32 matrices and vertices read back):
+  box     exact (flat faces): {"shape": "box", "centre": [3], "half_extents": [3], "rotation":
+          [3][3] world-from-box rows, "mesh_error": 0.0}; a world point p is inside where
+          |rotation^T (p - centre)| <= half_extents on every axis
+  sphere  an ico sphere of KNOWN_SPHERE_SUBDIVISIONS (81 920 triangles, vertices on the sphere),
+          smooth shaded: {"shape": "sphere", "centre": [3], "radius", "mesh_error"}, mesh_error
+          the rendered mesh's largest distance from the sphere, measured on the mesh (its faces
+          sag inwards by about 7e-5 of the radius; its vertex normals are within 0.04 degrees of
+          the radial direction, so the smooth shading is the sphere's up to the Normal pass's own
+          averaging over the pixel filter)
+
 Layout, under DATA_DIR/<split>/:
   index.json                     {"split", "seed", "width", "height", "views", "scenes": [...]}
-  <scene_id>/scene.json          seed, kind (room|open), trajectory, size, view count, lens,
-                                 distortion {"model": "RADIAL", "k1", "k2"}, samples, denoised, detail
+  <scene_id>/scene.json          seed, kind (room|open|known_surface), trajectory (ring for a
+                                 known surface), size, view count, lens, distortion {"model":
+                                 "RADIAL", "k1", "k2"}, samples, denoised, detail; known_surface
+                                 (the shape's record above) with --known-surface only
   <scene_id>/{i:06d}_rgb.png     8-bit sRGB ("Standard" view transform, no tone curve)
   <scene_id>/{i:06d}_depth.npy   float32 [H,W] z-depth along the optical axis (metres), 0 = sky
   <scene_id>/{i:06d}_normal.npy  float32 [H,W,3] unit normals, camera frame, OpenCV axes (x
@@ -72,6 +99,11 @@ DETAIL_SCALE, DETAIL_RANGE, DETAIL_DEPTH = 25.0, (0.35, 0.65), 0.5
 detail_texture = False
 SKY_DEPTH = 1e9  # Cycles writes 1e10 where a ray hits nothing
 CAMERA_MARGIN = 0.3  # metres between a camera and any object's bounding box or a room wall
+KNOWN_SURFACES = ("sphere", "box")  # --known-surface (module docstring)
+KNOWN_SPHERE_SUBDIVISIONS = 7  # Blender's ico sphere: 20 * 4**(n - 1) triangles
+KNOWN_FILL = 0.8  # the known shape's silhouette spans at most this share of a view's half width and height
+KNOWN_ELEVATION = 30.0  # degrees above and below the known shape's centre, alternating view by view
+KNOWN_MIN_COVERAGE = 0.1  # the least share of a known-surface view the shape must cover
 
 
 def scene_seed(split, seed, index):
@@ -261,6 +293,82 @@ def build_scene(rng):
     centre, radius = cluster(boxes)
     return {"kind": "open", "size": [80.0, 80.0, 0.0], "objects": objects, "boxes": boxes,
             "centre": centre, "bounds": bounds, "reach": radius + rng.uniform(1.0, 3.0)}
+
+
+def build_known_scene(rng, shape):
+    """ONE textured primitive of KNOWN_SURFACES on sky, lit by a sun and the sky (module
+    docstring). Returns build_scene's description (kind "known_surface", no camera bounds) with
+    the shape's record under "known_surface"."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    centre = rng.uniform(-0.5, 0.5, 3)
+    if shape == "sphere":
+        radius = rng.uniform(0.5, 1.0)
+        bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=KNOWN_SPHERE_SUBDIVISIONS, radius=radius,
+                                              location=centre)
+        obj = bpy.context.active_object
+        bpy.ops.object.shade_smooth()
+    else:
+        half_extents = rng.uniform(0.3, 0.9, 3)
+        bpy.ops.mesh.primitive_cube_add(size=2.0, location=centre,
+                                        rotation=rng.uniform(0, 2 * math.pi, 3))
+        obj = bpy.context.active_object
+        obj.data.transform(Matrix.Diagonal((*half_extents, 1.0)))  # metric object coordinates
+    obj.name = shape
+    obj.data.materials.append(textured_material(rng, shape, 2.0))
+    bpy.context.view_layer.update()
+    vertices = np.empty(3 * len(obj.data.vertices), np.float32)
+    obj.data.vertices.foreach_get("co", vertices)
+    vertices = vertices.reshape(-1, 3).astype(np.float64)  # object coordinates, as rendered
+    world = np.array(obj.matrix_world, np.float64)
+    record = {"shape": shape, "centre": world[:3, 3].tolist()}
+    if shape == "sphere":
+        faces = np.empty(3 * len(obj.data.polygons), np.int32)
+        obj.data.polygons.foreach_get("vertices", faces)
+        triangles = vertices[faces.reshape(-1, 3)]
+        normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
+        planes = np.abs(np.einsum("ij,ij->i", normals / np.linalg.norm(normals, axis=1, keepdims=True),
+                                  triangles[:, 0]))  # each face's distance from the centre
+        lengths = np.linalg.norm(vertices, axis=1)
+        record.update(radius=float(radius), mesh_error=float(max(radius - planes.min(),
+                                                                 np.abs(lengths - radius).max())))
+    else:
+        record.update(half_extents=np.abs(vertices).max(0).tolist(), rotation=world[:3, :3].tolist(),
+                      mesh_error=0.0)
+    sun = add_light(rng, "SUN", (0, 0, 10), rng.uniform(1.5, 3.0))
+    sun.rotation_euler = Euler((rng.uniform(0.2, 1.2), 0.0, rng.uniform(0, 2 * math.pi)))
+    set_world(rng, rng.uniform(0.4, 0.8))  # the side the sun misses stays lit
+    low, high = world_box(obj)
+    return {"kind": "known_surface", "size": (high - low).tolist(), "objects": [obj],
+            "centre": world[:3, 3], "known_surface": record}
+
+
+def known_surface_ring(rng, scene, K, width, height, views):
+    """Blender camera matrices of a ring of views around a known surface (module docstring): even
+    azimuths from a random start, elevations alternating +-KNOWN_ELEVATION (jittered by up to 5
+    degrees), looking at the centre, each at the nearest distance where the shape's silhouette
+    spans at most KNOWN_FILL of the frame's half width and half height (tangents from the optical
+    axis): for a sphere of radius r and a side of tangent t, d = r sqrt(1 + t^2) / t; for a box,
+    the largest over its corners q (from the centre) of |q . side| / t + q . towards_camera."""
+    record = scene["known_surface"]
+    tangents = KNOWN_FILL * width / (2 * K[0, 0]), KNOWN_FILL * height / (2 * K[1, 1])
+    if record["shape"] == "box":
+        signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
+        corners = (signs * record["half_extents"]) @ np.array(record["rotation"]).T
+    centre, start = np.array(record["centre"]), rng.uniform(0, 2 * math.pi)
+    poses = []
+    for index in range(views):
+        azimuth = start + 2 * math.pi * index / views
+        elevation = math.radians((1 if index % 2 == 0 else -1) * KNOWN_ELEVATION + rng.uniform(-5, 5))
+        towards = np.array([math.cos(elevation) * math.cos(azimuth),
+                            math.cos(elevation) * math.sin(azimuth), math.sin(elevation)])
+        axes = np.array(look_at(centre + towards, centre).to_3x3())  # columns: right, up, backwards
+        if record["shape"] == "sphere":
+            distance = max(record["radius"] * math.sqrt(1 + t * t) / t for t in tangents)
+        else:
+            distance = max((np.abs(corners @ axes[:, axis]) / t + corners @ towards).max()
+                           for axis, t in enumerate(tangents))
+        poses.append(look_at(centre + distance * towards, centre))
+    return poses
 
 
 def look_at(position, target):
@@ -489,11 +597,13 @@ def render_view(scene, pose, rgb_path, exr_dir):
     return depth, np.where(valid, normal / np.maximum(length, 1e-12), 0.0).astype(np.float32)
 
 
-def generate_scene(seed, views, width, height, samples, out_dir, trajectory=None, k1=0.0, k2=0.0, denoise=False):
+def generate_scene(seed, views, width, height, samples, out_dir, trajectory=None, k1=0.0, k2=0.0, denoise=False,
+                   known_surface=None):
     """Build, check and render one scene into out_dir, with a random trajectory kind or the given
-    one, distorted by k1, k2 (see the module docstring); return its scene.json record."""
+    one, distorted by k1, k2, or a known surface (KNOWN_SURFACES) on its camera ring (see the
+    module docstring); return its scene.json record."""
     rng = np.random.default_rng(seed)
-    info = build_scene(rng)
+    info = build_scene(rng) if known_surface is None else build_known_scene(rng, known_surface)
     bpy.ops.object.camera_add()
     camera = bpy.context.active_object
     camera.data.lens = rng.uniform(18.0, 35.0)
@@ -503,7 +613,10 @@ def generate_scene(seed, views, width, height, samples, out_dir, trajectory=None
     c = camera.data
     K = K_from_camera_settings(c.lens, c.sensor_width, c.sensor_height, c.sensor_fit,
                                c.shift_x, c.shift_y, width, height)
-    trajectory, poses = valid_trajectory(rng, info, K, width, height, views, trajectory)
+    if known_surface is None:
+        trajectory, poses = valid_trajectory(rng, info, K, width, height, views, trajectory)
+    else:
+        trajectory, poses = "ring", known_surface_ring(rng, info, K, width, height, views)
     render_size, distorted = (width, height), k1 != 0 or k2 != 0
     if distorted:  # overscan: the same focal in pixels over a frame grown by the margin
         x, y, margin = distortion_sources(K, width, height, k1, k2)
@@ -530,8 +643,16 @@ def generate_scene(seed, views, width, height, samples, out_dir, trajectory=None
                                  for image in (depth, normal))
             else:
                 depth, normal = render_view(scene, pose, f"{stem}_rgb.png", exr_dir)
-            if np.mean(depth > 0) < 0.5:
-                raise RuntimeError(f"view {index} is mostly sky")
+            coverage = np.mean(depth > 0)
+            if known_surface is None:
+                if coverage < 0.5:
+                    raise RuntimeError(f"view {index} is mostly sky")
+            else:  # the shape alone on sky (module docstring): whole, and not too small
+                border = np.concatenate([depth[0], depth[-1], depth[:, 0], depth[:, -1]]) > 0
+                if coverage < KNOWN_MIN_COVERAGE or border.any():
+                    raise RuntimeError(f"view {index}: the {known_surface} covers {coverage:.0%} of the view "
+                                       f"(at least {KNOWN_MIN_COVERAGE:.0%}) and "
+                                       f"{'touches' if border.any() else 'clears'} the border (must clear it)")
             np.save(f"{stem}_depth.npy", depth)
             np.save(f"{stem}_normal.npy", normal)
             np.savez(f"{stem}_cam.npz", intrinsics=K, pose=cv_from_blender(pose),
@@ -541,6 +662,8 @@ def generate_scene(seed, views, width, height, samples, out_dir, trajectory=None
               "width": width, "height": height, "lens": c.lens, "objects": len(info["objects"]),
               "distortion": {"model": "RADIAL", "k1": k1, "k2": k2}, "samples": samples, "denoised": denoise,
               "detail": detail_texture}
+    if known_surface is not None:
+        record["known_surface"] = info["known_surface"]
     (out_dir / "scene.json").write_text(json.dumps(record, indent=1) + "\n")
     print(f"{out_dir.name}: seed {seed}, {info['kind']}/{trajectory}, {views} views, "
           f"{(time.perf_counter() - start) / views:.3f} s per view (render and write)")
@@ -566,7 +689,12 @@ def main(argv):
                         help="fine surface noise on every material (the texture real plates are tracked on)")
     parser.add_argument("--denoise", action="store_true",
                         help="denoise the colour with OpenImageDenoise (clean plates for the camera-solve benchmark)")
+    parser.add_argument("--known-surface", choices=KNOWN_SURFACES,
+                        help="one primitive of recorded place and size on sky, seen by a ring of cameras, "
+                             "instead of a random scene (recorded in scene.json as known_surface)")
     args = parser.parse_args(argv)
+    if args.known_surface and args.trajectory:
+        parser.error("--known-surface has its own camera ring: --trajectory does not apply")
     global detail_texture
     detail_texture = args.detail
     if not (1 <= args.scenes <= SCENES_PER_SEED and 0 <= args.seed < 10**6 and args.views >= 1):
@@ -579,7 +707,7 @@ def main(argv):
         try:
             record = generate_scene(seed, args.views, args.width, args.height, args.samples,
                                     split_dir / f"scene_{index:04d}", args.trajectory, args.k1,
-                                    args.k2, args.denoise)
+                                    args.k2, args.denoise, args.known_surface)
         except RuntimeError as error:
             raise RuntimeError(f"scene_{index:04d} (seed {seed}): {error}") from error
         records.append({"id": f"scene_{index:04d}", **record})
