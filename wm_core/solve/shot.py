@@ -17,9 +17,10 @@ None (the default) detects it, as a model selection: the first adjustment is run
 from the same start on the same tracks, and the shot is nodal where the nodal fit keeps at least
 ``NODAL_KEPT`` of the free fit's observations (inside the same outlier thresholds) at an RMS within
 ``NODAL_RMS`` of it (a factor and a tenth of a pixel: on the tests' plane the free fit kept the
-tracks that triangulate at 0.01 px, the nodal fit 132 % of them at 0.02 px). On the benchmark's shots the nodal fit kept 121 % of the free one's
-observations at 0.038 against 0.036 px on the nodal pan-tilt, and 33 % (0.89 against 0.14 px) and
-37 % (0.86 against 0.18 px) on the walks: parallax a free fit explains and one centre cannot.
+tracks that triangulate at 0.01 px, the nodal fit 132 % of them at 0.02 px). On the benchmark's
+shots from the demo model's cameras the nodal fit kept 114 % of the free one's observations at
+0.038 against 0.036 px on the nodal pan-tilt, and 25 % (0.86 against 0.14 px) and 35 % (0.88
+against 0.18 px) on the walks: parallax a free fit explains and one centre cannot.
 True or False is the caller's choice (Blender's tracker calls it Tripod); given poses are never nodal.
 """
 
