@@ -16,12 +16,30 @@ from wm_core import imageio
 # tests/blender runs inside Blender, through tools/blender (see test_blender_suite.py).
 collect_ignore = ["blender"]
 TIERS = ("unit", "golden", "cli")
+BLENDER_SUITE = "test_blender_suite.py"
 
 
 def pytest_collection_modifyitems(items):
     for item in items:
         tier = item.path.parent.name
         item.add_marker(tier if tier in TIERS else "blender")
+    items.sort(key=lambda item: item.path.name == BLENDER_SUITE)  # last: they wait on the suites (blender_suites)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def blender_suites(request, tmp_path_factory):
+    """The add-on suites of the session's selected test_blender_suite.py tests, started with the
+    session (they run beside the other tests, whose order puts those last): {name: (process, stdout
+    file, stderr file)}."""
+    names = [item.callspec.params["name"] for item in request.session.items if item.path.name == BLENDER_SUITE]
+    if not names:
+        yield {}
+        return
+    from test_blender_suite import start_suites, stop_suites
+
+    started = start_suites(names, tmp_path_factory)
+    yield started
+    stop_suites(started)
 
 
 @pytest.fixture(scope="session")

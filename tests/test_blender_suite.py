@@ -2,7 +2,9 @@
 every Blender of the supported matrix (each a PyPI bpy environment made by tools/venv.sh): 4.2 LTS
 (our minimum), 4.5 LTS, 5.0 (.venv, the development environment) and 5.3 (the current release); or
 on a real Blender ($BLENDER) instead. The versions run side by side (each in its own process and
-user profile; much of a suite waits on worker processes), and each is one test here. The matrix's
+user profile; much of a suite waits on worker processes), and each is one test here. They start
+with the session (``blender_suites`` in tests/conftest.py) and these tests run last, so the suites
+run beside the rest of the session rather than after it. The matrix's
 inner versions (4.5, 5.0) leave out the tests marked ``edges``: what those check runs in the worker,
 the same engine under every Blender, and the edges (4.2, 5.3) run them."""
 
@@ -20,11 +22,10 @@ NAMES = [n for n in ENVIRONMENTS if not os.environ.get("BLENDER") or n == "bpy-5
 INNER = {"bpy-4.5", "bpy-5.0"}  # between the edges of the matrix: the tests marked `edges` are left out
 
 
-@pytest.fixture(scope="module")
-def suites(tmp_path_factory):
-    """Every version's suite started at once: {name: (process, stdout file, stderr file)}."""
+def start_suites(names, tmp_path_factory) -> dict:
+    """The suites of ``names`` started at once: {name: (process, stdout file, stderr file)}."""
     started = {}
-    for name in NAMES:
+    for name in names:
         tmp = tmp_path_factory.mktemp(name)
         env = dict(os.environ, WM_BPY_VENV=str(ENVIRONMENTS[name]),
                    WORLDMIRROR_PYTHON=str(REPO / ".venv" / "bin" / "python"),
@@ -36,7 +37,10 @@ def suites(tmp_path_factory):
         out, err = tmp / "stdout.txt", tmp / "stderr.txt"
         with out.open("w") as o, err.open("w") as e:
             started[name] = (subprocess.Popen(cmd, cwd=REPO, env=env, stdout=o, stderr=e, text=True), out, err)
-    yield started
+    return started
+
+
+def stop_suites(started: dict) -> None:
     for process, _, _ in started.values():
         if process.poll() is None:
             process.kill()
@@ -44,8 +48,8 @@ def suites(tmp_path_factory):
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_addon_suite_inside_blender(name, suites):
-    process, out_file, err_file = suites[name]
+def test_addon_suite_inside_blender(name, blender_suites):
+    process, out_file, err_file = blender_suites[name]
     code = process.wait()
     stdout, stderr = out_file.read_text(), err_file.read_text()
     print(stdout[-6000:], stderr[-3000:])
