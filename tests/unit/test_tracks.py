@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from plane_shot import K, homography, plane_shot, rotation_y
-from wm_core.solve.tracks import build_tracks, overlapping_pairs
+from wm_core.solve.tracks import build_tracks, chain_tracks, overlapping_pairs
+
 
 @pytest.fixture(scope="module")
 def shot():
@@ -86,6 +87,22 @@ def test_frames_further_apart_are_paired_where_the_predicted_views_overlap():
     depth = np.full((9, H, W), 5.0, np.float32)
     pairs = overlapping_pairs(features, 1, c2w, np.stack([K] * 9), depth, (W, H))
     assert pairs == [(a, a + m) for a in range(8) for m in (2, 4) if a + m < 8]
+
+
+def test_a_match_that_would_put_two_keypoints_of_one_frame_in_a_track_is_left_out():
+    """Keypoint 0 of frames 0..3 chained by neighbouring pairs, and a wrong far match 0 -> 3 onto
+    keypoint 1 of frame 3: the far match is left out and the track keeps its four observations;
+    keypoint 1 of frame 2, matched to it, joins keypoint 1 of frame 3 instead."""
+    features = [(np.array([[10.0, 10.0], [50.0, 50.0]]) + f, None) for f in range(4)]
+    matches = {(0, 1): np.array([[0, 0]]), (1, 2): np.array([[0, 0]]), (2, 3): np.array([[0, 0], [1, 1]]),
+               (0, 3): np.array([[0, 1]])}
+    tracks = chain_tracks(features, matches)
+    members = {}
+    for f, t, xy in zip(tracks.frame, tracks.track, tracks.xy):
+        members.setdefault(int(t), []).append((int(f), tuple(xy)))
+    assert sorted(map(sorted, members.values())) == [
+        [(0, (10.0, 10.0)), (1, (11.0, 11.0)), (2, (12.0, 12.0)), (3, (13.0, 13.0))],
+        [(2, (52.0, 52.0)), (3, (53.0, 53.0))]]
 
 
 def test_frames_of_different_sizes_are_refused(shot):

@@ -9,7 +9,9 @@ are given, lands within ``guide_px`` of where the predicted geometry moves its k
 with the predicted depth, carried into the other frame by the predicted cameras); with cameras and
 no depth (solved cameras: their own depth is better than the network's), within ``guide_px`` of
 the epipolar line the cameras draw. Matches chain
-into tracks (union-find); a track that would hold two keypoints of one frame is dropped. Then each
+into tracks (union-find, the pairs nearest in time first); a match that would put two keypoints of
+one frame into a track is left out (dropping such tracks whole lost 17 % of the matched keypoints
+on 60 frames of a 300-frame walk, and more as far pairs tie longer tracks). Then each
 observation is aligned to its track's first one to a fraction of a pixel (pyramidal Lucas-Kanade
 from the first frame's patch, started at the SIFT position, kept if the way back lands within
 ``LK_BACK_PX`` and the SIFT position within ``LK_MAX_SHIFT_PX``): SIFT positions from coarse scales
@@ -150,9 +152,12 @@ def match_pairs(features, window: int = 5, c2w=None, K=None, depth=None, guide_p
 
 
 def chain_tracks(features, matches: dict) -> Tracks:
-    """Union-find over the matched keypoints; tracks with two keypoints of one frame are dropped."""
+    """Union-find over the matched keypoints, the pairs nearest in time first; a match that would join
+    two keypoints of one frame into a track is skipped."""
     offsets = np.cumsum([0] + [len(x) for x, _ in features])
+    frame = np.repeat(np.arange(len(features)), np.diff(offsets))
     parent = np.arange(offsets[-1])
+    frames: dict[int, int] = {}  # root -> the frames its track holds, as bits
 
     def root(i):
         while parent[i] != i:
@@ -160,20 +165,17 @@ def chain_tracks(features, matches: dict) -> Tracks:
             i = parent[i]
         return i
 
-    for (a, b), pairs in matches.items():
-        for i, j in pairs:
+    for a, b in sorted(matches, key=lambda pair: (pair[1] - pair[0], pair)):
+        for i, j in matches[(a, b)]:
             ra, rb = root(offsets[a] + i), root(offsets[b] + j)
-            if ra != rb:
+            seen_a, seen_b = frames.get(ra, 1 << a), frames.get(rb, 1 << b)
+            if ra != rb and not seen_a & seen_b:
                 parent[rb] = ra
+                frames[ra] = seen_a | seen_b
+                frames.pop(rb, None)
     roots = np.array([root(i) for i in range(offsets[-1])], int)
-    frame = np.repeat(np.arange(len(features)), np.diff(offsets))
     ids, size = np.unique(roots, return_counts=True)
     keep = np.isin(roots, ids[size >= 2])
-    frames_per_track = {}
-    for r, f in zip(roots[keep], frame[keep]):
-        frames_per_track.setdefault(r, []).append(f)
-    clean = {r for r, fs in frames_per_track.items() if len(fs) == len(set(fs))}
-    keep &= np.isin(roots, list(clean))
     xy = np.concatenate([x for x, _ in features]) if offsets[-1] else np.zeros((0, 2))
     _, track = np.unique(roots[keep], return_inverse=True)
     return Tracks(frame[keep], track, xy[keep])
