@@ -111,7 +111,20 @@ def test_frames_of_different_sizes_are_refused(shot):
         build_tracks([images[0], images[1][:100]])
 
 
-def test_solve_shot_from_cameras_off_by_degrees(shot):
+TRIAL_CAPS = [None, 150]  # the nodal trial on every track, and on 150 of them (a long shot's sample)
+
+
+def trial_cap(monkeypatch, cap):
+    """Cap the nodal trial's tracks at ``cap`` (None: the default); the note the sampled trial must end with."""
+    import wm_core.solve.shot as shot_module
+
+    if cap is not None:
+        monkeypatch.setattr(shot_module, "NODAL_TRIAL_TRACKS", cap)
+    return f"({cap} of " if cap is not None else "px against"
+
+
+@pytest.mark.parametrize("cap", TRIAL_CAPS)
+def test_solve_shot_from_cameras_off_by_degrees(shot, monkeypatch, cap):
     """Guided tracks + bundle adjustment + tighter guided tracks: the plane's frames solved to a tenth
     of a degree from predicted cameras off by 2 degrees (the lens known: a plane alone fixes it poorly)."""
     from wm_core.geometry import fit_similarity, rotation_angle_deg
@@ -125,12 +138,14 @@ def test_solve_shot_from_cameras_off_by_degrees(shot):
         axis /= np.linalg.norm(axis)
         start[i, :3, :3] = cv2.Rodrigues(axis * np.radians(2.0))[0] @ c2w[i, :3, :3]
     Ks = np.stack([K] * len(images))
+    sampled = trial_cap(monkeypatch, cap)
     solve = solve_shot(images, start, Ks, depth, window=3, lens="SIMPLE_PINHOLE", fixed_intrinsics=True,
                        max_features=1500)
     aligned = fit_similarity(solve.c2w, c2w).cameras(solve.c2w)
     errors = rotation_angle_deg(np.einsum("sij,skj->sik", aligned[:, :3, :3], c2w[:, :3, :3]))
     assert errors.max() < 0.1 and solve.solved.all() and solve.rms_px < 0.5, (errors, solve.rms_px)
-    assert not solve.nodal and any(n.startswith("not a nodal shot: a nodal fit kept") for n in solve.notes)
+    assert not solve.nodal and any(n.startswith("not a nodal shot: a nodal fit kept") and sampled in n
+                                   for n in solve.notes), solve.notes
 
 
 def test_solve_options_refuse_a_nodal_that_is_not_a_choice():
@@ -142,7 +157,8 @@ def test_solve_options_refuse_a_nodal_that_is_not_a_choice():
         SolveOptions(nodal="yes")
 
 
-def test_solve_shot_detects_a_nodal_pan_and_solves_it_about_one_centre():
+@pytest.mark.parametrize("cap", TRIAL_CAPS)
+def test_solve_shot_detects_a_nodal_pan_and_solves_it_about_one_centre(monkeypatch, cap):
     """The same pan without the dolly: a fit about one optical centre explains its tracks as well as a
     free one, so the solve is nodal (every centre the same) and its rotations are right."""
     from wm_core.geometry import rotation_angle_deg
@@ -156,9 +172,11 @@ def test_solve_shot_detects_a_nodal_pan_and_solves_it_about_one_centre():
         start[i, :3, :3] = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(2.0))[0] @ c2w[i, :3, :3]
         start[i, :3, 3] = rng.normal(scale=0.05, size=3)  # a prediction's centres scatter
     Ks = np.stack([K] * len(images))
+    sampled = trial_cap(monkeypatch, cap)
     solve = solve_shot(images, start, Ks, depth, window=3, lens="SIMPLE_PINHOLE", fixed_intrinsics=True,
                        max_features=1500)
-    assert solve.nodal and any(n.startswith("a nodal shot: a nodal fit kept") for n in solve.notes), solve.notes
+    assert solve.nodal and any(n.startswith("a nodal shot: a nodal fit kept") and sampled in n
+                               for n in solve.notes), solve.notes
     np.testing.assert_allclose(solve.c2w[:, :3, 3], solve.c2w[:1, :3, 3].repeat(len(images), 0), atol=1e-5)
     relative = np.einsum("ij,sjk->sik", solve.c2w[0, :3, :3].T, solve.c2w[:, :3, :3])  # to the first frame
     truth = np.einsum("ij,sjk->sik", c2w[0, :3, :3].T, c2w[:, :3, :3])

@@ -14,7 +14,8 @@ A nodal (rotation-only, tripod) shot gives triangulation no baseline, and a free
 parallax there: a nodal solve keeps one optical centre in every adjustment
 (``bundle.bundle_adjust(nodal=True)``) and the re-guided matches follow the rotations. ``nodal``
 None (the default) detects it, as a model selection: the first adjustment is run free and nodal
-from the same start on the same tracks, and the shot is nodal where the nodal fit keeps at least
+from the same start on the same tracks (on a long shot, ``NODAL_TRIAL_TRACKS`` of them drawn at
+random, and the chosen model then fitted to all), and the shot is nodal where the nodal fit keeps at least
 ``NODAL_KEPT`` of the free fit's observations (inside the same outlier thresholds) at an RMS within
 ``NODAL_RMS`` of it (a factor and a tenth of a pixel: on the tests' plane the free fit kept the
 tracks that triangulate at 0.01 px, the nodal fit 132 % of them at 0.02 px). On the benchmark's
@@ -32,7 +33,7 @@ import numpy as np
 
 from ..contract import LENS_MODELS
 from ..geometry import distort_radial
-from .bundle import CameraSolve, SolveError, bundle_adjust
+from .bundle import CameraSolve, SolveError, Tracks, bundle_adjust
 from .tracks import align_tracks, chain_tracks, detect, match_pairs, overlapping_pairs
 
 FIRST_GUIDE = 0.05  # of the image diagonal: feed-forward cameras are off by degrees
@@ -43,6 +44,7 @@ COVERAGE_CELLS = 4  # the frame cut into 4 x 4 cells to measure how much of it t
 MIN_FOCAL_COVERAGE = 0.5  # share of those cells the first tracks must reach for the first solve to refine the focal
 NODAL_KEPT = 0.9  # a shot is nodal where a nodal first fit keeps this share of the free fit's observations
 NODAL_RMS = 1.25, 0.1  # ... at an RMS at most this factor of the free fit's plus these px
+NODAL_TRIAL_TRACKS = 4000  # the two trial fits run on at most this many tracks (a long shot's would double its first fit)
 
 
 @dataclass(frozen=True)
@@ -126,26 +128,43 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
 
 def _detect_nodal(tracks, c2w, K, size, options: dict) -> tuple[CameraSolve, bool, str]:
     """(the first solve, whether the shot is nodal, why): the first adjustment (``options``) run free and
-    nodal, compared as in the module docstring; a shot whose tracks do not triangulate free is nodal
+    nodal, compared as in the module docstring, on at most ``NODAL_TRIAL_TRACKS`` of the tracks (the
+    chosen model then fitted to all of them); a shot whose tracks do not triangulate free is nodal
     where the nodal fit runs."""
+    trial = _track_sample(tracks, NODAL_TRIAL_TRACKS)
     free = tripod = failure = None
     try:
-        free = bundle_adjust(tracks, c2w, K, size, nodal=False, **options)
+        free = bundle_adjust(trial, c2w, K, size, nodal=False, **options)
     except SolveError as e:
         failure = e
     try:
-        tripod = bundle_adjust(tracks, c2w, K, size, nodal=True, **options)
+        tripod = bundle_adjust(trial, c2w, K, size, nodal=True, **options)
     except SolveError:
         if free is None:
             raise failure from None
-        return free, False, "not a nodal shot: a nodal fit failed"
-    if free is None:
-        return tripod, True, f"a nodal shot: a free fit failed ({failure})"
-    kept = tripod.observations.sum() / max(free.observations.sum(), 1)
-    nodal = bool(kept >= NODAL_KEPT and tripod.rms_px <= NODAL_RMS[0] * free.rms_px + NODAL_RMS[1])
-    why = (f"{'a nodal' if nodal else 'not a nodal'} shot: a nodal fit kept {kept:.0%} of a free fit's "
-           f"observations at {tripod.rms_px:.3f} px against {free.rms_px:.3f} px")
+        nodal, why = False, "not a nodal shot: a nodal fit failed"
+    else:
+        if free is None:
+            nodal, why = True, f"a nodal shot: a free fit failed ({failure})"
+        else:
+            kept = tripod.observations.sum() / max(free.observations.sum(), 1)
+            nodal = bool(kept >= NODAL_KEPT and tripod.rms_px <= NODAL_RMS[0] * free.rms_px + NODAL_RMS[1])
+            why = (f"{'a nodal' if nodal else 'not a nodal'} shot: a nodal fit kept {kept:.0%} of a free fit's "
+                   f"observations at {tripod.rms_px:.3f} px against {free.rms_px:.3f} px")
+    if trial is not tracks:
+        why += f" ({len(np.unique(trial.track))} of {len(np.unique(tracks.track))} tracks)"
+        return bundle_adjust(tracks, c2w, K, size, nodal=nodal, **options), nodal, why
     return (tripod if nodal else free), nodal, why
+
+
+def _track_sample(tracks: Tracks, count: int) -> Tracks:
+    """``tracks`` itself where it holds at most ``count`` tracks, else ``count`` of them drawn at random
+    (seeded: the same shot decides the same way every run)."""
+    ids = np.unique(tracks.track)
+    if len(ids) <= count:
+        return tracks
+    keep = np.isin(tracks.track, np.random.default_rng(0).choice(ids, count, replace=False))
+    return Tracks(tracks.frame[keep], tracks.track[keep], tracks.xy[keep])
 
 
 def _coverage(tracks, W: int, H: int) -> float:
