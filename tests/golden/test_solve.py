@@ -37,8 +37,12 @@ def test_given_priors_stay_and_the_solve_is_reported(model, shot, tmp_path):
 
     images, c2w, depth = shot
     Ks = np.stack([K] * len(images))
+    reports = []
     r = reconstruct(images, model=model, poses=c2w, intrinsics=Ks, depth=list(depth), pose_output="prior",
-                    refine_cameras=True, solve_options=SolveOptions(window=3, lens="SIMPLE_RADIAL"), gaussians=False)
+                    refine_cameras=True, solve_options=SolveOptions(window=3, lens="SIMPLE_RADIAL"), gaussians=False,
+                    progress=lambda stage, fraction: reports.append((stage, fraction)))
+    solving = [f for stage, f in reports if stage == "solving"]  # 0, then each matching and adjustment (3 of each)
+    assert solving == [0.0, 1 / 6, 2 / 6, 3 / 6, 4 / 6, 5 / 6, 1.0], solving
     np.testing.assert_allclose(r.c2w, c2w, atol=1e-12)
     np.testing.assert_allclose(r.K, Ks)
     solve = r.info["solve"]

@@ -171,11 +171,11 @@ def _refine_cameras(views: Views, model_inputs: ModelInputs, depth: np.ndarray, 
         solve = solve_shot([np.round(im * 255).astype(np.uint8) for im in views.images], start_c2w, start_K,
                            original_depth, window=options.window, lens=options.lens,
                            fixed_poses=np.full(S, priors.c2w is not None),
-                           fixed_intrinsics=options.fixed_focal or priors.K is not None, nodal=options.nodal)
+                           fixed_intrinsics=options.fixed_focal or priors.K is not None, nodal=options.nodal,
+                           progress=lambda fraction: report("solving", fraction))
     except SolveError as e:
         report("solving", 1.0)
         return c2w, K, {"error": str(e)}, [f"camera solve failed ({e}); the cameras are the feed-forward ones"]
-    report("solving", 1.0)
     unsolved = [views.names[i] for i in np.flatnonzero(~solve.solved)]
     notes = [f"camera solve: {len(unsolved)} frame(s) kept too few tracks and keep their starting cameras: "
              f"{', '.join(unsolved[:5])}" + (" ..." if len(unsolved) > 5 else "")] if unsolved else []

@@ -81,15 +81,24 @@ def solve_report(solve: CameraSolve, options: SolveOptions) -> dict:
 
 def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, window: int = 5, lens: str = "RADIAL",
                fixed_poses=None, fixed_intrinsics: bool = False, max_features: int = 4000,
-               nodal: bool | None = None) -> CameraSolve:
+               nodal: bool | None = None, progress=None) -> CameraSolve:
     """Solve the cameras of ``images`` (S frames of one size) from the predicted ``c2w`` [S, 4, 4],
     ``K`` [S, 3, 3] and ``depth`` [S, H, W] (see the module docstring; ``nodal`` True not with given
-    poses, None detects it where no pose is given)."""
+    poses, None detects it where no pose is given). ``progress(fraction)`` is called as each matching
+    and each adjustment ends (equal steps)."""
     H, W = np.shape(images[0])[:2]
+    steps = 2 * (1 + len(GUIDES_PX))
+    done = iter(range(1, steps + 1))
+
+    def step():
+        if progress is not None:
+            progress(next(done) / steps)
+
     features = detect(images, max_features)
     guide = FIRST_GUIDE * float(np.hypot(W, H))
     far = overlapping_pairs(features, window, c2w, K, depth, (W, H))
     tracks = align_tracks(images, chain_tracks(features, match_pairs(features, window, c2w, K, depth, guide, far)))
+    step()
 
     positive = depth[np.isfinite(depth) & (depth > 0)]
     scene_depth = float(np.median(positive)) if positive.size else 1.0
@@ -103,6 +112,7 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
         solve, nodal, detection = _detect_nodal(tracks, c2w, K, (W, H), first)
     else:
         solve = bundle_adjust(tracks, c2w, K, (W, H), nodal=nodal, **first)
+    step()
 
     # From the network's start (focal off by tens of per cent) the distortion waits for the last solve;
     # each solve's epipolar lines then guide the matches (not the network's depth: the solve knows
@@ -113,9 +123,11 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
         solved_K = np.repeat(solve.lens.K[None], len(c2w), axis=0)
         tracks = align_tracks(images, chain_tracks(features, match_pairs(
             features, window, solve.c2w, solved_K, guide_depth, tolerance + _distortion_px(solve, W, H), far)))
+        step()
         solve = bundle_adjust(tracks, solve.c2w, solved_K, (W, H), lens=lens, fixed_poses=fixed_poses,
                               fixed_intrinsics=fixed_intrinsics, refine_distortion=i == len(GUIDES_PX) - 1,
                               nodal=nodal, depth=scene_depth)
+        step()
     final = solve
     final.notes.append(f"tracks: {len(np.unique(tracks.track))} over {len(c2w)} frames (window {window})")
     if detection is not None:
