@@ -51,7 +51,7 @@ def test_given_priors_stay_and_the_solve_is_reported(model, shot, tmp_path):
     assert solve["lens"]["model"] == "SIMPLE_RADIAL" and abs(solve["distortion"]["k1"]) < 0.01  # no distortion
     assert solve["lens"]["f"] == K[0, 0] and solve["lens"]["size"] == [480, 270]  # fixed: intrinsics were given
     assert len(solve["worst_frames"]) == min(5, len(images))
-    assert solve["nodal"] is False and not any("nodal shot" in n for n in solve["notes"])  # given poses: not detected
+    assert solve["nodal"] is False and solve["nodal_detection"] is None  # given poses: not detected
     # The solved lens travels with the cameras: cameras.json and OPENCV COLMAP cameras.
     files = write_outputs(r, tmp_path, ["cameras", "colmap"], original_images=images)
     assert r.distortion == solve["distortion"] and r.distortion["k2"] == 0.0  # SIMPLE_RADIAL: k1 only
@@ -97,6 +97,6 @@ def test_cli_refine_cameras_with_the_demo_model(shot, tmp_path):
     solve = json.loads((out / "result.json").read_text())["solve"]
     assert solve["lens"]["model"] == "SIMPLE_PINHOLE" and solve["window"] == 2 and not solve["fixed_focal"]
     assert solve["frames_solved"] >= 2 and solve["rms_px"] < 1.0
-    assert solve["nodal"] is False and any(n.startswith("not a nodal shot") for n in solve["notes"])  # a dolly
+    assert solve["nodal"] is False and solve["nodal_detection"].startswith("not a nodal shot")  # a dolly
     assert solve["frames_solved"] == 3 or "keep their starting cameras" in done.stderr  # an unsolved frame is named
     assert abs(solve["lens"]["f"] / K[0, 0] - 1) < 0.05  # the demo model's start, solved to a few per cent

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from plane_shot import K, homography, plane_shot, rotation_y
-from wm_core.solve.tracks import build_tracks, chain_tracks, overlapping_pairs
+from wm_core.solve.tracks import build_tracks, chain_tracks, extend_tracks, overlapping_pairs
 
 
 @pytest.fixture(scope="module")
@@ -76,17 +76,34 @@ def test_the_predicted_geometry_guides_the_matches(shot, plain):
 
 
 def test_frames_further_apart_are_paired_where_the_predicted_views_overlap():
-    """Window 1, offsets 2, 4 and 8 windows: the nine frames look the same way except the last,
-    turned 90 degrees, so every further pair is made but those with the last frame."""
+    """Window 1, offsets 2, 4, 8, 16 windows (doubling to the end of the shot): the twenty frames look
+    the same way except the last, turned 90 degrees, so every further pair is made but those with the
+    last frame."""
     W, H = 480, 270
     grid = np.stack(np.meshgrid(np.linspace(10, W - 10, 12), np.linspace(10, H - 10, 8)), -1).reshape(-1, 2)
-    features = [(grid, None)] * 9
-    c2w = np.tile(np.eye(4), (9, 1, 1))
-    c2w[:, :3, 3] = np.outer(np.arange(9), [0.05, 0, 0])
-    c2w[8, :3, :3] = rotation_y(90)
-    depth = np.full((9, H, W), 5.0, np.float32)
-    pairs = overlapping_pairs(features, 1, c2w, np.stack([K] * 9), depth, (W, H))
-    assert pairs == [(a, a + m) for a in range(8) for m in (2, 4) if a + m < 8]
+    features = [(grid, None)] * 20
+    c2w = np.tile(np.eye(4), (20, 1, 1))
+    c2w[:, :3, 3] = np.outer(np.arange(20), [0.02, 0, 0])
+    c2w[19, :3, :3] = rotation_y(90)
+    depth = np.full((20, H, W), 5.0, np.float32)
+    pairs = overlapping_pairs(features, 1, c2w, np.stack([K] * 20), depth, (W, H))
+    assert sorted(pairs) == [(a, a + m) for a in range(19) for m in (2, 4, 8, 16) if a + m < 19]
+
+
+def test_tracks_grow_into_the_frames_near_them_where_sift_lost_them(shot):
+    """Tracks from neighbouring frames only (window 1), grown 3 frames either way: they get longer,
+    and what they gained lies where the plane's homographies put it."""
+    images, c2w, _ = shot
+    short = build_tracks(images, window=1, max_features=1500)
+    grown = extend_tracks(images, short, 3, c2w=c2w, K=np.stack([K] * len(images)), guide_px=2.0)
+    _, before = np.unique(short.track, return_counts=True)
+    _, after = np.unique(grown.track, return_counts=True)
+    assert len(after) == len(before) and after.mean() > 1.3 * before.mean(), (before.mean(), after.mean())
+    for t in np.unique(grown.track)[:200]:  # still one keypoint per frame and track
+        frames = grown.frame[grown.track == t]
+        assert len(frames) == len(set(frames))
+    errors = transfer_errors(grown, c2w)
+    assert np.percentile(errors, 95) < 1.0 and np.median(errors) < 0.3, (np.median(errors), np.percentile(errors, 95))
 
 
 def test_a_match_that_would_put_two_keypoints_of_one_frame_in_a_track_is_left_out():
@@ -144,8 +161,8 @@ def test_solve_shot_from_cameras_off_by_degrees(shot, monkeypatch, cap):
     aligned = fit_similarity(solve.c2w, c2w).cameras(solve.c2w)
     errors = rotation_angle_deg(np.einsum("sij,skj->sik", aligned[:, :3, :3], c2w[:, :3, :3]))
     assert errors.max() < 0.1 and solve.solved.all() and solve.rms_px < 0.5, (errors, solve.rms_px)
-    assert not solve.nodal and any(n.startswith("not a nodal shot: a nodal fit kept") and sampled in n
-                                   for n in solve.notes), solve.notes
+    assert not solve.nodal and solve.detection.startswith("not a nodal shot: a nodal fit kept")
+    assert sampled in solve.detection, solve.detection
 
 
 def test_solve_options_refuse_a_nodal_that_is_not_a_choice():
@@ -175,8 +192,8 @@ def test_solve_shot_detects_a_nodal_pan_and_solves_it_about_one_centre(monkeypat
     sampled = trial_cap(monkeypatch, cap)
     solve = solve_shot(images, start, Ks, depth, window=3, lens="SIMPLE_PINHOLE", fixed_intrinsics=True,
                        max_features=1500)
-    assert solve.nodal and any(n.startswith("a nodal shot: a nodal fit kept") and sampled in n
-                               for n in solve.notes), solve.notes
+    assert solve.nodal and solve.detection.startswith("a nodal shot: a nodal fit kept")
+    assert sampled in solve.detection, solve.detection
     np.testing.assert_allclose(solve.c2w[:, :3, 3], solve.c2w[:1, :3, 3].repeat(len(images), 0), atol=1e-5)
     relative = np.einsum("ij,sjk->sik", solve.c2w[0, :3, :3].T, solve.c2w[:, :3, :3])  # to the first frame
     truth = np.einsum("ij,sjk->sik", c2w[0, :3, :3].T, c2w[:, :3, :3])

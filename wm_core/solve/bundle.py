@@ -82,7 +82,8 @@ class CameraSolve:
     """A bundle adjustment's result: ``c2w`` [S, 4, 4] (caller's frame), ``lens``, ``points`` [P, 3]
     (caller's frame), per-frame ``rms_px`` [S] (NaN without observations) and ``observations`` [S]
     after the last round, the overall ``rms_px``, the ``rounds`` run and how each ended (``terminations``,
-    Ceres' words: CONVERGENCE, NO_CONVERGENCE, ...), and whether it was ``nodal``."""
+    Ceres' words: CONVERGENCE, NO_CONVERGENCE, ...), whether it was ``nodal``, and where the shot's
+    solve detected that, the ``detection``'s decision and figures (``shot.solve_shot``)."""
 
     c2w: np.ndarray
     lens: Lens
@@ -94,6 +95,7 @@ class CameraSolve:
     terminations: list
     notes: list = field(default_factory=list)
     nodal: bool = False
+    detection: str | None = None
 
     @property
     def solved(self) -> np.ndarray:

@@ -1,6 +1,7 @@
 """A shot's camera solve: tracks guided by the predicted geometry and a pinhole bundle adjustment,
 then, for each tolerance of ``GUIDES_PX``, tracks guided again by the last solve's epipolar lines
-and another adjustment (the lens's distortion freed in the last), then a run-away check. The first
+(and grown into the frames within the window where SIFT lost them, ``tracks.extend_tracks``, under
+the same guide) and another adjustment (the lens's distortion freed in the last), then a run-away check. The first
 adjustment keeps the starting focal where its tracks reach under ``MIN_FOCAL_COVERAGE`` of the frame
 (a poor prediction guides matches in a corner only, which fix the focal no better than a narrower
 lens: on the 3-frame plane of the tests it ran from -5 % to +31 % and the later solves stayed at
@@ -34,7 +35,7 @@ import numpy as np
 from ..contract import LENS_MODELS
 from ..geometry import distort_radial
 from .bundle import CameraSolve, SolveError, Tracks, bundle_adjust
-from .tracks import align_tracks, chain_tracks, detect, match_pairs, overlapping_pairs
+from .tracks import align_tracks, chain_tracks, detect, extend_tracks, match_pairs, overlapping_pairs
 
 FIRST_GUIDE = 0.05  # of the image diagonal: feed-forward cameras are off by degrees
 GUIDES_PX = (16.0, 4.0)  # epipolar tolerance of the matches after each solve
@@ -76,7 +77,8 @@ def solve_report(solve: CameraSolve, options: SolveOptions) -> dict:
             "frame_rms_px": [None if not np.isfinite(e) else float(e) for e in solve.frame_rms_px],
             "observations": solve.observations.tolist(), "frames_solved": int(solve.solved.sum()),
             "worst_frames": worst.tolist(), "rounds": solve.rounds, "terminations": solve.terminations,
-            "window": options.window, "fixed_focal": options.fixed_focal, "nodal": solve.nodal, "notes": solve.notes}
+            "window": options.window, "fixed_focal": options.fixed_focal, "nodal": solve.nodal,
+            "nodal_detection": solve.detection, "notes": solve.notes}
 
 
 def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, window: int = 5, lens: str = "RADIAL",
@@ -121,8 +123,9 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
     guide_depth = np.broadcast_to(np.float32(scene_depth), (len(c2w), H, W)) if nodal else None
     for i, tolerance in enumerate(GUIDES_PX):
         solved_K = np.repeat(solve.lens.K[None], len(c2w), axis=0)
-        tracks = align_tracks(images, chain_tracks(features, match_pairs(
-            features, window, solve.c2w, solved_K, guide_depth, tolerance + _distortion_px(solve, W, H), far)))
+        guide = dict(c2w=solve.c2w, K=solved_K, depth=guide_depth, guide_px=tolerance + _distortion_px(solve, W, H))
+        tracks = align_tracks(images, chain_tracks(features, match_pairs(features, window, extra_pairs=far, **guide)))
+        tracks = extend_tracks(images, tracks, window, **guide)
         step()
         solve = bundle_adjust(tracks, solve.c2w, solved_K, (W, H), lens=lens, fixed_poses=fixed_poses,
                               fixed_intrinsics=fixed_intrinsics, refine_distortion=i == len(GUIDES_PX) - 1,
@@ -130,8 +133,7 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
         step()
     final = solve
     final.notes.append(f"tracks: {len(np.unique(tracks.track))} over {len(c2w)} frames (window {window})")
-    if detection is not None:
-        final.notes.append(detection)
+    final.detection = detection
     if coverage < MIN_FOCAL_COVERAGE:
         final.notes.append(f"the first solve kept the starting focal: its tracks reached {coverage:.0%} of the frame")
     _check_lens(final, float(np.median(K[:, 0, 0])), W, H)

@@ -1,9 +1,10 @@
 """Feature tracks across a shot's frames (OpenCV SIFT), verified geometrically and guided by the
 predicted geometry, for :func:`wm_core.solve.bundle.bundle_adjust`.
 
-Pairs: each frame with the next ``window`` frames, and with the frames ``KEY_OFFSETS`` windows on
-where the predicted geometry says they overlap (``overlapping_pairs``: a long shot's frames tied
-across more than their neighbours, or it drifts). A match is a mutual nearest neighbour that passes
+Pairs: each frame with the next ``window`` frames, and with the frames 2, 4, 8, ... windows on (to
+the end of the shot) where the predicted geometry says they overlap (``overlapping_pairs``: a long
+shot's frames tied across more than their neighbours, or it drifts; a walk's frames 160 apart
+still share half their view). A match is a mutual nearest neighbour that passes
 Lowe's ratio test, an inlier of a RANSAC fundamental matrix, and, when predicted cameras and depth
 are given, lands within ``guide_px`` of where the predicted geometry moves its keypoint (lifted
 with the predicted depth, carried into the other frame by the predicted cameras); with cameras and
@@ -42,7 +43,7 @@ LK_BACK_PX = 0.1  # forward-backward agreement an aligned observation must reach
 LK_MAX_SHIFT_PX = 3.0  # how far alignment may move a SIFT position
 WARP_RANSAC_PX = 3.0  # inlier distance of the homography that warps a track's first frame onto another
 WARP_MIN_INLIERS = 8  # matches that must agree on that homography, else the first frame is aligned unwarped
-KEY_OFFSETS = (2, 4, 8)  # in windows: the further frames each frame is matched with where they overlap
+EXTEND_MAX_SHIFT_PX = 8.0  # how far alignment may move a track grown into a frame from the homography's guess
 KEY_OVERLAP = 0.5  # share of a frame's keypoints the predicted geometry must carry into the other frame
 
 
@@ -106,15 +107,26 @@ def epipolar_distances(xa: np.ndarray, xb: np.ndarray, K_a: np.ndarray, c2w_a: n
                                                                                1e-12)
 
 
+def guide_errors(xa: np.ndarray, a: int, xb: np.ndarray, b: int, c2w, K, depth=None) -> np.ndarray:
+    """[N] px: how far each ``xb`` [N, 2] of frame b lies from where the cameras ``c2w``, ``K`` [S, ...]
+    carry its ``xa`` [N, 2] of frame a: from the position the ``depth`` [S, H, W] lifts it to where
+    given (inf where unknown), else from its epipolar line."""
+    if depth is None:
+        return epipolar_distances(xa, xb, K[a], c2w[a], K[b], c2w[b])
+    moved = predicted_positions(xa, depth[a], K[a], c2w[a], K[b], c2w[b])
+    with np.errstate(invalid="ignore"):
+        return np.nan_to_num(np.linalg.norm(moved - xb, axis=1), nan=np.inf)
+
+
 def overlapping_pairs(features, window: int, c2w, K, depth, size: tuple[int, int]) -> list[tuple[int, int]]:
-    """The pairs (a, a + m * window), m in ``KEY_OFFSETS``, whose views overlap under the predicted
+    """The pairs (a, a + m * window), m = 2, 4, 8, ..., whose views overlap under the predicted
     geometry: ``KEY_OVERLAP`` of a's keypoints land inside b's image of ``size`` (W, H)."""
     W, H = size
     pairs = []
     for a in range(len(features)):
-        for b in (a + m * window for m in KEY_OFFSETS):
-            if b >= len(features):
-                break
+        m = 2
+        while (b := a + m * window) < len(features):
+            m *= 2
             moved = predicted_positions(features[a][0], depth[a], K[a], c2w[a], K[b], c2w[b])
             with np.errstate(invalid="ignore"):
                 inside = (moved[:, 0] >= 0) & (moved[:, 0] < W) & (moved[:, 1] >= 0) & (moved[:, 1] < H)
@@ -139,13 +151,8 @@ def match_pairs(features, window: int = 5, c2w=None, K=None, depth=None, guide_p
             pairs = pairs[inlier.ravel().astype(bool)] if inlier is not None else pairs[:0]
         else:
             pairs = pairs[:0]
-        if guided and len(pairs) and depth is not None:
-            moved = predicted_positions(xa[pairs[:, 0]], depth[a], K[a], c2w[a], K[b], c2w[b])
-            with np.errstate(invalid="ignore"):
-                pairs = pairs[np.linalg.norm(moved - xb[pairs[:, 1]], axis=1) <= guide_px]
-        elif guided and len(pairs):
-            pairs = pairs[epipolar_distances(xa[pairs[:, 0]], xb[pairs[:, 1]], K[a], c2w[a], K[b], c2w[b])
-                          <= guide_px]
+        if guided and len(pairs):
+            pairs = pairs[guide_errors(xa[pairs[:, 0]], a, xb[pairs[:, 1]], b, c2w, K, depth) <= guide_px]
         if len(pairs):
             matches[(a, b)] = pairs
     return matches
@@ -218,6 +225,70 @@ def align_tracks(images, tracks: Tracks) -> Tracks:
     ids, length = np.unique(track[keep], return_counts=True)
     keep &= np.isin(track, ids[length >= 2])  # a track left with one observation is no track
     return Tracks(frame[keep], track[keep], xy[keep])
+
+
+def extend_tracks(images, tracks: Tracks, reach: int, c2w=None, K=None, depth=None, guide_px: float | None = None) -> Tracks:
+    """``tracks`` grown into the frames within ``reach`` of their observations where they have none:
+    each track's first observation carried into the frame by the homography the two frames'
+    observations agree on, then aligned there by Lucas-Kanade as ``align_tracks`` aligns (the way
+    back within ``LK_BACK_PX``, at most ``EXTEND_MAX_SHIFT_PX`` from where the homography put it).
+    With ``c2w``, ``K`` and ``guide_px``, a found observation must also lie within ``guide_px`` of
+    where the cameras carry the first one (``guide_errors``, as ``match_pairs`` guides). SIFT finds a point again in a few frames of a noisy plate: on the
+    300-frame walk its tracks held a median of 2 observations where the views overlap 90 % five frames on."""
+    grey = [_grey(image) for image in images]
+    S = len(grey)
+    H, W = grey[0].shape
+    order = np.lexsort((tracks.frame, tracks.track))
+    frame, track, xy = tracks.frame[order], tracks.track[order], np.asarray(tracks.xy[order], np.float64)
+    starts = np.flatnonzero(np.r_[True, track[1:] != track[:-1]]) if len(track) else np.zeros(0, int)
+    seen = np.zeros((len(starts), S), bool)
+    row_of_track = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(track)]))
+    seen[row_of_track, frame] = True
+    near = seen.copy()
+    for shift in range(1, reach + 1):
+        near[:, shift:] |= seen[:, :-shift]
+        near[:, :-shift] |= seen[:, shift:]
+    wanted = near & ~seen  # [tracks, S]: frames to look for each track in
+    by_frame = [dict(zip(track[frame == f], xy[frame == f])) for f in range(S)]
+    lk = dict(winSize=(LK_WINDOW, LK_WINDOW), maxLevel=2, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+              criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.003))
+    new_frame, new_track, new_xy = [], [], []
+    rows, targets = np.nonzero(wanted)
+    if not len(rows):
+        return tracks
+    references = frame[starts[rows]]
+    by_pair = np.lexsort((targets, references))
+    rows, targets, references = rows[by_pair], targets[by_pair], references[by_pair]
+    bounds = np.flatnonzero(np.r_[True, (np.diff(references) != 0) | (np.diff(targets) != 0), True])
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        a, b, pick = int(references[lo]), int(targets[lo]), np.arange(lo, hi)
+        shared = [t for t in by_frame[a] if t in by_frame[b]]
+        if len(shared) < WARP_MIN_INLIERS:
+            continue
+        warp = _pair_homography(np.array([by_frame[a][t] for t in shared]) - 0.5,
+                                np.array([by_frame[b][t] for t in shared]) - 0.5)
+        if np.array_equal(warp, np.eye(3)):
+            continue  # no homography the frames agree on: no guess to start from
+        template = cv2.warpPerspective(grey[a], warp, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        reference = xy[starts[rows[pick]]]
+        start = cv2.perspectiveTransform((reference - 0.5)[None], warp)[0].astype(np.float32)
+        inside = (start[:, 0] >= 0) & (start[:, 0] < W - 1) & (start[:, 1] >= 0) & (start[:, 1] < H - 1)
+        pick, reference, start = pick[inside], reference[inside], start[inside]
+        if not len(pick):
+            continue
+        moved, found, _ = cv2.calcOpticalFlowPyrLK(template, grey[b], start, start.copy(), **lk)
+        back, found_back, _ = cv2.calcOpticalFlowPyrLK(grey[b], template, moved, start.copy(), **lk)
+        ok = ((found.ravel() == 1) & (found_back.ravel() == 1) & (np.linalg.norm(back - start, axis=1) < LK_BACK_PX)
+              & (np.linalg.norm(moved - start, axis=1) < EXTEND_MAX_SHIFT_PX)
+              & (moved[:, 0] >= 0) & (moved[:, 0] < W) & (moved[:, 1] >= 0) & (moved[:, 1] < H))
+        found_xy = moved.astype(np.float64) + 0.5
+        if guide_px is not None and c2w is not None and K is not None and ok.any():
+            ok[ok] = guide_errors(reference[ok], a, found_xy[ok], b, c2w, K, depth) <= guide_px
+        new_frame.append(np.full(ok.sum(), b))
+        new_track.append(track[starts[rows[pick[ok]]]])
+        new_xy.append(found_xy[ok])
+    return Tracks(np.concatenate([frame] + new_frame), np.concatenate([track] + new_track),
+                  np.concatenate([xy] + new_xy))
 
 
 def build_tracks(images, window: int = 5, c2w=None, K=None, depth=None, guide_px: float | None = None,
