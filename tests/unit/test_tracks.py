@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from plane_shot import K, homography, plane_shot, rotation_y
-from wm_core.solve.tracks import build_tracks, chain_tracks, extend_tracks, overlapping_pairs
+from wm_core.solve.tracks import build_tracks, chain_tracks, overlapping_pairs
 
 
 @pytest.fixture(scope="module")
@@ -88,22 +88,6 @@ def test_frames_further_apart_are_paired_where_the_predicted_views_overlap():
     depth = np.full((20, H, W), 5.0, np.float32)
     pairs = overlapping_pairs(features, 1, c2w, np.stack([K] * 20), depth, (W, H))
     assert sorted(pairs) == [(a, a + m) for a in range(19) for m in (2, 4, 8, 16) if a + m < 19]
-
-
-def test_tracks_grow_into_the_frames_near_them_where_sift_lost_them(shot):
-    """Tracks from neighbouring frames only (window 1), grown 3 frames either way: they get longer,
-    and what they gained lies where the plane's homographies put it."""
-    images, c2w, _ = shot
-    short = build_tracks(images, window=1, max_features=1500)
-    grown = extend_tracks(images, short, 3, c2w=c2w, K=np.stack([K] * len(images)), guide_px=2.0)
-    _, before = np.unique(short.track, return_counts=True)
-    _, after = np.unique(grown.track, return_counts=True)
-    assert len(after) == len(before) and after.mean() > 1.3 * before.mean(), (before.mean(), after.mean())
-    for t in np.unique(grown.track)[:200]:  # still one keypoint per frame and track
-        frames = grown.frame[grown.track == t]
-        assert len(frames) == len(set(frames))
-    errors = transfer_errors(grown, c2w)
-    assert np.percentile(errors, 95) < 1.0 and np.median(errors) < 0.3, (np.median(errors), np.percentile(errors, 95))
 
 
 def test_a_match_that_would_put_two_keypoints_of_one_frame_in_a_track_is_left_out():

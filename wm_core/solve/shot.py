@@ -1,7 +1,6 @@
 """A shot's camera solve: tracks guided by the predicted geometry and a pinhole bundle adjustment,
 then, for each tolerance of ``GUIDES_PX``, tracks guided again by the last solve's epipolar lines
-(and grown into the frames within the window where SIFT lost them, ``tracks.extend_tracks``, under
-the same guide) and another adjustment (the lens's distortion freed in the last), then a run-away check. The first
+and another adjustment (the lens's distortion freed in the last), then a run-away check. The first
 adjustment keeps the starting focal where its tracks reach under ``MIN_FOCAL_COVERAGE`` of the frame
 (a poor prediction guides matches in a corner only, which fix the focal no better than a narrower
 lens: on the 3-frame plane of the tests it ran from -5 % to +31 % and the later solves stayed at
@@ -35,7 +34,7 @@ import numpy as np
 from ..contract import LENS_MODELS
 from ..geometry import distort_radial
 from .bundle import CameraSolve, SolveError, Tracks, bundle_adjust
-from .tracks import align_tracks, chain_tracks, detect, extend_tracks, match_pairs, overlapping_pairs
+from .tracks import align_tracks, chain_tracks, detect, match_pairs, overlapping_pairs
 
 FIRST_GUIDE = 0.05  # of the image diagonal: feed-forward cameras are off by degrees
 GUIDES_PX = (16.0, 4.0)  # epipolar tolerance of the matches after each solve
@@ -125,7 +124,6 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
         solved_K = np.repeat(solve.lens.K[None], len(c2w), axis=0)
         guide = dict(c2w=solve.c2w, K=solved_K, depth=guide_depth, guide_px=tolerance + _distortion_px(solve, W, H))
         tracks = align_tracks(images, chain_tracks(features, match_pairs(features, window, extra_pairs=far, **guide)))
-        tracks = extend_tracks(images, tracks, window, **guide)
         step()
         solve = bundle_adjust(tracks, solve.c2w, solved_K, (W, H), lens=lens, fixed_poses=fixed_poses,
                               fixed_intrinsics=fixed_intrinsics, refine_distortion=i == len(GUIDES_PX) - 1,

@@ -43,7 +43,6 @@ LK_BACK_PX = 0.1  # forward-backward agreement an aligned observation must reach
 LK_MAX_SHIFT_PX = 3.0  # how far alignment may move a SIFT position
 WARP_RANSAC_PX = 3.0  # inlier distance of the homography that warps a track's first frame onto another
 WARP_MIN_INLIERS = 8  # matches that must agree on that homography, else the first frame is aligned unwarped
-EXTEND_MAX_SHIFT_PX = 8.0  # how far alignment may move a track grown into a frame from the homography's guess
 KEY_OVERLAP = 0.5  # share of a frame's keypoints the predicted geometry must carry into the other frame
 
 
@@ -225,70 +224,6 @@ def align_tracks(images, tracks: Tracks) -> Tracks:
     ids, length = np.unique(track[keep], return_counts=True)
     keep &= np.isin(track, ids[length >= 2])  # a track left with one observation is no track
     return Tracks(frame[keep], track[keep], xy[keep])
-
-
-def extend_tracks(images, tracks: Tracks, reach: int, c2w=None, K=None, depth=None, guide_px: float | None = None) -> Tracks:
-    """``tracks`` grown into the frames within ``reach`` of their observations where they have none:
-    each track's first observation carried into the frame by the homography the two frames'
-    observations agree on, then aligned there by Lucas-Kanade as ``align_tracks`` aligns (the way
-    back within ``LK_BACK_PX``, at most ``EXTEND_MAX_SHIFT_PX`` from where the homography put it).
-    With ``c2w``, ``K`` and ``guide_px``, a found observation must also lie within ``guide_px`` of
-    where the cameras carry the first one (``guide_errors``, as ``match_pairs`` guides). SIFT finds a point again in a few frames of a noisy plate: on the
-    300-frame walk its tracks held a median of 2 observations where the views overlap 90 % five frames on."""
-    grey = [_grey(image) for image in images]
-    S = len(grey)
-    H, W = grey[0].shape
-    order = np.lexsort((tracks.frame, tracks.track))
-    frame, track, xy = tracks.frame[order], tracks.track[order], np.asarray(tracks.xy[order], np.float64)
-    starts = np.flatnonzero(np.r_[True, track[1:] != track[:-1]]) if len(track) else np.zeros(0, int)
-    seen = np.zeros((len(starts), S), bool)
-    row_of_track = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(track)]))
-    seen[row_of_track, frame] = True
-    near = seen.copy()
-    for shift in range(1, reach + 1):
-        near[:, shift:] |= seen[:, :-shift]
-        near[:, :-shift] |= seen[:, shift:]
-    wanted = near & ~seen  # [tracks, S]: frames to look for each track in
-    by_frame = [dict(zip(track[frame == f], xy[frame == f])) for f in range(S)]
-    lk = dict(winSize=(LK_WINDOW, LK_WINDOW), maxLevel=2, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-              criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.003))
-    new_frame, new_track, new_xy = [], [], []
-    rows, targets = np.nonzero(wanted)
-    if not len(rows):
-        return tracks
-    references = frame[starts[rows]]
-    by_pair = np.lexsort((targets, references))
-    rows, targets, references = rows[by_pair], targets[by_pair], references[by_pair]
-    bounds = np.flatnonzero(np.r_[True, (np.diff(references) != 0) | (np.diff(targets) != 0), True])
-    for lo, hi in zip(bounds[:-1], bounds[1:]):
-        a, b, pick = int(references[lo]), int(targets[lo]), np.arange(lo, hi)
-        shared = [t for t in by_frame[a] if t in by_frame[b]]
-        if len(shared) < WARP_MIN_INLIERS:
-            continue
-        warp = _pair_homography(np.array([by_frame[a][t] for t in shared]) - 0.5,
-                                np.array([by_frame[b][t] for t in shared]) - 0.5)
-        if np.array_equal(warp, np.eye(3)):
-            continue  # no homography the frames agree on: no guess to start from
-        template = cv2.warpPerspective(grey[a], warp, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        reference = xy[starts[rows[pick]]]
-        start = cv2.perspectiveTransform((reference - 0.5)[None], warp)[0].astype(np.float32)
-        inside = (start[:, 0] >= 0) & (start[:, 0] < W - 1) & (start[:, 1] >= 0) & (start[:, 1] < H - 1)
-        pick, reference, start = pick[inside], reference[inside], start[inside]
-        if not len(pick):
-            continue
-        moved, found, _ = cv2.calcOpticalFlowPyrLK(template, grey[b], start, start.copy(), **lk)
-        back, found_back, _ = cv2.calcOpticalFlowPyrLK(grey[b], template, moved, start.copy(), **lk)
-        ok = ((found.ravel() == 1) & (found_back.ravel() == 1) & (np.linalg.norm(back - start, axis=1) < LK_BACK_PX)
-              & (np.linalg.norm(moved - start, axis=1) < EXTEND_MAX_SHIFT_PX)
-              & (moved[:, 0] >= 0) & (moved[:, 0] < W) & (moved[:, 1] >= 0) & (moved[:, 1] < H))
-        found_xy = moved.astype(np.float64) + 0.5
-        if guide_px is not None and c2w is not None and K is not None and ok.any():
-            ok[ok] = guide_errors(reference[ok], a, found_xy[ok], b, c2w, K, depth) <= guide_px
-        new_frame.append(np.full(ok.sum(), b))
-        new_track.append(track[starts[rows[pick[ok]]]])
-        new_xy.append(found_xy[ok])
-    return Tracks(np.concatenate([frame] + new_frame), np.concatenate([track] + new_track),
-                  np.concatenate([xy] + new_xy))
 
 
 def build_tracks(images, window: int = 5, c2w=None, K=None, depth=None, guide_px: float | None = None,
