@@ -122,8 +122,8 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
     guide_depth = np.broadcast_to(np.float32(scene_depth), (len(c2w), H, W)) if nodal else None
     for i, tolerance in enumerate(GUIDES_PX):
         solved_K = np.repeat(solve.lens.K[None], len(c2w), axis=0)
-        guide = dict(c2w=solve.c2w, K=solved_K, depth=guide_depth, guide_px=tolerance + _distortion_px(solve, W, H))
-        tracks = align_tracks(images, chain_tracks(features, match_pairs(features, window, extra_pairs=far, **guide)))
+        tracks = align_tracks(images, chain_tracks(features, match_pairs(
+            features, window, solve.c2w, solved_K, guide_depth, tolerance + _distortion_px(solve, W, H), far)))
         step()
         solve = bundle_adjust(tracks, solve.c2w, solved_K, (W, H), lens=lens, fixed_poses=fixed_poses,
                               fixed_intrinsics=fixed_intrinsics, refine_distortion=i == len(GUIDES_PX) - 1,
@@ -154,15 +154,15 @@ def _detect_nodal(tracks, c2w, K, size, options: dict) -> tuple[CameraSolve, boo
     except SolveError:
         if free is None:
             raise failure from None
+    if tripod is None:
         nodal, why = False, "not a nodal shot: a nodal fit failed"
+    elif free is None:
+        nodal, why = True, f"a nodal shot: a free fit failed ({failure})"
     else:
-        if free is None:
-            nodal, why = True, f"a nodal shot: a free fit failed ({failure})"
-        else:
-            kept = tripod.observations.sum() / max(free.observations.sum(), 1)
-            nodal = bool(kept >= NODAL_KEPT and tripod.rms_px <= NODAL_RMS[0] * free.rms_px + NODAL_RMS[1])
-            why = (f"{'a nodal' if nodal else 'not a nodal'} shot: a nodal fit kept {kept:.0%} of a free fit's "
-                   f"observations at {tripod.rms_px:.3f} px against {free.rms_px:.3f} px")
+        kept = tripod.observations.sum() / max(free.observations.sum(), 1)
+        nodal = bool(kept >= NODAL_KEPT and tripod.rms_px <= NODAL_RMS[0] * free.rms_px + NODAL_RMS[1])
+        why = (f"{'a nodal' if nodal else 'not a nodal'} shot: a nodal fit kept {kept:.0%} of a free fit's "
+               f"observations at {tripod.rms_px:.3f} px against {free.rms_px:.3f} px")
     if trial is not tracks:
         why += f" ({len(np.unique(trial.track))} of {len(np.unique(tracks.track))} tracks)"
         return bundle_adjust(tracks, c2w, K, size, nodal=nodal, **options), nodal, why
