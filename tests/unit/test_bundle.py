@@ -106,6 +106,33 @@ def test_given_intrinsics_stay_fixed(shot):
     assert held.lens.distortion["k1"] != 0.0
 
 
+def test_a_given_distortion_starts_the_lens_and_stays_where_it_is_not_refined(shot):
+    tracks, truth, start, K = shot
+    held = bundle_adjust(tracks, start, K, (W, H), refine_distortion=False, distortion={"k1": K1, "k2": K2})
+    assert (held.lens.distortion["k1"], held.lens.distortion["k2"]) == (K1, K2)
+    assert rotation_errors(held.c2w, truth).max() < 0.1 and abs(held.lens.params["f"] / F - 1) < 0.005
+    assert bundle_adjust(tracks, start, K, (W, H), refine_distortion=False).lens.distortion["k1"] == 0.0  # no start
+
+
+@pytest.mark.parametrize("model, params", [("RADIAL", dict(f=F, cx=W / 2, cy=H / 2, k1=K1, k2=K2)),
+                                           ("OPENCV", dict(fx=F, fy=1.02 * F, cx=W / 2 + 3, cy=H / 2 - 2, k1=K1,
+                                                           k2=K2, p1=0.002, p2=-0.001))])
+def test_a_lens_takes_its_distortion_out_of_its_pixels(model, params):
+    """Lens.pinhole_pixels against OpenCV's own projection (its k1 k2 p1 p2 model): points seen through
+    the lens come back where its K alone puts them."""
+    import cv2
+
+    from wm_core.solve.bundle import Lens
+
+    lens = Lens(model, params, (W, H))
+    rays = np.column_stack([np.random.default_rng(1).uniform([-0.6, -0.35], [0.6, 0.35], (200, 2)), np.ones(200)])
+    d = lens.distortion
+    seen = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), lens.K, np.array([d["k1"], d["k2"], d["p1"], d["p2"]]))[0]
+    pinhole = rays[:, :2] @ lens.K[:2, :2].T + lens.K[:2, 2]
+    assert np.abs(seen[:, 0] - pinhole).max() > 5  # the lens moves them
+    np.testing.assert_allclose(lens.pinhole_pixels(seen[:, 0]), pinhole, atol=1e-6)
+
+
 def test_wrong_matches_are_rejected(shot):
     tracks, truth, start, K = shot
     rng = np.random.default_rng(1)

@@ -149,6 +149,31 @@ def test_solve_shot_from_cameras_off_by_degrees(shot, monkeypatch, cap):
     assert sampled in solve.detection, solve.detection
 
 
+@pytest.mark.slow
+def test_solve_shot_finds_a_barrel_lens_and_the_focal_in_a_room():
+    """A walk through a box room (tests/room_shot.py: depth, parallax and lens exact) seen through a
+    barrel lens (k1 -0.2: 23 px at the corners), from cameras off by 2 degrees and a focal 10 % long:
+    the rotations, the focal and the distortion come back (measured: 0.03 degrees, +0.23 %, k1 -0.1998)."""
+    from room_shot import room_shot
+    from wm_core.geometry import fit_similarity, rotation_angle_deg
+    from wm_core.solve.shot import solve_shot
+
+    images, c2w, depth = room_shot(12, k1=-0.2, k2=0.02)
+    rng = np.random.default_rng(3)
+    start = c2w.copy()
+    for i in range(len(images)):
+        axis = rng.normal(size=3)
+        start[i, :3, :3] = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(2.0))[0] @ c2w[i, :3, :3]
+    Ks = np.stack([K] * len(images))
+    Ks[:, [0, 1], [0, 1]] *= 1.1
+    solve = solve_shot(images, start, Ks, depth, window=3, lens="RADIAL", max_features=1500)
+    aligned = fit_similarity(solve.c2w, c2w).cameras(solve.c2w)
+    errors = rotation_angle_deg(np.einsum("sij,skj->sik", aligned[:, :3, :3], c2w[:, :3, :3]))
+    assert errors.max() < 0.1 and solve.solved.all() and solve.rms_px < 0.2, (errors, solve.rms_px)
+    assert abs(solve.lens.K[0, 0] / K[0, 0] - 1) < 0.01, solve.lens.K
+    assert abs(solve.lens.distortion["k1"] + 0.2) < 0.005 and not solve.nodal, solve.lens.distortion
+
+
 def test_solve_options_refuse_a_nodal_that_is_not_a_choice():
     from wm_core.solve.bundle import SolveError
     from wm_core.solve.shot import SolveOptions

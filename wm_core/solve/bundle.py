@@ -76,6 +76,16 @@ class Lens:
         """OpenCV-named coefficients (k1, k2, p1, p2; absent ones 0)."""
         return {k: float(self.params.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2")}
 
+    def pinhole_pixels(self, xy: np.ndarray) -> np.ndarray:
+        """Pixels ``xy`` [N, 2] of this lens moved to where a pinhole camera of its ``K`` sees them
+        (the distortion taken out, by COLMAP's own camera model)."""
+        import pycolmap
+
+        camera = pycolmap.Camera(model=self.model, width=self.size[0], height=self.size[1],
+                                 params=[self.params[name] for name in LENS_MODELS[self.model]])
+        K = self.K
+        return camera.cam_from_img(np.asarray(xy, np.float64).reshape(-1, 2)) @ K[:2, :2].T + K[:2, 2]
+
 
 @dataclass
 class CameraSolve:
@@ -103,14 +113,15 @@ class CameraSolve:
         return self.observations >= 6
 
 
-def _initial_params(model: str, K: np.ndarray, centre: tuple[float, float] | None) -> list[float]:
+def _initial_params(model: str, K: np.ndarray, centre: tuple[float, float] | None,
+                    distortion: dict | None) -> list[float]:
     """The lens's starting parameters: focal lengths the median of ``K``'s, the principal point
     ``centre`` where given (the image centre: the network's is off by pixels, a lens's rarely is) or
-    ``K``'s median."""
+    ``K``'s median, the ``distortion``'s coefficients where given (OpenCV names), else 0."""
     fx, fy = float(np.median(K[:, 0, 0])), float(np.median(K[:, 1, 1]))
     cx, cy = centre if centre is not None else (float(np.median(K[:, 0, 2])), float(np.median(K[:, 1, 2])))
-    start = {"f": (fx + fy) / 2, "fx": fx, "fy": fy, "cx": cx, "cy": cy}
-    return [start.get(name, 0.0) for name in LENS_MODELS[model]]
+    start = {**(distortion or {}), "f": (fx + fy) / 2, "fx": fx, "fy": fy, "cx": cx, "cy": cy}
+    return [float(start.get(name, 0.0)) for name in LENS_MODELS[model]]
 
 
 def _rigid(c2w: np.ndarray):
@@ -128,7 +139,8 @@ def _c2w(cam_from_world) -> np.ndarray:
 def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[int, int], *, lens: str = "RADIAL",
                   fixed_poses=None, fixed_intrinsics: bool = False, refine_principal_point: bool = False,
                   refine_focal: bool = True, refine_distortion: bool = True, thresholds_px=ROUND_THRESHOLDS_PX,
-                  loss_scale_px: float = 1.0, nodal: bool = False, depth: float = 1.0) -> CameraSolve:
+                  loss_scale_px: float = 1.0, nodal: bool = False, depth: float = 1.0,
+                  distortion: dict | None = None) -> CameraSolve:
     """Refine the cameras ``c2w`` [S, 4, 4] and intrinsics ``K`` [S, 3, 3] (their medians start the one
     shared lens) of frames of ``size`` (W, H) from ``tracks``. ``fixed_poses`` [S] bool keeps those
     poses as given (user priors); ``fixed_intrinsics`` keeps focal and principal point (the distortion
@@ -138,7 +150,8 @@ def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[in
     entry of ``thresholds_px``: triangulate the tracks that have no point, bundle-adjust, drop
     observations farther than the threshold. ``nodal``: one optical centre for every frame (the
     median of the start's; not with ``fixed_poses``), tracks placed at ``depth`` (the caller's units)
-    on their mean rays instead of triangulated."""
+    on their mean rays instead of triangulated. ``distortion`` (OpenCV names, as ``Lens.distortion``)
+    starts the lens's distortion (0 without), and stays so where it is not refined."""
     import pycolmap
 
     if lens not in LENS_MODELS:
@@ -161,8 +174,8 @@ def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[in
 
     rec = pycolmap.Reconstruction()
     centre = None if fixed_intrinsics else (W / 2, H / 2)
-    camera = pycolmap.Camera(model=lens, width=int(W), height=int(H), params=_initial_params(lens, K, centre),
-                             camera_id=1)
+    camera = pycolmap.Camera(model=lens, width=int(W), height=int(H),
+                             params=_initial_params(lens, K, centre, distortion), camera_id=1)
     rec.add_camera_with_trivial_rig(camera)
     order = np.lexsort((tracks.track, tracks.frame))
     frame, track, xy = tracks.frame[order], tracks.track[order], np.asarray(tracks.xy, np.float64)[order]

@@ -1,6 +1,7 @@
 """A shot's camera solve: tracks guided by the predicted geometry and a pinhole bundle adjustment,
 then, for each tolerance of ``GUIDES_PX``, tracks guided again by the last solve's epipolar lines
-and another adjustment (the lens's distortion freed in the last), then a run-away check. The first
+(the keypoints taken out of its distortion first) and another adjustment with the distortion freed
+(started at the last solve's), then a run-away check. The first
 adjustment keeps the starting focal where its tracks reach under ``MIN_FOCAL_COVERAGE`` of the frame
 (a poor prediction guides matches in a corner only, which fix the focal no better than a narrower
 lens: on the 3-frame plane of the tests it ran from -5 % to +31 % and the later solves stayed at
@@ -115,19 +116,23 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
         solve = bundle_adjust(tracks, c2w, K, (W, H), nodal=nodal, **first)
     step()
 
-    # From the network's start (focal off by tens of per cent) the distortion waits for the last solve;
-    # each solve's epipolar lines then guide the matches (not the network's depth: the solve knows
-    # the geometry better), with a tolerance that shrinks as the cameras improve. One optical centre
+    # From the network's start (focal off by tens of per cent) the distortion waits for the pinhole
+    # first solve; each solve's epipolar lines then guide the matches (not the network's depth: the
+    # solve knows the geometry better), with a tolerance that shrinks as the cameras improve. The lines
+    # are a pinhole camera's, so the keypoints are taken out of the solved distortion first. On the
+    # benchmark's distorted walk (k1 -0.08: 12.6 px at the corners), the distortion freed in the last
+    # solve only left CG-stick 0.135 / 0.300 px, focal +0.20 %; freed in both re-guided solves, 0.078 /
+    # 0.180, +0.11 %; with the keypoints undistorted too, 0.067 / 0.157, +0.09 %. One optical centre
     # draws no epipolar lines: there the rotations carry each keypoint over (at any depth).
     guide_depth = np.broadcast_to(np.float32(scene_depth), (len(c2w), H, W)) if nodal else None
     for i, tolerance in enumerate(GUIDES_PX):
         solved_K = np.repeat(solve.lens.K[None], len(c2w), axis=0)
         tracks = align_tracks(images, chain_tracks(features, match_pairs(
-            features, window, solve.c2w, solved_K, guide_depth, tolerance + _distortion_px(solve, W, H), far)))
+            _undistorted(features, solve.lens), window, solve.c2w, solved_K, guide_depth, tolerance, far)))
         step()
         solve = bundle_adjust(tracks, solve.c2w, solved_K, (W, H), lens=lens, fixed_poses=fixed_poses,
-                              fixed_intrinsics=fixed_intrinsics, refine_distortion=i == len(GUIDES_PX) - 1,
-                              nodal=nodal, depth=scene_depth)
+                              fixed_intrinsics=fixed_intrinsics, refine_distortion=True,
+                              nodal=nodal, depth=scene_depth, distortion=solve.lens.distortion)
         step()
     final = solve
     final.notes.append(f"tracks: {len(np.unique(tracks.track))} over {len(c2w)} frames (window {window})")
@@ -177,6 +182,13 @@ def _track_sample(tracks: Tracks, count: int) -> Tracks:
         return tracks
     keep = np.isin(tracks.track, np.random.default_rng(0).choice(ids, count, replace=False))
     return Tracks(tracks.frame[keep], tracks.track[keep], tracks.xy[keep])
+
+
+def _undistorted(features, lens) -> list:
+    """``features`` with their keypoints where a pinhole camera of ``lens``'s K sees them."""
+    if not any(lens.distortion.values()):
+        return features
+    return [(lens.pinhole_pixels(xy), desc) for xy, desc in features]
 
 
 def _coverage(tracks, W: int, H: int) -> float:
