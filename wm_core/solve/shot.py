@@ -1,11 +1,11 @@
 """A shot's camera solve: tracks guided by the predicted geometry and a pinhole bundle adjustment,
 then, for each tolerance of ``GUIDES_PX``, tracks guided again by the last solve's epipolar lines
 (the keypoints taken out of its distortion first) and another adjustment with the distortion freed
-(started at the last solve's), then a run-away check. The first
-adjustment keeps the starting focal where its tracks reach under ``MIN_FOCAL_COVERAGE`` of the frame
-(a poor prediction guides matches in a corner only, which fix the focal no better than a narrower
-lens: on the 3-frame plane of the tests it ran from -5 % to +31 % and the later solves stayed at
-+19 %; held, they found it to 0.2 %, and to 2 % on every run of 3 to 5 of the plane's frames).
+(started at the last solve's), then a run-away check. The first adjustment keeps the starting
+focal where its tracks reach under ``MIN_FOCAL_COVERAGE`` of the frame (a poor prediction guides
+matches in a corner only, which fix the focal no better than a narrower lens: on the 3-frame plane
+of the tests it ran from -5 % to +31 % and the later solves stayed at +19 %; held, they found it to
+0.2 %, and to 2 % on every run of 3 to 5 of the plane's frames).
 
 Inputs are a reconstruction's frames in one frame of reference (``c2w`` OpenCV camera-to-world,
 ``K`` and pixels in the pixel-centre convention of ``geometry``, z-depth in the units of ``c2w``);
@@ -125,14 +125,14 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
     # 0.180, +0.11 %; with the keypoints undistorted too, 0.067 / 0.157, +0.09 %. One optical centre
     # draws no epipolar lines: there the rotations carry each keypoint over (at any depth).
     guide_depth = np.broadcast_to(np.float32(scene_depth), (len(c2w), H, W)) if nodal else None
-    for i, tolerance in enumerate(GUIDES_PX):
+    for tolerance in GUIDES_PX:
         solved_K = np.repeat(solve.lens.K[None], len(c2w), axis=0)
         tracks = align_tracks(images, chain_tracks(features, match_pairs(
             _undistorted(features, solve.lens), window, solve.c2w, solved_K, guide_depth, tolerance, far)))
         step()
         solve = bundle_adjust(tracks, solve.c2w, solved_K, (W, H), lens=lens, fixed_poses=fixed_poses,
-                              fixed_intrinsics=fixed_intrinsics, refine_distortion=True,
-                              nodal=nodal, depth=scene_depth, distortion=solve.lens.distortion)
+                              fixed_intrinsics=fixed_intrinsics, nodal=nodal, depth=scene_depth,
+                              distortion=solve.lens.distortion)
         step()
     final = solve
     final.notes.append(f"tracks: {len(np.unique(tracks.track))} over {len(c2w)} frames (window {window})")
