@@ -98,7 +98,7 @@ def test_batch_on_a_clip_saves_the_solved_distortion(solved):
     camera = clip.tracking.camera
     assert camera.distortion_model == "POLYNOMIAL" and solve["lens"]["model"] == "RADIAL"
     assert (camera.k1, camera.k2) == pytest.approx((solve["distortion"]["k1"], solve["distortion"]["k2"]), abs=1e-7)
-    assert camera.k1 == pytest.approx(K1, abs=0.003)  # measured: -0.09968 on 4.2 and 5.3
+    assert camera.k1 == pytest.approx(K1, abs=0.003)  # measured: -0.10030 on 4.2 and 5.3
     assert camera.k2 == pytest.approx(K2, abs=0.01) and camera.k3 == 0.0  # measured: k2 -0.0019
     assert camera.focal_length_pixels == pytest.approx(420.0, rel=0.003)  # measured: 420.04 px on 4.2 and 5.3
     bpy.ops.wm.open_mainfile(filepath=str(solved.with_name("shot.blend")))
