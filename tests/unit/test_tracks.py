@@ -124,26 +124,38 @@ def trial_cap(monkeypatch, cap):
     return f"({cap} of " if cap is not None else "px against"
 
 
+def turned(c2w, frames, degrees: float = 2.0, seed: int = 3):
+    """``c2w`` with each of ``frames`` turned by ``degrees`` about an axis drawn at random (as a
+    prediction's cameras are off)."""
+    rng = np.random.default_rng(seed)
+    start = c2w.copy()
+    for i in frames:
+        axis = rng.normal(size=3)
+        start[i, :3, :3] = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(degrees))[0] @ c2w[i, :3, :3]
+    return start
+
+
+def rotation_errors(solved, truth):
+    """Degrees between each solved and true rotation, after the similarity that maps the one onto the other."""
+    from wm_core.geometry import fit_similarity, rotation_angle_deg
+
+    aligned = fit_similarity(solved, truth).cameras(solved)
+    return rotation_angle_deg(np.einsum("sij,skj->sik", aligned[:, :3, :3], truth[:, :3, :3]))
+
+
 @pytest.mark.parametrize("cap", TRIAL_CAPS)
 def test_solve_shot_from_cameras_off_by_degrees(shot, monkeypatch, cap):
     """Guided tracks + bundle adjustment + tighter guided tracks: the plane's frames solved to a tenth
     of a degree from predicted cameras off by 2 degrees (the lens known: a plane alone fixes it poorly)."""
-    from wm_core.geometry import fit_similarity, rotation_angle_deg
     from wm_core.solve.shot import solve_shot
 
     images, c2w, depth = shot
-    rng = np.random.default_rng(3)
-    start = c2w.copy()
-    for i in range(1, len(images)):
-        axis = rng.normal(size=3)
-        axis /= np.linalg.norm(axis)
-        start[i, :3, :3] = cv2.Rodrigues(axis * np.radians(2.0))[0] @ c2w[i, :3, :3]
+    start = turned(c2w, range(1, len(images)))
     Ks = np.stack([K] * len(images))
     sampled = trial_cap(monkeypatch, cap)
     solve = solve_shot(images, start, Ks, depth, window=3, lens="SIMPLE_PINHOLE", fixed_intrinsics=True,
                        max_features=1500)
-    aligned = fit_similarity(solve.c2w, c2w).cameras(solve.c2w)
-    errors = rotation_angle_deg(np.einsum("sij,skj->sik", aligned[:, :3, :3], c2w[:, :3, :3]))
+    errors = rotation_errors(solve.c2w, c2w)
     assert errors.max() < 0.1 and solve.solved.all() and solve.rms_px < 0.5, (errors, solve.rms_px)
     assert not solve.nodal and solve.detection.startswith("not a nodal shot: a nodal fit kept")
     assert sampled in solve.detection, solve.detection
@@ -155,20 +167,13 @@ def test_solve_shot_finds_a_barrel_lens_and_the_focal_in_a_room():
     barrel lens (k1 -0.2: 23 px at the corners), from cameras off by 2 degrees and a focal 10 % long:
     the rotations, the focal and the distortion come back (measured: 0.03 degrees, +0.23 %, k1 -0.1998)."""
     from room_shot import room_shot
-    from wm_core.geometry import fit_similarity, rotation_angle_deg
     from wm_core.solve.shot import solve_shot
 
     images, c2w, depth = room_shot(12, k1=-0.2, k2=0.02)
-    rng = np.random.default_rng(3)
-    start = c2w.copy()
-    for i in range(len(images)):
-        axis = rng.normal(size=3)
-        start[i, :3, :3] = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(2.0))[0] @ c2w[i, :3, :3]
     Ks = np.stack([K] * len(images))
     Ks[:, [0, 1], [0, 1]] *= 1.1
-    solve = solve_shot(images, start, Ks, depth, window=3, lens="RADIAL", max_features=1500)
-    aligned = fit_similarity(solve.c2w, c2w).cameras(solve.c2w)
-    errors = rotation_angle_deg(np.einsum("sij,skj->sik", aligned[:, :3, :3], c2w[:, :3, :3]))
+    solve = solve_shot(images, turned(c2w, range(len(images))), Ks, depth, window=3, lens="RADIAL", max_features=1500)
+    errors = rotation_errors(solve.c2w, c2w)
     assert errors.max() < 0.1 and solve.solved.all() and solve.rms_px < 0.2, (errors, solve.rms_px)
     assert abs(solve.lens.K[0, 0] / K[0, 0] - 1) < 0.01, solve.lens.K
     assert abs(solve.lens.distortion["k1"] + 0.2) < 0.005 and not solve.nodal, solve.lens.distortion
