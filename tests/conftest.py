@@ -7,7 +7,16 @@ inside each supported Blender, run by test_blender_suite.py). ``slow`` marks the
 ``tools/test.sh --fast`` leaves out.
 """
 
-import cv2
+import os
+
+# The tiers and the four Blender suites run side by side on a machine's few cores, each process with
+# as many OpenMP threads as the machine has; libgomp's threads spin while they wait (its default), and
+# spinning threads take the cores from the other processes. Waiting passively keeps the thread count
+# and gives the cores back: four refinement runs side by side on 2 cores took 95 s with spinning,
+# 35 s without (each alone: the same). Set before torch loads, and inherited by every process started.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import cv2  # noqa: E402  (after the environment above)
 import pytest
 
 from golden import hf_layout
