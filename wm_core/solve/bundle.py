@@ -205,7 +205,7 @@ def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[in
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     options.ceres.loss_function_scale = loss_scale_px
     options.ceres.solver_options.num_threads = -1
-    options.ceres.solver_options.max_num_iterations = 500
+    options.ceres.solver_options.max_num_iterations = NODAL_MAX_ITERATIONS if nodal else 500
     if nodal:  # a direction's depth is unobservable: a bounded trust region keeps the steps regular
         options.ceres.solver_options.max_trust_region_radius = NODAL_TRUST_RADIUS
     triangulation = pycolmap.EstimateTriangulationOptions()
@@ -252,6 +252,10 @@ def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[in
 # the depth away sees 0.005 px of parallax at a focal of 500 px.
 NODAL_CENTRE_STD = 1e-6
 NODAL_TRUST_RADIUS = 1e6  # Ceres' default 1e16 lets the rank-deficient steps fail Cholesky hundreds of times
+# COLMAP's own default. A nodal adjustment never meets Ceres' gradient tolerance (its unobservable depths), so
+# it ran all of the 500 steps a free one may take: the benchmark's nodal pan-tilt solves to the same cameras and
+# lens (CG-stick 0.028 / 0.073 px, focal -0.029 %) at 100 steps, in 144 s instead of 270.
+NODAL_MAX_ITERATIONS = 100
 
 
 def _adjust(rec, options, fixed: np.ndarray, nodal_centre: np.ndarray | None = None, depth: float = 1.0) -> str:
