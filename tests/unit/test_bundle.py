@@ -4,7 +4,8 @@ and a known radial lens: from a start off by degrees (as feed-forward cameras ar
 import numpy as np
 import pytest
 
-from wm_core.geometry import fit_similarity, rotation_angle_deg
+from camera_errors import rotation_errors
+from wm_core.geometry import rotation_angle_deg
 from wm_core.solve.bundle import SolveError, Tracks, bundle_adjust
 
 W, H = 640, 360
@@ -64,11 +65,6 @@ def shot():
         start[i, :3, 3] += rng.normal(0, 0.2, 3)
     K = np.tile(np.array([[F * 1.08, 0, W / 2], [0, F * 1.08, H / 2], [0, 0, 1]]), (len(c2w), 1, 1))  # 8 % off
     return tracks, c2w, start, K
-
-
-def rotation_errors(solved, truth):
-    aligned = fit_similarity(solved, truth).cameras(solved)
-    return rotation_angle_deg(np.einsum("sij,skj->sik", aligned[:, :3, :3], truth[:, :3, :3]))
 
 
 def test_refines_a_start_off_by_degrees_to_the_truth(shot):

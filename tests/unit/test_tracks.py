@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from camera_errors import rotation_errors
 from plane_shot import K, homography, plane_shot, rotation_y
 from wm_core.solve.tracks import build_tracks, chain_tracks, overlapping_pairs
 
@@ -133,14 +134,6 @@ def turned(c2w, frames, degrees: float = 2.0, seed: int = 3):
         axis = rng.normal(size=3)
         start[i, :3, :3] = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(degrees))[0] @ c2w[i, :3, :3]
     return start
-
-
-def rotation_errors(solved, truth):
-    """Degrees between each solved and true rotation, after the similarity that maps the one onto the other."""
-    from wm_core.geometry import fit_similarity, rotation_angle_deg
-
-    aligned = fit_similarity(solved, truth).cameras(solved)
-    return rotation_angle_deg(np.einsum("sij,skj->sik", aligned[:, :3, :3], truth[:, :3, :3]))
 
 
 @pytest.mark.parametrize("cap", TRIAL_CAPS)
