@@ -47,6 +47,37 @@ def write_depths(folder: Path, n: int = 2, value: float = 2.0) -> Path:
     return folder
 
 
+def data_extents(fd: int, size: int):
+    """(start, end) of each data extent of an open file, holes of a sparse file skipped (Linux's
+    SEEK_DATA / SEEK_HOLE; where a system has none, the whole file is one extent)."""
+    if not hasattr(os, "SEEK_DATA"):
+        yield 0, size
+        return
+    offset = 0
+    while offset < size:
+        try:
+            start = os.lseek(fd, offset, os.SEEK_DATA)
+        except OSError:  # ENXIO: only a hole from offset to the end
+            return
+        offset = os.lseek(fd, start, os.SEEK_HOLE)
+        yield start, offset
+
+
+def file_digest(path: Path) -> str:
+    """sha256 of the file's size and of each data extent with its offset: a hole reads as zeros, so
+    it is skipped, and a 3 GB sparse input is not read."""
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        digest.update(str(size).encode())
+        for start, end in data_extents(f.fileno(), size):
+            digest.update(str(start).encode())
+            f.seek(start)
+            while f.tell() < end:
+                digest.update(f.read(min(1 << 24, end - f.tell())))
+    return digest.hexdigest()
+
+
 def tree_state(folder: Path) -> dict:
     """Relative path -> sha256 of each file (link target of links, kind of special files)."""
     state = {}
@@ -57,7 +88,7 @@ def tree_state(folder: Path) -> dict:
         elif path.is_dir():
             state[rel] = "dir"
         elif path.is_file():
-            state[rel] = hashlib.sha256(path.read_bytes()).hexdigest()
+            state[rel] = file_digest(path)
         else:
             state[rel] = "special"
     return state
