@@ -13,14 +13,19 @@ the epipolar line the cameras draw. Matches chain
 into tracks (union-find, the pairs nearest in time first); a match that would put two keypoints of
 one frame into a track is left out (dropping such tracks whole lost 17 % of the matched keypoints
 on 60 frames of a 300-frame walk, and more as far pairs tie longer tracks). Then each
-observation is aligned to its track's first one to a fraction of a pixel (pyramidal Lucas-Kanade
-from the first frame's patch, started at the SIFT position, kept if the way back lands within
+observation is aligned to its track's first one to a fraction of a pixel (Lucas-Kanade from the
+first frame's patch, started at the SIFT position, kept if the way back lands within
 ``LK_BACK_PX`` and the SIFT position within ``LK_MAX_SHIFT_PX``): SIFT positions from coarse scales
-are off by a pixel or more, which a matchmove cannot afford. The first frame is warped onto the
-other first by the homography their observations agree on: a patch that turns, scales or shears
-with the view biases an alignment that only shifts it (on the benchmark's nodal pan-tilt by a median
-0.26 px 10 frames apart, 0.63 px 20 apart, the nodal solve's focal 0.6 % off from the true cameras;
-warped, 0.03 px at any distance).
+are off by a pixel or more, which a matchmove cannot afford. Each patch is warped by the affine map
+its ``AFFINE_NEIGHBOURS`` nearest matches between the two frames agree on: a patch that turns,
+scales or shears with the view biases an alignment that only shifts it (on the benchmark's nodal
+pan-tilt by a median 0.26 px 10 frames apart), and one homography per frame pair is that map only
+for a plane or a pan (on the benchmark's orbit, 6 degrees a frame round a room, it aligned 45 % of
+the observations). An observation that does not align to its track's first is aligned to the
+nearest earlier one that did (``ALIGN_TRIES`` references at most), as a view turns too far for a
+patch to match: the orbit's aligned observations went from 10 100 to 16 100 of 22 400, its
+CG-stick from 0.47 / 1.11 to 0.24 / 0.50 px from the true cameras turned 1 degree, the hand-held
+walk's from 0.042 / 0.093 to 0.019 / 0.041 px.
 
 Conventions: images [H, W, 3] RGB (float in [0, 1] or uint8), all of one size; keypoints in
 COLMAP's pixel-centre convention (``geometry``: OpenCV's keypoint (0, 0) is the centre of the first
@@ -38,11 +43,13 @@ from .bundle import Tracks
 RATIO = 0.8  # Lowe's ratio test
 SIFT_CONTRAST = 0.02  # OpenCV's default 0.04 halved: COLMAP's peak threshold, for the low-contrast texture of plates
 RANSAC_PX = 2.0  # fundamental-matrix inlier distance
-LK_WINDOW = 21  # px, the patch aligned by Lucas-Kanade
+LK_WINDOW = 21  # px, the window Lucas-Kanade aligns
+ALIGN_HALF = 24  # px, half the side of the warped patch each observation is aligned in
 LK_BACK_PX = 0.1  # forward-backward agreement an aligned observation must reach
 LK_MAX_SHIFT_PX = 3.0  # how far alignment may move a SIFT position
-WARP_RANSAC_PX = 3.0  # inlier distance of the homography that warps a track's first frame onto another
-WARP_MIN_INLIERS = 8  # matches that must agree on that homography, else the first frame is aligned unwarped
+AFFINE_NEIGHBOURS = 12  # correspondences the local affine map of each observation's patch is fitted to
+AFFINE_SCALE_PX = 1.5  # Cauchy scale of that fit's reweighting
+ALIGN_TRIES = 3  # references an observation is aligned to before it is dropped (its track's first, then nearer ones)
 KEY_OVERLAP = 0.5  # share of a frame's keypoints the predicted geometry must carry into the other frame
 
 
@@ -187,43 +194,99 @@ def chain_tracks(features, matches: dict) -> Tracks:
     return Tracks(frame[keep], track, xy[keep])
 
 
-def _pair_homography(xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
-    """The homography (OpenCV pixels) that carries frame a onto frame b, robustly fitted to the
-    matched positions ``xa`` -> ``xb`` [N, 2]; the identity where too few agree on one."""
-    if len(xa) >= WARP_MIN_INLIERS:
-        warp, inlier = cv2.findHomography(xa, xb, cv2.RANSAC, WARP_RANSAC_PX)
-        if warp is not None and inlier.sum() >= WARP_MIN_INLIERS:
-            return warp
-    return np.eye(3)
+def _local_affines(query: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """[N, 2, 3] the affine map x_b = A[:, :2] x_a + A[:, 2] at each ``query`` [N, 2] point of frame a,
+    fitted to its ``AFFINE_NEIGHBOURS`` nearest correspondences ``src`` -> ``dst`` [M, 2] (a Cauchy
+    reweighting of ``AFFINE_SCALE_PX`` discounts those across a depth edge); a shift alone where fewer
+    than 3 correspondences exist, the identity where none does."""
+    N, M = len(query), len(src)
+    out = np.zeros((N, 2, 3))
+    out[:, :, :2] = np.eye(2)
+    if M == 0:
+        return out
+    if M < 3:
+        out[:, :, 2] = np.median(dst - src, axis=0)
+        return out
+    k = min(AFFINE_NEIGHBOURS, M)
+    near = np.argsort(((query[:, None] - src[None]) ** 2).sum(-1), axis=1)[:, :k]  # [N, k]
+    a = np.concatenate([src[near] - query[:, None], np.ones((N, k, 1))], axis=2)  # centred at each query
+    b = dst[near]
+    weight = np.ones((N, k))
+    for _ in range(3):
+        aw = a * weight[..., None]
+        normal = np.einsum("nki,nkj->nij", aw, a) + 1e-9 * np.eye(3)
+        fit = np.linalg.solve(normal, np.einsum("nki,nkj->nij", aw, b))  # [N, 3, 2]
+        residual = np.linalg.norm(np.einsum("nki,nij->nkj", a, fit) - b, axis=2)
+        weight = 1.0 / (1.0 + (residual / AFFINE_SCALE_PX) ** 2)
+    linear = np.transpose(fit[:, :2], (0, 2, 1))  # [N, 2, 2]
+    out[:, :, :2] = linear
+    out[:, :, 2] = fit[:, 2] - np.einsum("nij,nj->ni", linear, query)
+    return out
+
+
+def _align_to(grey: list, padded: list, a: int, b: int, ref: np.ndarray, guess: np.ndarray,
+              affines: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(positions [N, 2], aligned [N] bool) in frame b (OpenCV pixels) of the points ``ref`` [N, 2] of
+    frame a, by Lucas-Kanade from frame a's patch warped by each point's affine map, started at the
+    ``guess`` [N, 2] (the patches tiled into one image, so one call aligns them all)."""
+    tile, half = 2 * ALIGN_HALF + 1, ALIGN_HALF
+    starts = np.einsum("nij,nj->ni", affines[:, :, :2], ref) + affines[:, :, 2]
+    origins = np.round(starts) - half
+    templates = np.empty((len(ref) * tile, tile), np.uint8)
+    targets = np.empty_like(templates)
+    H, W = grey[b].shape
+    for n, (origin, affine) in enumerate(zip(origins, affines)):
+        inverse = np.linalg.inv(affine[:, :2]) if abs(np.linalg.det(affine[:, :2])) > 1e-6 else np.eye(2)
+        to_a = np.column_stack([inverse, inverse @ (origin - affine[:, 2])])  # tile pixel -> frame a
+        templates[n * tile:(n + 1) * tile] = cv2.warpAffine(grey[a], to_a, (tile, tile), flags=cv2.INTER_LINEAR |
+                                                            cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+        x, y = np.clip(origin.astype(int) + tile, 0, [W + tile, H + tile])  # frame b padded by a tile each side
+        targets[n * tile:(n + 1) * tile] = padded[b][y:y + tile, x:x + tile]
+    shift = np.column_stack([np.zeros(len(ref)), np.arange(len(ref)) * tile]) - origins
+    start = (starts + shift).astype(np.float32)
+    initial = (guess + shift).astype(np.float32)
+    lk = dict(winSize=(LK_WINDOW, LK_WINDOW), maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+              criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.003))
+    moved, found, _ = cv2.calcOpticalFlowPyrLK(templates, targets, start, initial.copy(), **lk)
+    back, found_back, _ = cv2.calcOpticalFlowPyrLK(targets, templates, moved, start.copy(), **lk)
+    inside = np.all(np.abs(moved - start) < half - LK_WINDOW // 2, axis=1)  # stayed in its own tile
+    inside &= np.all((origins >= -tile) & (origins <= [W, H]), axis=1)  # its target patch was cut where it is
+    ok = ((found.ravel() == 1) & (found_back.ravel() == 1) & inside
+          & (np.linalg.norm(back - start, axis=1) < LK_BACK_PX) & (np.linalg.norm(moved - initial, axis=1) < LK_MAX_SHIFT_PX))
+    return moved - shift, ok
 
 
 def align_tracks(images, tracks: Tracks) -> Tracks:
-    """``tracks`` with every observation aligned to its track's first one by Lucas-Kanade (the module
-    docstring); observations that do not align are dropped, and tracks left with one observation."""
+    """``tracks`` with every observation aligned by Lucas-Kanade (the module docstring): to its track's
+    first observation, and where that fails, to the nearest earlier one that aligned (up to
+    ``ALIGN_TRIES`` references); observations that align to none are dropped, and tracks left with one."""
     grey = [_grey(image) for image in images]
+    tile = 2 * ALIGN_HALF + 1
+    padded = [cv2.copyMakeBorder(g, tile, tile, tile, tile, cv2.BORDER_REPLICATE) for g in grey]
     order = np.lexsort((tracks.frame, tracks.track))
-    frame, track, xy = tracks.frame[order], tracks.track[order], np.array(tracks.xy[order], np.float64)
-    first = np.r_[True, track[1:] != track[:-1]] if len(track) else np.zeros(0, bool)
-    reference = np.maximum.accumulate(np.where(first, np.arange(len(track)), 0))
-    keep = np.ones(len(track), bool)
-    lk = dict(winSize=(LK_WINDOW, LK_WINDOW), maxLevel=2, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-              criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.003))
-    for a, b in set(zip(frame[reference[~first]], frame[~first])):
-        rows = np.flatnonzero(~first & (frame[reference] == a) & (frame == b))
-        guess = (xy[rows] - 0.5).astype(np.float32)  # OpenCV's pixel convention
-        warp = _pair_homography(xy[reference[rows]] - 0.5, guess)
-        template = cv2.warpPerspective(grey[a], warp, grey[b].shape[::-1], flags=cv2.INTER_LINEAR,
-                                       borderMode=cv2.BORDER_REPLICATE)  # no edge where frame a ends
-        start = cv2.perspectiveTransform((xy[reference[rows]] - 0.5)[None], warp)[0].astype(np.float32)
-        moved, found, _ = cv2.calcOpticalFlowPyrLK(template, grey[b], start, guess.copy(), **lk)
-        back, found_back, _ = cv2.calcOpticalFlowPyrLK(grey[b], template, moved, start.copy(), **lk)
-        ok = ((found.ravel() == 1) & (found_back.ravel() == 1) & (np.linalg.norm(back - start, axis=1) < LK_BACK_PX)
-              & (np.linalg.norm(moved - guess, axis=1) < LK_MAX_SHIFT_PX))
-        xy[rows[ok]] = moved[ok] + 0.5
-        keep[rows[~ok]] = False
+    frame, track, xy = tracks.frame[order], tracks.track[order], np.array(tracks.xy[order], np.float64) - 0.5
+    rows = np.arange(len(track))
+    aligned = np.r_[True, track[1:] != track[:-1]] if len(track) else np.zeros(0, bool)  # a track's first: itself
+    tried = np.full((len(track), ALIGN_TRIES), -1)
+    for attempt in range(ALIGN_TRIES if len(track) else 0):
+        latest = np.maximum.accumulate(np.where(aligned, rows, 0))
+        ref = np.r_[0, latest[:-1]]  # the nearest earlier aligned observation (of the same track where it exists)
+        todo = rows[~aligned & (track[ref] == track) & ~(tried == ref[:, None]).any(axis=1)]
+        if not len(todo):
+            break
+        tried[todo, attempt] = ref[todo]
+        for a, b in set(zip(frame[ref[todo]].tolist(), frame[todo].tolist())):
+            pair = todo[(frame[ref[todo]] == a) & (frame[todo] == b)]
+            in_a, in_b = rows[frame == a], rows[frame == b]
+            _, ia, ib = np.intersect1d(track[in_a], track[in_b], assume_unique=True, return_indices=True)
+            affines = _local_affines(xy[ref[pair]], xy[in_a[ia]], xy[in_b[ib]])
+            moved, ok = _align_to(grey, padded, a, b, xy[ref[pair]], xy[pair], affines)
+            xy[pair[ok]] = moved[ok]
+            aligned[pair[ok]] = True
+    keep = aligned.copy()
     ids, length = np.unique(track[keep], return_counts=True)
     keep &= np.isin(track, ids[length >= 2])  # a track left with one observation is no track
-    return Tracks(frame[keep], track[keep], xy[keep])
+    return Tracks(frame[keep], track[keep], xy[keep] + 0.5)
 
 
 def build_tracks(images, window: int = 5, c2w=None, K=None, depth=None, guide_px: float | None = None,
