@@ -50,13 +50,13 @@ def _render(textures, c2w, k1: float, k2: float):
     return np.repeat(image[..., None], 3, -1).astype(np.uint8), depth.astype(np.float32)
 
 
-def room_shot(frames: int = 12, k1: float = 0.0, k2: float = 0.0):
+def room_shot(frames: int = 12, k1: float = 0.0, k2: float = 0.0, pan: float = 2.0):
     """(images [frames] uint8 RGB, c2w [frames, 4, 4] OpenCV camera-to-world, z-depth [frames, H, W]):
-    a walk forward and to the right through the room with a pan of 2 degrees a frame."""
+    a walk forward and to the right through the room with a pan of ``pan`` degrees a frame (0: a dolly)."""
     textures = _wall_textures(np.random.default_rng(1))
     c2w = np.tile(np.eye(4), (frames, 1, 1))
     for i in range(frames):
-        c2w[i, :3, :3] = rotation_y(-12 + 2 * i)
+        c2w[i, :3, :3] = rotation_y(-12 + pan * i)
         c2w[i, :3, 3] = [0.15 * i - 1.0, 0.02 * i, 0.25 * i]
     rendered = [_render(textures, p, k1, k2) for p in c2w]
     return [im for im, _ in rendered], c2w, np.stack([d for _, d in rendered])

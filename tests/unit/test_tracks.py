@@ -173,6 +173,40 @@ def test_solve_shot_finds_a_barrel_lens_and_the_focal_in_a_room():
     assert abs(solve.lens.distortion["k1"] + 0.2) < 0.005 and not solve.nodal, solve.lens.distortion
 
 
+@pytest.mark.slow
+def test_solve_shot_holds_the_lens_of_a_camera_that_only_moves():
+    """A dolly through the room (no turn): a focal s times the truth with the sideways moves divided
+    by s projects every point alike, so the lens stays as given (the focal 3 % long here) and the
+    solve says so; the path still comes back (measured: 0.006 degrees)."""
+    from room_shot import room_shot
+    from wm_core.solve.shot import solve_shot
+
+    images, c2w, depth = room_shot(10, pan=0.0)
+    Ks = np.stack([K] * len(images))
+    Ks[:, [0, 1], [0, 1]] *= 1.03
+    solve = solve_shot(images, turned(c2w, range(len(images)), 0.5), Ks, depth, window=3, lens="RADIAL",
+                       max_features=1500)
+    assert rotation_errors(solve.c2w, c2w).max() < 0.05 and solve.solved.all()
+    assert solve.lens.K[0, 0] == pytest.approx(1.03 * K[0, 0]) and not any(solve.lens.distortion.values())
+    assert any("a camera that only moves does not fix its lens" in n for n in solve.notes), solve.notes
+
+
+@pytest.mark.slow
+def test_solve_shot_restarts_from_two_view_geometry_where_the_prediction_does_not_solve():
+    """The room walk from cameras turned 30 degrees (as the demo model's are on an orbit): no match
+    passes the prediction's guide, so the solve restarts from each neighbouring pair's own relative
+    pose and still finds the rotations (measured: 0.018 degrees) and the focal (-0.06 %)."""
+    from room_shot import room_shot
+    from wm_core.solve.shot import solve_shot
+
+    images, c2w, depth = room_shot(8)
+    solve = solve_shot(images, turned(c2w, range(len(images)), 30.0), np.stack([K] * len(images)), depth, window=3,
+                       lens="RADIAL", max_features=1000)
+    assert rotation_errors(solve.c2w, c2w).max() < 0.1 and solve.solved.all()
+    assert abs(solve.lens.K[0, 0] / K[0, 0] - 1) < 0.01, solve.lens.K
+    assert any("restarted from the frames' two-view geometry" in n for n in solve.notes), solve.notes
+
+
 def test_solve_options_refuse_a_nodal_that_is_not_a_choice():
     from wm_core.solve.bundle import SolveError
     from wm_core.solve.shot import SolveOptions

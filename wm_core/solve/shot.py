@@ -24,6 +24,19 @@ shots from the demo model's cameras the nodal fit kept 114 % of the free one's o
 0.038 against 0.036 px on the nodal pan-tilt, and 25 % (0.86 against 0.14 px) and 35 % (0.88
 against 0.18 px) on the walks: parallax a free fit explains and one centre cannot.
 True or False is the caller's choice (Blender's tracker calls it Tripod); given poses are never nodal.
+
+A camera that only moves (a dolly, a crane without a turn) does not fix its lens: a focal s times
+the true one with the scene's sideways extent and the camera's sideways moves divided by s
+projects every point where the true ones do, and free track depths let the distortion explain the
+rest. Where the solved cameras turn less than ``MIN_LENS_TURN_DEG`` the lens stays as it started
+(given intrinsics, else the network's) and the solve says so; on the benchmark's dolly from the
+true cameras with the focal 1 % long, a free lens ran to a focal 6.7 times the start and a held
+focal with a free distortion to k1 -0.065 (CG-stick 1.7 / 4.0 px), the lens held 0.6 / 1.2 px.
+
+Where the network's cameras do not solve at all (the first adjustment fails or its focal runs
+away: a dolly predicted backwards, an orbit tens of degrees off), the shot restarts from its own
+two-view geometry (``two_view_start``: each pair of neighbouring frames' relative pose, scaled to
+the predicted depth) with matches the prediction does not guide.
 """
 
 from __future__ import annotations
@@ -33,9 +46,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..contract import LENS_MODELS
-from ..geometry import distort_radial
+from ..geometry import distort_radial, rotation_angle_deg
 from .bundle import CameraSolve, SolveError, Tracks, bundle_adjust
-from .tracks import align_tracks, chain_tracks, detect, match_pairs, overlapping_pairs
+from .tracks import RANSAC_PX, align_tracks, chain_tracks, detect, match_pairs, overlapping_pairs
 
 FIRST_GUIDE = 0.05  # of the image diagonal: feed-forward cameras are off by degrees
 GUIDES_PX = (16.0, 4.0)  # epipolar tolerance of the matches after each solve
@@ -43,8 +56,11 @@ MAX_FOCAL_CHANGE = 3.0  # a solved focal further than this factor from the start
 MAX_DISTORTION = 0.1  # of the image diagonal: the most a solved distortion may move the corners
 COVERAGE_CELLS = 4  # the frame cut into 4 x 4 cells to measure how much of it tracks reach
 MIN_FOCAL_COVERAGE = 0.5  # share of those cells the first tracks must reach for the first solve to refine the focal
+MIN_LENS_TURN_DEG = 1.0  # the lens is held where the solved cameras turn less (see the module docstring)
+START_TURN_DEG = 3.0  # the first solve holds the focal where the starting cameras do (theirs are off by degrees)
 NODAL_KEPT = 0.9  # a shot is nodal where a nodal first fit keeps this share of the free fit's observations
 NODAL_RMS = 1.25, 0.1  # ... at an RMS at most this factor of the free fit's plus these px
+TWO_VIEW_MIN_INLIERS = 30  # inliers a neighbouring pair's own relative pose needs to restart the solve
 NODAL_TRIAL_TRACKS = 4000  # the two trial fits run on at most this many tracks (a long shot's would double its first fit)
 
 
@@ -105,15 +121,29 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
     positive = depth[np.isfinite(depth) & (depth > 0)]
     scene_depth = float(np.median(positive)) if positive.size else 1.0
     coverage = _coverage(tracks, W, H)
+    turn = _turn_deg(c2w)
     first = dict(lens=lens, fixed_poses=fixed_poses, fixed_intrinsics=fixed_intrinsics,
-                 refine_focal=coverage >= MIN_FOCAL_COVERAGE, refine_distortion=False, depth=scene_depth)
-    detection = None
+                 refine_focal=coverage >= MIN_FOCAL_COVERAGE and turn >= START_TURN_DEG, refine_distortion=False,
+                 depth=scene_depth)
     if nodal is None and fixed_poses is not None and np.any(fixed_poses):
         nodal = False
-    if nodal is None:
-        solve, nodal, detection = _detect_nodal(tracks, c2w, K, (W, H), first)
-    else:
-        solve = bundle_adjust(tracks, c2w, K, (W, H), nodal=nodal, **first)
+    restart = None
+    try:
+        solve, nodal_found, detection = _first_solve(tracks, c2w, K, (W, H), first, nodal)
+    except SolveError as failure:
+        if fixed_poses is not None and np.any(fixed_poses):
+            raise
+        # The network's cameras do not solve (a dolly predicted backwards, an orbit turned tens of degrees
+        # off): restart from the frames' own two-view geometry, matched without the prediction's guide.
+        c2w = two_view_start(features, c2w, K, depth, (W, H))
+        tracks = align_tracks(images, chain_tracks(features, match_pairs(features, window)))
+        coverage, turn = _coverage(tracks, W, H), _turn_deg(c2w)
+        first["refine_focal"] = coverage >= MIN_FOCAL_COVERAGE and turn >= START_TURN_DEG
+        solve, nodal_found, detection = _first_solve(tracks, c2w, K, (W, H), first, nodal)
+        restart = (f"the predicted cameras did not solve ({failure}): restarted from the frames' two-view "
+                   "geometry")
+    nodal = nodal_found
+    turn = _turn_deg(solve.c2w)
     step()
 
     # From the network's start (focal off by tens of per cent) the distortion waits for the pinhole
@@ -132,15 +162,83 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
         step()
         solve = bundle_adjust(tracks, solve.c2w, solved_K, (W, H), lens=lens, fixed_poses=fixed_poses,
                               fixed_intrinsics=fixed_intrinsics, nodal=nodal, depth=scene_depth,
-                              distortion=solve.lens.distortion)
+                              distortion=solve.lens.distortion, refine_focal=turn >= MIN_LENS_TURN_DEG,
+                              refine_distortion=turn >= MIN_LENS_TURN_DEG)
         step()
     final = solve
     final.notes.append(f"tracks: {len(np.unique(tracks.track))} over {len(c2w)} frames (window {window})")
     final.detection = detection
-    if coverage < MIN_FOCAL_COVERAGE:
+    if restart:
+        final.notes.append(restart)
+    if turn < MIN_LENS_TURN_DEG and not fixed_intrinsics:
+        final.notes.append(f"the cameras turn {turn:.2f} degrees at most: a camera that only moves does not fix its "
+                           f"lens, held as it started (focal {solve.lens.K[0, 0]:.1f} px); give the lens (focal "
+                           "length, distortion) to set it")
+    elif coverage < MIN_FOCAL_COVERAGE:
         final.notes.append(f"the first solve kept the starting focal: its tracks reached {coverage:.0%} of the frame")
     _check_lens(final, float(np.median(K[:, 0, 0])), W, H)
     return final
+
+
+def _first_solve(tracks, c2w, K, size, options: dict, nodal: bool | None) -> tuple[CameraSolve, bool, str | None]:
+    """(the first adjustment, whether the shot is nodal, the detection's words or None): detected where
+    ``nodal`` is None; SolveError where it fails or its focal runs away from the start."""
+    if nodal is None:
+        solve, nodal, detection = _detect_nodal(tracks, c2w, K, size, options)
+    else:
+        solve, detection = bundle_adjust(tracks, c2w, K, size, nodal=nodal, **options), None
+    _check_focal(solve, float(np.median(K[:, 0, 0])))
+    return solve, nodal, detection
+
+
+def two_view_start(features, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Starting cameras [S, 4, 4] chained from each pair of neighbouring frames' own relative pose
+    (an essential matrix by LO-RANSAC on their unguided matches, COLMAP's; the lens the median of
+    ``K`` with its principal point at the image centre), in the frame of ``c2w``'s first camera: the
+    unit baseline of each pair scaled so its triangulated depths match ``depth`` [S, H, W] (median
+    ratio). A pair with fewer than ``TWO_VIEW_MIN_INLIERS`` inliers keeps the step between its
+    ``c2w``."""
+    import pycolmap
+
+    W, H = size
+    f = float(np.median(K[:, [0, 1], [0, 1]]))
+    camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=int(W), height=int(H), params=[f, W / 2, H / 2])
+    ransac = pycolmap.RANSACOptions()
+    ransac.max_error = RANSAC_PX  # px (the camera carries it onto the image plane)
+    ransac.min_num_trials, ransac.max_num_trials, ransac.random_seed = 100, 2000, 0  # its 100 000 took 9 s a pair
+    matches = match_pairs(features, 1)
+    out = np.array(c2w, np.float64).copy()
+    for a in range(len(c2w) - 1):
+        step = np.linalg.inv(c2w[a]) @ c2w[a + 1]  # camera b in camera a's frame, as predicted
+        pairs = matches.get((a, a + 1), np.zeros((0, 2), int))
+        xa, xb = features[a][0][pairs[:, 0]], features[a + 1][0][pairs[:, 1]]
+        found = pycolmap.estimate_relative_pose(camera, xa, camera, xb, ransac) if len(pairs) >= 8 else None
+        if found is not None and found["num_inliers"] >= TWO_VIEW_MIN_INLIERS:
+            inlier = np.asarray(found["inlier_mask"], bool)
+            b_from_a = np.eye(4)
+            b_from_a[:3, :4] = found["cam2_from_cam1"].matrix()
+            za = _pair_depths(camera.cam_from_img(xa[inlier]), camera.cam_from_img(xb[inlier]), b_from_a)
+            rows = np.clip(xa[inlier, 1].astype(int), 0, H - 1)
+            cols = np.clip(xa[inlier, 0].astype(int), 0, W - 1)
+            ratio = depth[a][rows, cols] / za
+            ratio = ratio[np.isfinite(ratio) & (ratio > 0)]
+            if len(ratio) >= TWO_VIEW_MIN_INLIERS:
+                b_from_a[:3, 3] *= float(np.median(ratio))
+                step = np.linalg.inv(b_from_a)
+        out[a + 1] = out[a] @ step
+    return out
+
+
+def _pair_depths(ray_a: np.ndarray, ray_b: np.ndarray, b_from_a: np.ndarray) -> np.ndarray:
+    """[N] depth in camera a of each correspondence (normalised image points ``ray_a``, ``ray_b``
+    [N, 2]) triangulated by least squares from z_b x_b = R z_a x_a + t; NaN behind either camera."""
+    R, t = b_from_a[:3, :3], b_from_a[:3, 3]
+    xa = np.column_stack([ray_a, np.ones(len(ray_a))]) @ R.T
+    xb = np.column_stack([ray_b, np.ones(len(ray_b))])
+    A = np.stack([xa, -xb], axis=2)  # [N, 3, 2]
+    normal = np.einsum("nki,nkj->nij", A, A) + 1e-12 * np.eye(2)
+    z = np.linalg.solve(normal, np.einsum("nki,k->ni", A, -t)[..., None])[..., 0]
+    return np.where((z[:, 0] > 0) & (z[:, 1] > 0), z[:, 0], np.nan)
 
 
 def _detect_nodal(tracks, c2w, K, size, options: dict) -> tuple[CameraSolve, bool, str]:
@@ -191,6 +289,11 @@ def _undistorted(features, lens) -> list:
     return [(lens.pinhole_pixels(xy), desc) for xy, desc in features]
 
 
+def _turn_deg(c2w: np.ndarray) -> float:
+    """The largest angle, degrees, between the first camera's rotation and any other's."""
+    return float(rotation_angle_deg(np.einsum("ji,sjk->sik", c2w[0, :3, :3], c2w[:, :3, :3])).max())
+
+
 def _coverage(tracks, W: int, H: int) -> float:
     """Share of the frame's ``COVERAGE_CELLS`` x ``COVERAGE_CELLS`` cells that hold an observation."""
     cells = np.clip((tracks.xy / [W, H] * COVERAGE_CELLS).astype(int), 0, COVERAGE_CELLS - 1)
@@ -200,14 +303,18 @@ def _coverage(tracks, W: int, H: int) -> float:
 def _check_lens(solve: CameraSolve, start_focal: float, W: int, H: int) -> None:
     """SolveError when the solve ran away: a focal more than ``MAX_FOCAL_CHANGE`` times from its start
     or a distortion that moves the image corners by more than ``MAX_DISTORTION`` of the diagonal."""
-    focal = float(solve.lens.K[0, 0])
-    if not 1 / MAX_FOCAL_CHANGE <= focal / start_focal <= MAX_FOCAL_CHANGE:
-        raise SolveError(f"the solve ran away: focal {focal:.1f} px from a start of {start_focal:.1f} px (too few "
-                         "or wrong tracks)")
+    _check_focal(solve, start_focal)
     shift = _distortion_px(solve, W, H)
     if not shift <= MAX_DISTORTION * np.hypot(W, H):
         raise SolveError(f"the solve ran away: its distortion moves the image corners by {shift:.0f} px "
                          f"(k1 {solve.lens.distortion['k1']:.3g}, k2 {solve.lens.distortion['k2']:.3g})")
+
+
+def _check_focal(solve: CameraSolve, start_focal: float) -> None:
+    focal = float(solve.lens.K[0, 0])
+    if not 1 / MAX_FOCAL_CHANGE <= focal / start_focal <= MAX_FOCAL_CHANGE:
+        raise SolveError(f"the solve ran away: focal {focal:.1f} px from a start of {start_focal:.1f} px (too few "
+                         "or wrong tracks)")
 
 
 def _distortion_px(solve: CameraSolve, W: int, H: int) -> float:
