@@ -33,10 +33,15 @@ rest. Where the solved cameras turn less than ``MIN_LENS_TURN_DEG`` the lens sta
 true cameras with the focal 1 % long, a free lens ran to a focal 6.7 times the start and a held
 focal with a free distortion to k1 -0.065 (CG-stick 1.7 / 4.0 px), the lens held 0.6 / 1.2 px.
 
-Where the network's cameras do not solve at all (the first adjustment fails or its focal runs
-away: a dolly predicted backwards, an orbit tens of degrees off), the shot restarts from its own
-two-view geometry (``two_view_start``: each pair of neighbouring frames' relative pose, scaled to
-the predicted depth) with matches the prediction does not guide.
+Where the network's cameras do not solve (the first adjustment fails or its focal runs away: a
+dolly predicted backwards) or its first solve turns more than ``TWO_VIEW_AGREEMENT_DEG`` away from
+the shot's own two-view geometry (``two_view_start``: each pair of neighbouring frames' relative
+pose, scaled to the predicted depth), the shot is also solved from that geometry with matches the
+prediction does not guide, and the better fit is kept (``_better``). On the benchmark's orbit, whose
+network cameras are 37 degrees off, the first solve settled at 0.46 px RMS turned 94 degrees from
+the chain (CG-stick 83 / 207 px); restarted, 0.24 / 0.51 px. On its nodal pan-tilt the chain, which
+a camera that only turns does not give, is 12 degrees off, and the nodal first solve is kept; a
+walk's chain stays within 3.3 degrees.
 """
 
 from __future__ import annotations
@@ -61,6 +66,8 @@ START_TURN_DEG = 3.0  # the first solve holds the focal where the starting camer
 NODAL_KEPT = 0.9  # a shot is nodal where a nodal first fit keeps this share of the free fit's observations
 NODAL_RMS = 1.25, 0.1  # ... at an RMS at most this factor of the free fit's plus these px
 TWO_VIEW_MIN_INLIERS = 30  # inliers a neighbouring pair's own relative pose needs to restart the solve
+TWO_VIEW_AGREEMENT_DEG = 5.0  # a first solve turned further from the two-view chain is tried against a restart
+TWO_VIEW_KEPT = 0.9  # the restart's fit must keep this share of the first solve's observations (and fit better)
 NODAL_TRIAL_TRACKS = 4000  # the two trial fits run on at most this many tracks (a long shot's would double its first fit)
 
 
@@ -127,21 +134,35 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
                  depth=scene_depth)
     if nodal is None and fixed_poses is not None and np.any(fixed_poses):
         nodal = False
-    restart = None
+    fixed = fixed_poses is not None and np.any(fixed_poses)
+    solve = failure = restart = None
     try:
         solve, nodal_found, detection = _first_solve(tracks, c2w, K, (W, H), first, nodal)
-    except SolveError as failure:
-        if fixed_poses is not None and np.any(fixed_poses):
+    except SolveError as e:
+        if fixed:
             raise
-        # The network's cameras do not solve (a dolly predicted backwards, an orbit turned tens of degrees
-        # off): restart from the frames' own two-view geometry, matched without the prediction's guide.
-        c2w = two_view_start(features, c2w, K, depth, (W, H))
-        tracks = align_tracks(images, chain_tracks(features, match_pairs(features, window)))
-        coverage, turn = _coverage(tracks, W, H), _turn_deg(c2w)
-        first["refine_focal"] = coverage >= MIN_FOCAL_COVERAGE and turn >= START_TURN_DEG
-        solve, nodal_found, detection = _first_solve(tracks, c2w, K, (W, H), first, nodal)
-        restart = (f"the predicted cameras did not solve ({failure}): restarted from the frames' two-view "
-                   "geometry")
+        failure = e
+    if not fixed:
+        # The network's cameras may not solve, or solve to a wrong minimum (a dolly predicted backwards, an
+        # orbit tens of degrees off): where the first solve fails or turns away from the frames' own
+        # two-view geometry, the shot is also solved from that geometry, with matches the prediction does
+        # not guide, and the better fit is kept.
+        pairwise = two_view_start(features, c2w, K, depth, (W, H))
+        away = None if solve is None else _turn_away_deg(solve.c2w, pairwise)
+        if solve is None or away > TWO_VIEW_AGREEMENT_DEG:
+            restart_tracks = align_tracks(images, chain_tracks(features, match_pairs(features, window)))
+            restart_coverage, restart_turn = _coverage(restart_tracks, W, H), _turn_deg(pairwise)
+            options = dict(first, refine_focal=restart_coverage >= MIN_FOCAL_COVERAGE and restart_turn >= START_TURN_DEG)
+            try:
+                restarted = _first_solve(restart_tracks, pairwise, K, (W, H), options, nodal)
+            except SolveError:
+                if solve is None:
+                    raise failure from None
+                restarted = None
+            if restarted is not None and (solve is None or _better(restarted[0], solve)):
+                why = f"({failure})" if solve is None else f"(its first solve turned {away:.1f} degrees away from it)"
+                restart = f"restarted from the frames' two-view geometry: the predicted cameras did not solve {why}"
+                (solve, nodal_found, detection), tracks, coverage = restarted, restart_tracks, restart_coverage
     nodal = nodal_found
     turn = _turn_deg(solve.c2w)
     step()
@@ -189,6 +210,20 @@ def _first_solve(tracks, c2w, K, size, options: dict, nodal: bool | None) -> tup
         solve, detection = bundle_adjust(tracks, c2w, K, size, nodal=nodal, **options), None
     _check_focal(solve, float(np.median(K[:, 0, 0])))
     return solve, nodal, detection
+
+
+def _turn_away_deg(c2w: np.ndarray, other: np.ndarray) -> float:
+    """The largest angle, degrees, between two sets of cameras' rotations relative to their first."""
+    a = np.einsum("ji,sjk->sik", c2w[0, :3, :3], c2w[:, :3, :3])
+    b = np.einsum("ji,sjk->sik", other[0, :3, :3], other[:, :3, :3])
+    return float(rotation_angle_deg(np.einsum("sji,sjk->sik", a, b)).max())
+
+
+def _better(candidate: CameraSolve, incumbent: CameraSolve) -> bool:
+    """Whether ``candidate`` fits its tracks better: a lower RMS with at least ``TWO_VIEW_KEPT`` of the
+    incumbent's observations."""
+    return bool(candidate.rms_px < incumbent.rms_px and
+                candidate.observations.sum() >= TWO_VIEW_KEPT * incumbent.observations.sum())
 
 
 def two_view_start(features, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
