@@ -54,7 +54,7 @@ def test_observations_align_where_the_frame_turns_about_its_axis(shot):
     about the principal point through the exact homography): a patch that turns with the frame
     biases an alignment that only shifts it (the first frame's patch unwarped measured a median of
     0.14 px and a p95 of 0.54 px here; warped by the pair's homography, exact on a plane, 0.013 and
-    0.030 px); warped by the affine map of its nearest matches, 0.017 and 0.039 px."""
+    0.030 px); warped by the affine map of its nearest matches, 0.016 and 0.037 px."""
     images, c2w, _ = shot
     rolled_images, rolled = [], c2w.copy()
     for i, image in enumerate(images):

@@ -25,7 +25,9 @@ the observations). An observation that does not align to its track's first is al
 nearest earlier one that did (``ALIGN_TRIES`` references at most), as a view turns too far for a
 patch to match: the orbit's aligned observations went from 10 100 to 16 100 of 22 400, its
 CG-stick from 0.47 / 1.11 to 0.24 / 0.50 px from the true cameras turned 1 degree, the hand-held
-walk's from 0.042 / 0.093 to 0.019 / 0.041 px.
+walk's from 0.042 / 0.093 to 0.019 / 0.041 px (with 12 neighbours; with 24 the orbit 0.11 / 0.24, the
+walk 0.058 / 0.138 -> 0.038 / 0.073, the distorted walk 0.078 / 0.173 -> 0.061 / 0.135, the nodal pan
+0.033 / 0.086 -> 0.027 / 0.072, the hand-held 0.029 / 0.062; 48 took the orbit back to 0.21 / 0.49).
 
 Conventions: images [H, W, 3] RGB (float in [0, 1] or uint8), all of one size; keypoints in
 COLMAP's pixel-centre convention (``geometry``: OpenCV's keypoint (0, 0) is the centre of the first
@@ -47,7 +49,7 @@ LK_WINDOW = 21  # px, the window Lucas-Kanade aligns
 ALIGN_HALF = 24  # px, half the side of the warped patch each observation is aligned in
 LK_BACK_PX = 0.1  # forward-backward agreement an aligned observation must reach
 LK_MAX_SHIFT_PX = 3.0  # how far alignment may move a SIFT position
-AFFINE_NEIGHBOURS = 12  # correspondences the local affine map of each observation's patch is fitted to
+AFFINE_NEIGHBOURS = 24  # correspondences the local affine map of each observation's patch is fitted to
 AFFINE_SCALE_PX = 1.5  # Cauchy scale of that fit's reweighting
 ALIGN_TRIES = 3  # references an observation is aligned to before it is dropped (its track's first, then nearer ones)
 KEY_OVERLAP = 0.5  # share of a frame's keypoints the predicted geometry must carry into the other frame
