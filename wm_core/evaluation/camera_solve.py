@@ -218,7 +218,7 @@ def _from_reconstruction(recon, seconds: float) -> Solved:
     if solve is not None:
         notes.append(f"solve rms {solve['rms_px']:.3f} px" if "rms_px" in solve else
                      f"failed: {solve['error']} (the feed-forward cameras are kept)")
-        notes += [solve["nodal_detection"]] if solve.get("nodal_detection") else []
+        notes += ([solve["nodal_detection"]] if solve.get("nodal_detection") else []) + solve.get("notes", [])
     return Solved(np.array(recon.c2w), np.array(recon.K[0]), (d.get("k1", 0.0), d.get("k2", 0.0)), seconds, notes)
 
 
@@ -262,7 +262,7 @@ def run_perturbed(shot: Shot, degrees: float, lens: str, seed: int = 0, nodal: b
     c2w[~solve.solved] = np.nan
     d = solve.lens.distortion
     return Solved(c2w, solve.lens.K, (d["k1"], d["k2"]), time.perf_counter() - start,
-                  [f"solve rms {solve.rms_px:.3f} px", *([solve.detection] if solve.detection else [])])
+                  [f"solve rms {solve.rms_px:.3f} px", *([solve.detection] if solve.detection else []), *solve.notes])
 
 
 def _copy_frames(shot: Shot, folder: Path) -> Path:

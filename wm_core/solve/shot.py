@@ -37,11 +37,13 @@ Where the network's cameras do not solve (the first adjustment fails or its foca
 dolly predicted backwards) or its first solve turns more than ``TWO_VIEW_AGREEMENT_DEG`` away from
 the shot's own two-view geometry (``two_view_start``: each pair of neighbouring frames' relative
 pose, scaled to the predicted depth), the shot is also solved from that geometry with matches the
-prediction does not guide, and the better fit is kept (``_better``). On the benchmark's orbit, whose
-network cameras are 37 degrees off, the first solve settled at 0.46 px RMS turned 94 degrees from
-the chain (CG-stick 83 / 207 px); restarted, 0.24 / 0.51 px. On its nodal pan-tilt the chain, which
-a camera that only turns does not give, is 12 degrees off, and the nodal first solve is kept; a
-walk's chain stays within 3.3 degrees.
+prediction does not guide, and the better fit is kept (``_better``). The angle is taken over
+``TWO_VIEW_SPAN`` frames, as a chain drifts. On the benchmark's orbit, whose network cameras are 37
+degrees off, the first solve settled at 0.46 px RMS turned 94 degrees from the chain over the shot
+(CG-stick 83 / 207 px); restarted, 0.24 / 0.51 px. From the true cameras the chain is within 0.5 to
+1.4 degrees of them over 10 frames on the walk, the nodal pan, the hand-held walk and the orbit, 3.8
+on the dolly and 6.0 on the distorted walk (a pinhole chain on a barrel lens): a restart that is
+tried where it is not needed costs a first solve, and the better fit still decides.
 """
 
 from __future__ import annotations
@@ -66,7 +68,8 @@ START_TURN_DEG = 3.0  # the first solve holds the focal where the starting camer
 NODAL_KEPT = 0.9  # a shot is nodal where a nodal first fit keeps this share of the free fit's observations
 NODAL_RMS = 1.25, 0.1  # ... at an RMS at most this factor of the free fit's plus these px
 TWO_VIEW_MIN_INLIERS = 30  # inliers a neighbouring pair's own relative pose needs to restart the solve
-TWO_VIEW_AGREEMENT_DEG = 5.0  # a first solve turned further from the two-view chain is tried against a restart
+TWO_VIEW_AGREEMENT_DEG = 15.0  # a first solve turned further from the two-view chain is tried against a restart
+TWO_VIEW_SPAN = 10  # ... measured on the turns over this many frames
 TWO_VIEW_KEPT = 0.9  # the restart's fit must keep this share of the first solve's observations (and fit better)
 NODAL_TRIAL_TRACKS = 4000  # the two trial fits run on at most this many tracks (a long shot's would double its first fit)
 
@@ -213,9 +216,11 @@ def _first_solve(tracks, c2w, K, size, options: dict, nodal: bool | None) -> tup
 
 
 def _turn_away_deg(c2w: np.ndarray, other: np.ndarray) -> float:
-    """The largest angle, degrees, between two sets of cameras' rotations relative to their first."""
-    a = np.einsum("ji,sjk->sik", c2w[0, :3, :3], c2w[:, :3, :3])
-    b = np.einsum("ji,sjk->sik", other[0, :3, :3], other[:, :3, :3])
+    """The largest angle, degrees, between two sets of cameras' turns from each frame to the frame
+    ``TWO_VIEW_SPAN`` on (or the last): a chain of pairwise poses drifts over a long shot."""
+    span = min(TWO_VIEW_SPAN, len(c2w) - 1)
+    a = np.einsum("sji,sjk->sik", c2w[:-span, :3, :3], c2w[span:, :3, :3])
+    b = np.einsum("sji,sjk->sik", other[:-span, :3, :3], other[span:, :3, :3])
     return float(rotation_angle_deg(np.einsum("sji,sjk->sik", a, b)).max())
 
 
