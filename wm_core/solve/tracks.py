@@ -211,10 +211,10 @@ def _local_affines(query: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.nd
         return out
     k = min(AFFINE_NEIGHBOURS, M)
     near = np.empty((N, k), int)
-    for rows in range(0, N, 1024):  # [1024, M] squared distances at a time
-        q = query[rows:rows + 1024]
+    for first in range(0, N, 1024):  # [1024, M] squared distances at a time
+        q = query[first:first + 1024]
         squared = (q ** 2).sum(1)[:, None] + (src ** 2).sum(1)[None] - 2 * q @ src.T
-        near[rows:rows + 1024] = np.argpartition(squared, k - 1, axis=1)[:, :k]
+        near[first:first + 1024] = np.argpartition(squared, k - 1, axis=1)[:, :k]
     a = np.concatenate([src[near] - query[:, None], np.ones((N, k, 1))], axis=2)  # centred at each query
     b = dst[near]
     weight = np.ones((N, k))
