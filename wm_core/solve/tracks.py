@@ -211,9 +211,9 @@ def _local_affines(query: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.nd
         return out
     k = min(AFFINE_NEIGHBOURS, M)
     near = np.empty((N, k), int)
-    for first in range(0, N, 1024):  # [1024, M] squared distances at a time
-        q = query[first:first + 1024]
-        squared = (q ** 2).sum(1)[:, None] + (src ** 2).sum(1)[None] - 2 * q @ src.T
+    for first in range(0, N, 1024):  # [1024, M] squared distances at a time (elementwise: a threaded BLAS
+        q = query[first:first + 1024]  # product of 2 columns took 9 s beside the test suite, 0.2 s alone)
+        squared = (q[:, None, 0] - src[None, :, 0]) ** 2 + (q[:, None, 1] - src[None, :, 1]) ** 2
         near[first:first + 1024] = np.argpartition(squared, k - 1, axis=1)[:, :k]
     a = np.concatenate([src[near] - query[:, None], np.ones((N, k, 1))], axis=2)  # centred at each query
     b = dst[near]
