@@ -22,6 +22,16 @@ def test_the_dominant_plane_is_the_floor_not_the_clutter():
     assert abs(normal @ shift - offset) < 0.01
 
 
+@pytest.mark.parametrize("seed", range(8))
+def test_the_plane_is_fitted_to_its_inliers_not_to_three_of_them(seed):
+    """A plane through the best 3 points may tilt by up to the inlier threshold (1 % of the extent)
+    over the floor: levelled that way, the add-on test's floor sat 0.022 median off z = 0. Fitted to
+    its inliers, the normal is within the noise's reach."""
+    points, turn, _ = tilted_floor(n=20000, outliers=2000, seed=seed)
+    normal, _ = dominant_plane(points, seed=seed)
+    assert np.degrees(np.arccos(min(1.0, abs(normal @ turn[:, 2])))) < 0.01
+
+
 def test_levelling_puts_the_floor_on_z0_with_the_cameras_above():
     points, turn, shift = tilted_floor()
     cameras = (np.array([[0.0, 0.0, 1.0], [1.0, 0.5, 1.2]]) @ turn.T + shift)

@@ -7,8 +7,10 @@ SAMPLE = 20_000  # points the plane is fitted to (a seeded random subset of larg
 
 
 def dominant_plane(points: np.ndarray, iterations: int = 200, seed: int = 0):
-    """RANSAC plane (unit normal n, offset d: n·x = d) through most points; the threshold is 1 % of the
-    extent. ValueError when the points are not finite or span no plane (fewer than 3 distinct, or collinear)."""
+    """RANSAC plane (unit normal n, offset d: n·x = d) through most points, the threshold 1 % of the
+    extent, then fitted by least squares to its inliers (twice: a plane through 3 of them tilts by up
+    to the threshold over the extent). ValueError when the points are not finite or span no plane
+    (fewer than 3 distinct, or collinear)."""
     if not np.isfinite(points).all():
         raise ValueError(f"{int((~np.isfinite(points).all(1)).sum())} of the {len(points)} points are not finite")
     spread = np.linalg.svd(points - points.mean(0), compute_uv=False) if len(points) >= 3 else np.zeros(2)
@@ -28,7 +30,16 @@ def dominant_plane(points: np.ndarray, iterations: int = 200, seed: int = 0):
             best, best_count = (n, float(n @ a)), count
     if best is None:
         raise ValueError(f"no plane found through the {len(points)} points")
-    return best
+    n, d = best
+    for _ in range(2):
+        inliers = points[np.abs(points @ n - d) < threshold]
+        if len(inliers) < 3:
+            break
+        centre = inliers.mean(0)
+        fitted = np.linalg.svd(inliers - centre, full_matrices=False)[2][2]
+        n = fitted if fitted @ n >= 0 else -fitted
+        d = float(n @ centre)
+    return n, d
 
 
 def rotation(angle: float, axis) -> np.ndarray:
