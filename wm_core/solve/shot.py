@@ -55,7 +55,8 @@ import numpy as np
 from ..contract import LENS_MODELS
 from ..geometry import distort_radial, rotation_angle_deg
 from .bundle import CameraSolve, SolveError, Tracks, bundle_adjust
-from .tracks import RANSAC_PX, align_tracks, chain_tracks, detect, match_pairs, overlapping_pairs
+from .tracks import (RANSAC_PX, align_tracks, chain_tracks, detect, guided, match_pairs, overlapping_pairs,
+                     verified_matches)
 
 FIRST_GUIDE = 0.05  # of the image diagonal: feed-forward cameras are off by degrees
 GUIDES_PX = (16.0, 4.0)  # epipolar tolerance of the matches after each solve
@@ -125,19 +126,18 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
     features = detect(images, max_features)
     guide = FIRST_GUIDE * float(np.hypot(W, H))
     far = overlapping_pairs(features, window, c2w, K, depth, (W, H))
-    tracks = align_tracks(images, chain_tracks(features, match_pairs(features, window, c2w, K, depth, guide, far)))
+    verified = verified_matches(features, window, far)  # the guided, two-view and restarted tracks all start here
+    tracks = align_tracks(images, chain_tracks(features, guided(features, verified, c2w, K, depth, guide)))
     step()
 
     positive = depth[np.isfinite(depth) & (depth > 0)]
     scene_depth = float(np.median(positive)) if positive.size else 1.0
     coverage = _coverage(tracks, W, H)
-    turn = _turn_deg(c2w)
     first = dict(lens=lens, fixed_poses=fixed_poses, fixed_intrinsics=fixed_intrinsics,
-                 refine_focal=coverage >= MIN_FOCAL_COVERAGE and turn >= START_TURN_DEG, refine_distortion=False,
-                 depth=scene_depth)
-    if nodal is None and fixed_poses is not None and np.any(fixed_poses):
-        nodal = False
+                 refine_focal=_first_refines_focal(coverage, c2w), refine_distortion=False, depth=scene_depth)
     fixed = fixed_poses is not None and np.any(fixed_poses)
+    if nodal is None and fixed:
+        nodal = False
     solve = failure = restart = None
     try:
         solve, nodal_found, detection = _first_solve(tracks, c2w, K, (W, H), first, nodal)
@@ -150,12 +150,13 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
         # orbit tens of degrees off): where the first solve fails or turns away from the frames' own
         # two-view geometry, the shot is also solved from that geometry, with matches the prediction does
         # not guide, and the better fit is kept.
-        pairwise = two_view_start(features, c2w, K, depth, (W, H))
+        pairwise = two_view_start(features, verified, c2w, K, depth, (W, H))
         away = None if solve is None else _turn_away_deg(solve.c2w, pairwise)
         if solve is None or away > TWO_VIEW_AGREEMENT_DEG:
-            restart_tracks = align_tracks(images, chain_tracks(features, match_pairs(features, window)))
-            restart_coverage, restart_turn = _coverage(restart_tracks, W, H), _turn_deg(pairwise)
-            options = dict(first, refine_focal=restart_coverage >= MIN_FOCAL_COVERAGE and restart_turn >= START_TURN_DEG)
+            within = {pair: m for pair, m in verified.items() if pair[1] - pair[0] <= window}
+            restart_tracks = align_tracks(images, chain_tracks(features, within))
+            restart_coverage = _coverage(restart_tracks, W, H)
+            options = dict(first, refine_focal=_first_refines_focal(restart_coverage, pairwise))
             try:
                 restarted = _first_solve(restart_tracks, pairwise, K, (W, H), options, nodal)
             except SolveError:
@@ -231,9 +232,11 @@ def _better(candidate: CameraSolve, incumbent: CameraSolve) -> bool:
                 candidate.observations.sum() >= TWO_VIEW_KEPT * incumbent.observations.sum())
 
 
-def two_view_start(features, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+def two_view_start(features, matches: dict, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray,
+                   size: tuple[int, int]) -> np.ndarray:
     """Starting cameras [S, 4, 4] chained from each pair of neighbouring frames' own relative pose
-    (an essential matrix by LO-RANSAC on their unguided matches, COLMAP's; the lens the median of
+    (an essential matrix by LO-RANSAC on their unguided ``matches``, as ``tracks.verified_matches``
+    gives them, COLMAP's; the lens the median of
     ``K`` with its principal point at the image centre), in the frame of ``c2w``'s first camera: the
     unit baseline of each pair scaled so its triangulated depths match ``depth`` [S, H, W] (median
     ratio). A pair with fewer than ``TWO_VIEW_MIN_INLIERS`` inliers keeps the step between its
@@ -246,7 +249,6 @@ def two_view_start(features, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, 
     ransac = pycolmap.RANSACOptions()
     ransac.max_error = RANSAC_PX  # px (the camera carries it onto the image plane)
     ransac.min_num_trials, ransac.max_num_trials, ransac.random_seed = 100, 2000, 0  # its 100 000 took 9 s a pair
-    matches = match_pairs(features, 1)
     out = np.array(c2w, np.float64).copy()
     for a in range(len(c2w) - 1):
         step = np.linalg.inv(c2w[a]) @ c2w[a + 1]  # camera b in camera a's frame, as predicted
@@ -327,6 +329,12 @@ def _undistorted(features, lens) -> list:
     if not any(lens.distortion.values()):
         return features
     return [(lens.pinhole_pixels(xy), desc) for xy, desc in features]
+
+
+def _first_refines_focal(coverage: float, c2w: np.ndarray) -> bool:
+    """Whether the first solve refines the focal: its tracks reach ``MIN_FOCAL_COVERAGE`` of the frame
+    and its starting cameras ``c2w`` turn ``START_TURN_DEG`` or more."""
+    return coverage >= MIN_FOCAL_COVERAGE and _turn_deg(c2w) >= START_TURN_DEG
 
 
 def _turn_deg(c2w: np.ndarray) -> float:

@@ -148,7 +148,14 @@ def match_pairs(features, window: int = 5, c2w=None, K=None, depth=None, guide_p
     """{(a, b): [M, 2] keypoint index pairs} for each frame a and the next ``window`` frames b, and
     the ``extra_pairs`` (see the module docstring); the guide applies when ``c2w``, ``K`` and
     ``guide_px`` are given (by the depth where ``depth`` is given, else by the epipolar lines)."""
-    guided = guide_px is not None and c2w is not None and K is not None
+    matches = verified_matches(features, window, extra_pairs)
+    if guide_px is None or c2w is None or K is None:
+        return matches
+    return guided(features, matches, c2w, K, depth, guide_px)
+
+
+def verified_matches(features, window: int = 5, extra_pairs=()) -> dict:
+    """``match_pairs`` without a guide: mutual ratio-test matches that a RANSAC fundamental matrix keeps."""
     near = [(a, b) for a in range(len(features)) for b in range(a + 1, min(len(features), a + 1 + window))]
     matches = {}
     for a, b in sorted(set(near) | set(extra_pairs)):
@@ -159,11 +166,20 @@ def match_pairs(features, window: int = 5, c2w=None, K=None, depth=None, guide_p
             pairs = pairs[inlier.ravel().astype(bool)] if inlier is not None else pairs[:0]
         else:
             pairs = pairs[:0]
-        if guided and len(pairs):
-            pairs = pairs[guide_errors(xa[pairs[:, 0]], a, xb[pairs[:, 1]], b, c2w, K, depth) <= guide_px]
         if len(pairs):
             matches[(a, b)] = pairs
     return matches
+
+
+def guided(features, matches: dict, c2w, K, depth, guide_px: float) -> dict:
+    """The ``matches`` that land within ``guide_px`` of where the cameras carry them (``guide_errors``)."""
+    out = {}
+    for (a, b), pairs in matches.items():
+        (xa, _), (xb, _) = features[a], features[b]
+        pairs = pairs[guide_errors(xa[pairs[:, 0]], a, xb[pairs[:, 1]], b, c2w, K, depth) <= guide_px]
+        if len(pairs):
+            out[(a, b)] = pairs
+    return out
 
 
 def chain_tracks(features, matches: dict) -> Tracks:
@@ -258,7 +274,8 @@ def _align_to(grey: list, padded: list, a: int, b: int, ref: np.ndarray, guess: 
     inside = np.all(np.abs(moved - start) < half - LK_WINDOW // 2, axis=1)  # stayed in its own tile
     inside &= np.all((origins >= -tile) & (origins <= [W, H]), axis=1)  # its target patch was cut where it is
     ok = ((found.ravel() == 1) & (found_back.ravel() == 1) & inside
-          & (np.linalg.norm(back - start, axis=1) < LK_BACK_PX) & (np.linalg.norm(moved - initial, axis=1) < LK_MAX_SHIFT_PX))
+          & (np.linalg.norm(back - start, axis=1) < LK_BACK_PX)
+          & (np.linalg.norm(moved - initial, axis=1) < LK_MAX_SHIFT_PX))
     return moved - shift, ok
 
 
