@@ -12,7 +12,8 @@ import pytest
 
 from paths import REPO
 from plane_shot import K, plane_shot, rotation_y
-from wm_core.evaluation.camera_solve import Solved, cg_placement, load_shot, run_colmap, score, stick_errors
+from wm_core.evaluation.camera_solve import (Solved, cg_placement, load_shot, parse_method, run_colmap, score,
+                                             stick_errors)
 from wm_core.geometry import Similarity, distort_radial, undistort_radial
 
 
@@ -76,16 +77,36 @@ def test_colmap_failing_on_a_plane_is_a_result_not_an_error(shot_dir):
 
 def test_the_command_scores_each_method_and_writes_its_table(shot_dir, tmp_path):
     done = subprocess.run([sys.executable, "-m", "wm_core", "eval-solve", str(shot_dir.parent), "--out",
-                           str(tmp_path / "out"), "--methods", "feed-forward,perturbed-2", "--lens", "SIMPLE_PINHOLE"],
+                           str(tmp_path / "out"), "--methods", "feed-forward,perturbed-2,perturbed-2+lens", "--lens", "SIMPLE_PINHOLE"],
                           cwd=REPO, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     results = json.loads((tmp_path / "out" / "solve_metrics.json").read_text())
     (shot,) = results.values()
     methods = shot["methods"]
-    assert set(methods) == {"feed-forward", "perturbed-2"}
+    assert set(methods) == {"feed-forward", "perturbed-2", "perturbed-2+lens"}
     # A plane in six frames pins the focal only to about a per cent (measured -0.7 %, 1.0 px)
     assert methods["perturbed-2"]["frames_solved"] == 6 and methods["perturbed-2"]["stick_mean_px"] < 2.0
     assert abs(methods["perturbed-2"]["focal_pct"]) < 1.5 and methods["perturbed-2"]["rotation_deg"] < 0.2
     assert methods["perturbed-2"]["stick_mean_px"] < methods["feed-forward"]["stick_mean_px"]
+    # The true lens given is held (not started 2 % long), and the cameras come back to the truth with it
+    given = methods["perturbed-2+lens"]
+    assert given["focal_pct"] == pytest.approx(0, abs=1e-9) and given["frames_solved"] == 6
+    assert given["rotation_deg"] < 0.2 and given["stick_mean_px"] < 2.0
     table = (tmp_path / "out" / "solve_metrics.md").read_text()
     assert shot["trajectory"] == "dolly-and-pan" and "| perturbed-2 | 6/6 |" in table and "dolly-and-pan" in table
+
+
+def test_method_names_and_their_suffixes_are_read_or_refused_by_name(shot_dir, tmp_path):
+    assert parse_method("ours") == ("ours", None, False)
+    assert parse_method("ours+nodal") == ("ours", True, False)
+    assert parse_method("perturbed-10+free+lens") == ("perturbed-10", False, True)
+    assert parse_method("ours+lens+nodal") == ("ours", True, True)
+    for bad, words in [("colmap+lens", "only ours and perturbed-D"), ("ours+nodal+free", "each once"),
+                       ("ours+lens+lens", "each once"), ("ours+sideways", "+nodal or +free"),
+                       ("perturbed-x", "number of degrees"), ("sfm", "unknown method 'sfm'")]:
+        with pytest.raises(ValueError, match=words.replace("+", r"\+")):
+            parse_method(bad)
+    # The command refuses a bad name before it runs any method
+    done = subprocess.run([sys.executable, "-m", "wm_core", "eval-solve", str(shot_dir), "--out", str(tmp_path / "out"),
+                           "--methods", "feed-forward,ours+sideways"], cwd=REPO, capture_output=True, text=True)
+    assert done.returncode == 2 and "'ours+sideways'" in done.stderr and not (tmp_path / "out").exists()

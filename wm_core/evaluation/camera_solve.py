@@ -21,6 +21,9 @@ Methods:
   ...+nodal     ours or perturbed-D with the nodal (tripod) solve, as an artist picks it for a
                 tripod shot (``SolveOptions.nodal``); without it the solve detects a nodal shot
   ...+free      ours or perturbed-D with a free camera, never nodal
+  ...+lens      ours or perturbed-D with the true focal and principal point given (an intrinsics
+                prior, held; the distortion still solved), as an artist types in the lens of the
+                camera report: a camera that only moves does not fix its own (``solve.shot``)
 
 Scores: frames solved; after the similarity that maps the method's solved cameras onto the true
 ones (``geometry.fit_similarity``), rotation error (mean, degrees) and centre error relative to the
@@ -58,6 +61,8 @@ REPO = Path(__file__).resolve().parents[2]
 TRACK_BLENDER = REPO / "tools" / "track_blender.py"
 BLENDER_TUNED_DETECT = "0.01,30"  # detect_features threshold, minimum distance px (defaults 0.5, 120)
 MOTIONS = {"nodal": True, "free": False}  # method suffix -> SolveOptions.nodal (none: detected)
+GIVEN_LENS = "lens"  # method suffix: the true intrinsics given
+BASE_METHODS = ("feed-forward", "ours", "colmap", "blender", "blender-tuned")  # and perturbed-D
 
 
 @dataclass
@@ -230,17 +235,19 @@ def run_feed_forward(shot: Shot, model) -> Solved:
     return _from_reconstruction(recon, time.perf_counter() - start)
 
 
-def run_ours(shot: Shot, model, lens: str, nodal: bool | None = None) -> Solved:
+def run_ours(shot: Shot, model, lens: str, nodal: bool | None = None, given_lens: bool = False) -> Solved:
     from ..reconstruction.pipeline import reconstruct
     from ..solve.shot import SolveOptions
 
     start = time.perf_counter()
     recon = reconstruct([str(f) for f in shot.frames], model=model, gaussians=False, refine_cameras=True,
+                        intrinsics=np.repeat(shot.K[None], len(shot.frames), 0) if given_lens else None,
                         solve_options=SolveOptions(lens=lens, nodal=nodal), max_views=len(shot.frames))
     return _from_reconstruction(recon, time.perf_counter() - start)
 
 
-def run_perturbed(shot: Shot, degrees: float, lens: str, seed: int = 0, nodal: bool | None = None) -> Solved:
+def run_perturbed(shot: Shot, degrees: float, lens: str, seed: int = 0, nodal: bool | None = None,
+                  given_lens: bool = False) -> Solved:
     from ..solve.bundle import SolveError
     from ..solve.shot import solve_shot
 
@@ -251,11 +258,13 @@ def run_perturbed(shot: Shot, degrees: float, lens: str, seed: int = 0, nodal: b
         half = np.radians(degrees) / 2
         c2w[i, :3, :3] = c2w[i, :3, :3] @ quat_wxyz_to_rotmat(np.r_[np.cos(half), np.sin(half) * axis / np.linalg.norm(axis)])
     K = shot.K.copy()
-    K[0, 0] *= 1 + degrees / 100
-    K[1, 1] *= 1 + degrees / 100
+    if not given_lens:
+        K[0, 0] *= 1 + degrees / 100
+        K[1, 1] *= 1 + degrees / 100
     start = time.perf_counter()
     try:
-        solve = solve_shot(_images(shot), c2w, np.repeat(K[None], len(c2w), 0), shot.depth, lens=lens, nodal=nodal)
+        solve = solve_shot(_images(shot), c2w, np.repeat(K[None], len(c2w), 0), shot.depth, lens=lens, nodal=nodal,
+                           fixed_intrinsics=given_lens)
     except SolveError as e:
         return Solved(np.full_like(c2w, np.nan), K, seconds=time.perf_counter() - start, notes=[f"failed: {e}"])
     c2w = solve.c2w.copy()
@@ -326,8 +335,30 @@ def run_blender(shot: Shot, blender: str, detect: str = "") -> Solved:
     return Solved(c2w, np.array(result["K"], float), (d["k1"], d["k2"]), result["seconds"], notes)
 
 
+def parse_method(method: str) -> tuple[str, bool | None, bool]:
+    """(base method, ``SolveOptions.nodal``, whether the true lens is given) of a method name with its
+    suffixes (``+nodal`` or ``+free``, ``+lens``; ours and perturbed-D only); ValueError naming what
+    is wrong with it."""
+    base, *suffixes = method.split("+")
+    perturbed = base.startswith("perturbed-")
+    if perturbed:
+        try:
+            float(base.split("-", 1)[1])
+        except ValueError:
+            raise ValueError(f"{method!r}: perturbed-D takes a number of degrees, e.g. perturbed-1") from None
+    elif base not in BASE_METHODS:
+        raise ValueError(f"unknown method {method!r}; expected one of {', '.join(BASE_METHODS)} or perturbed-D")
+    motions = [s for s in suffixes if s in MOTIONS]
+    if suffixes and (base != "ours" and not perturbed or len(motions) > 1 or len(set(suffixes)) < len(suffixes)
+                     or any(s not in MOTIONS and s != GIVEN_LENS for s in suffixes)):
+        raise ValueError(f"{method!r}: only ours and perturbed-D take suffixes, each once: +nodal or +free, "
+                         f"and +{GIVEN_LENS}")
+    return base, MOTIONS[motions[0]] if motions else None, GIVEN_LENS in suffixes
+
+
 def evaluate_shots(root: Path, methods: list[str], model=None, lens: str = "RADIAL", blender: str | None = None,
                    log=print) -> dict:
+    parsed = {method: parse_method(method) for method in methods}  # every name checked before any shot runs
     results = {}
     for folder in shot_folders(root):
         shot = load_shot(folder)
@@ -335,25 +366,17 @@ def evaluate_shots(root: Path, methods: list[str], model=None, lens: str = "RADI
         label = f"{folder.parent.name}/{folder.name}" if folder != root else folder.name
         results[label] = {"trajectory": scene.get("trajectory"), "distortion": list(shot.distortion),
                           "frames": len(shot.frames), "size": list(shot.size), "methods": {}}
-        for method in methods:
-            base, _, motion = method.partition("+")
-            if motion and (motion not in MOTIONS or base != "ours" and not base.startswith("perturbed-")):
-                raise ValueError(f"{method!r}: only ours and perturbed-D take +nodal or +free")
-            nodal = MOTIONS.get(motion)
-            if method == "feed-forward":
+        for method, (base, nodal, given_lens) in parsed.items():
+            if base == "feed-forward":
                 solved = run_feed_forward(shot, model)
             elif base == "ours":
-                solved = run_ours(shot, model, lens, nodal)
+                solved = run_ours(shot, model, lens, nodal, given_lens)
             elif base.startswith("perturbed-"):
-                solved = run_perturbed(shot, float(base.split("-", 1)[1]), lens, nodal=nodal)
-            elif method == "colmap":
+                solved = run_perturbed(shot, float(base.split("-", 1)[1]), lens, nodal=nodal, given_lens=given_lens)
+            elif base == "colmap":
                 solved = run_colmap(shot)
-            elif method == "blender":
-                solved = run_blender(shot, blender)
-            elif method == "blender-tuned":
-                solved = run_blender(shot, blender, BLENDER_TUNED_DETECT)
             else:
-                raise ValueError(f"unknown method {method!r}")
+                solved = run_blender(shot, blender, BLENDER_TUNED_DETECT if base == "blender-tuned" else "")
             results[label]["methods"][method] = score(shot, solved)
             log(f"{label} {method}: {_row(results[label]['methods'][method])}")
     return results
@@ -393,7 +416,7 @@ def main(argv=None) -> int:
     parser.add_argument("--methods", default="feed-forward,ours,colmap",
                         help="comma-separated: feed-forward, ours, perturbed-D (D degrees), colmap, blender, blender-tuned; "
                              "ours+nodal, perturbed-D+nodal: with the nodal (tripod) solve (+free: never nodal; "
-                             "neither: detected)")
+                             "neither: detected); +lens: the true intrinsics given, e.g. ours+lens, ours+free+lens")
     parser.add_argument("--model", default=None, help="checkpoint folder or hub id (default: the bundled demo model)")
     parser.add_argument("--lens", default="RADIAL", help="our solve's lens model")
     parser.add_argument("--blender", default=None,
@@ -401,6 +424,11 @@ def main(argv=None) -> int:
                              "tools/blender)")
     args = parser.parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    for method in methods:
+        try:
+            parse_method(method)
+        except ValueError as e:
+            parser.error(str(e))
     blender = args.blender or os.environ.get("BLENDER") or f"{sys.executable} {REPO / 'tools' / 'blender'}"
     if not shot_folders(args.shots):
         parser.error(f"{args.shots}: no shot (a folder of *_rgb.png frames with _cam.npz and _depth.npy)")
