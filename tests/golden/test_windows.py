@@ -36,6 +36,7 @@ def test_windowed_run_chains_every_window_into_one_frame(model):
                     **PER_PIXEL)
     windows = r.info["windows"]
     assert [w["views"] for w in windows] == [[0, 4], [2, 6], [3, 7]]
+    assert all(w["seconds"] > 0 for w in windows)  # each forward pass's wall time
     starts = {round(f, 6) for s, f in stages if s == "encoding"}
     assert {0.0, round(1 / 3, 6), round(2 / 3, 6)} <= starts  # one forward pass per window, in turn
     fractions = [f for s, f in stages if s == "heads"]

@@ -17,17 +17,21 @@ from wm_core.evaluation.camera_solve import (Solved, cg_placement, load_shot, pa
 from wm_core.geometry import Similarity, distort_radial, undistort_radial
 
 
-@pytest.fixture(scope="module")
-def shot_dir(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("shot") / "plane"
+def write_shot(folder, frames: int):
+    """The plane shot of ``frames`` frames in tools/synth.py's layout in ``folder`` (made here)."""
     folder.mkdir()
-    images, c2w, depth = plane_shot(6)
+    images, c2w, depth = plane_shot(frames)
     for i, (image, pose, d) in enumerate(zip(images, c2w, depth)):
         cv2.imwrite(str(folder / f"{i:06d}_rgb.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
         np.save(folder / f"{i:06d}_depth.npy", d)
         np.savez(folder / f"{i:06d}_cam.npz", intrinsics=K, pose=pose, distortion=np.zeros(2))
     (folder / "scene.json").write_text(json.dumps({"trajectory": "dolly-and-pan"}))
     return folder
+
+
+@pytest.fixture(scope="module")
+def shot_dir(tmp_path_factory):
+    return write_shot(tmp_path_factory.mktemp("shot") / "plane", 6)
 
 
 def test_radial_distortion_round_trips_and_refuses_a_lens_that_folds():
@@ -110,3 +114,18 @@ def test_method_names_and_their_suffixes_are_read_or_refused_by_name(shot_dir, t
     done = subprocess.run([sys.executable, "-m", "wm_core", "eval-solve", str(shot_dir), "--out", str(tmp_path / "out"),
                            "--methods", "feed-forward,ours+sideways"], cwd=REPO, capture_output=True, text=True)
     assert done.returncode == 2 and "'ours+sideways'" in done.stderr and not (tmp_path / "out").exists()
+
+
+def test_a_long_shot_runs_the_network_over_windows_and_reports_each(tmp_path):
+    folder = write_shot(tmp_path / "long", 12)
+    out = tmp_path / "out"
+    done = subprocess.run([sys.executable, "-m", "wm_core", "eval-solve", str(folder), "--out", str(out), "--methods",
+                           "feed-forward", "--window", "10"], cwd=REPO, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    (shot,) = json.loads((out / "solve_metrics.json").read_text()).values()
+    scored = shot["methods"]["feed-forward"]
+    assert scored["frames_solved"] == 12
+    assert [w["views"] for w in scored["windows"]] == [[0, 10], [2, 12]] and all(w["seconds"] > 0 for w in scored["windows"])
+    refused = subprocess.run([sys.executable, "-m", "wm_core", "eval-solve", str(folder), "--out", str(out / "x"),
+                              "--methods", "feed-forward", "--window", "8"], cwd=REPO, capture_output=True, text=True)
+    assert refused.returncode == 2 and "--window 8" in refused.stderr and not (out / "x").exists()

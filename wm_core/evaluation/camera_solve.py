@@ -53,6 +53,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..contract import WINDOW_OVERLAP
 from ..geometry import Similarity, fit_similarity, project, quat_wxyz_to_rotmat, rotation_angle_deg, undistort_radial
 from ..imageio import read_image
 
@@ -85,13 +86,15 @@ class Shot:
 @dataclass
 class Solved:
     """A method's cameras: ``c2w`` [S, 4, 4] (NaN rows for frames it did not solve), one ``K``, its
-    ``distortion`` (k1, k2), wall ``seconds``, and ``notes``."""
+    ``distortion`` (k1, k2), wall ``seconds``, ``notes``, and the network's ``windows`` where it ran
+    over windows (``reconstruction.windows``)."""
 
     c2w: np.ndarray
     K: np.ndarray
     distortion: tuple = (0.0, 0.0)
     seconds: float = 0.0
     notes: list = field(default_factory=list)
+    windows: list = field(default_factory=list)
 
     @property
     def solved(self) -> np.ndarray:
@@ -193,7 +196,7 @@ def cg_placement(shot: Shot, solved: Solved, start: Similarity, iterations: int 
 def score(shot: Shot, solved: Solved) -> dict:
     ok = solved.solved
     out = {"frames": len(shot.frames), "frames_solved": int(ok.sum()), "seconds": round(solved.seconds, 2),
-           "notes": solved.notes}
+           "notes": solved.notes, **({"windows": solved.windows} if solved.windows else {})}
     if ok.sum() < 2:
         return out
     sim = fit_similarity(solved.c2w[ok], shot.c2w[ok])
@@ -224,25 +227,28 @@ def _from_reconstruction(recon, seconds: float) -> Solved:
         notes.append(f"solve rms {solve['rms_px']:.3f} px" if "rms_px" in solve else
                      f"failed: {solve['error']} (the feed-forward cameras are kept)")
         notes += ([solve["nodal_detection"]] if solve.get("nodal_detection") else []) + solve.get("notes", [])
-    return Solved(np.array(recon.c2w), np.array(recon.K[0]), (d.get("k1", 0.0), d.get("k2", 0.0)), seconds, notes)
+    return Solved(np.array(recon.c2w), np.array(recon.K[0]), (d.get("k1", 0.0), d.get("k2", 0.0)), seconds, notes,
+                  recon.info.get("windows", []))
 
 
-def run_feed_forward(shot: Shot, model) -> Solved:
+def run_feed_forward(shot: Shot, model, window: int | None = None) -> Solved:
     from ..reconstruction.pipeline import reconstruct
 
     start = time.perf_counter()
-    recon = reconstruct([str(f) for f in shot.frames], model=model, gaussians=False, max_views=len(shot.frames))
+    recon = reconstruct([str(f) for f in shot.frames], model=model, gaussians=False, max_views=len(shot.frames),
+                        window=window)
     return _from_reconstruction(recon, time.perf_counter() - start)
 
 
-def run_ours(shot: Shot, model, lens: str, nodal: bool | None = None, given_lens: bool = False) -> Solved:
+def run_ours(shot: Shot, model, lens: str, nodal: bool | None = None, given_lens: bool = False,
+             window: int | None = None) -> Solved:
     from ..reconstruction.pipeline import reconstruct
     from ..solve.shot import SolveOptions
 
     start = time.perf_counter()
     recon = reconstruct([str(f) for f in shot.frames], model=model, gaussians=False, refine_cameras=True,
                         intrinsics=np.repeat(shot.K[None], len(shot.frames), 0) if given_lens else None,
-                        solve_options=SolveOptions(lens=lens, nodal=nodal), max_views=len(shot.frames))
+                        solve_options=SolveOptions(lens=lens, nodal=nodal), max_views=len(shot.frames), window=window)
     return _from_reconstruction(recon, time.perf_counter() - start)
 
 
@@ -357,7 +363,9 @@ def parse_method(method: str) -> tuple[str, bool | None, bool]:
 
 
 def evaluate_shots(root: Path, methods: list[str], model=None, lens: str = "RADIAL", blender: str | None = None,
-                   log=print) -> dict:
+                   window: int | None = None, log=print) -> dict:
+    """Each method's ``score`` on each shot under ``root`` (``shot_folders``); ``window``: the network
+    runs over windows of at most this many frames (``reconstruct(window=)``, a long shot)."""
     parsed = {method: parse_method(method) for method in methods}  # every name checked before any shot runs
     results = {}
     for folder in shot_folders(root):
@@ -368,9 +376,9 @@ def evaluate_shots(root: Path, methods: list[str], model=None, lens: str = "RADI
                           "frames": len(shot.frames), "size": list(shot.size), "methods": {}}
         for method, (base, nodal, given_lens) in parsed.items():
             if base == "feed-forward":
-                solved = run_feed_forward(shot, model)
+                solved = run_feed_forward(shot, model, window)
             elif base == "ours":
-                solved = run_ours(shot, model, lens, nodal, given_lens)
+                solved = run_ours(shot, model, lens, nodal, given_lens, window)
             elif base.startswith("perturbed-"):
                 solved = run_perturbed(shot, float(base.split("-", 1)[1]), lens, nodal=nodal, given_lens=given_lens)
             elif base == "colmap":
@@ -419,6 +427,8 @@ def main(argv=None) -> int:
                              "neither: detected); +lens: the true intrinsics given, e.g. ours+lens, ours+free+lens")
     parser.add_argument("--model", default=None, help="checkpoint folder or hub id (default: the bundled demo model)")
     parser.add_argument("--lens", default="RADIAL", help="our solve's lens model")
+    parser.add_argument("--window", type=int, default=None,
+                        help="the network runs over overlapping windows of at most N frames (a long shot)")
     parser.add_argument("--blender", default=None,
                         help="command that runs Blender for the 'blender' method (default: $BLENDER, else the repo's "
                              "tools/blender)")
@@ -429,10 +439,13 @@ def main(argv=None) -> int:
             parse_method(method)
         except ValueError as e:
             parser.error(str(e))
+    if args.window is not None and args.window <= WINDOW_OVERLAP:
+        parser.error(f"--window {args.window}: windows share {WINDOW_OVERLAP} frames, so one holds more")
     blender = args.blender or os.environ.get("BLENDER") or f"{sys.executable} {REPO / 'tools' / 'blender'}"
     if not shot_folders(args.shots):
         parser.error(f"{args.shots}: no shot (a folder of *_rgb.png frames with _cam.npz and _depth.npy)")
-    results = evaluate_shots(args.shots, methods, model=args.model, lens=args.lens, blender=blender)
+    results = evaluate_shots(args.shots, methods, model=args.model, lens=args.lens, blender=blender,
+                             window=args.window)
     write_report(results, args.out)
     print(f"wrote {args.out / 'solve_metrics.md'}")
     return 0

@@ -14,6 +14,7 @@ camera-frame outputs (normals, confidences, masks, K) are unchanged.
 
 from __future__ import annotations
 
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -78,7 +79,8 @@ def run_windows(net, inputs: ModelInputs, device, gaussians: bool, memory_limit_
                 overlap: int) -> tuple[Prediction, list[dict]]:
     """One :class:`Prediction` for all views from forward passes over windows of at most ``window``
     views (see the module docstring), and per window its views and the similarity that chained it
-    (``{"views": [a, b], "scale", "rotation_residual_deg", "centre_residual"}``)."""
+    (``{"views": [a, b], "scale", "rotation_residual_deg", "centre_residual", "seconds"}``, the
+    forward pass's wall time)."""
     S, H, W = inputs.images.shape[:3]
     starts = window_starts(S, window, overlap)
     owner = np.full(S, -1)
@@ -89,7 +91,9 @@ def run_windows(net, inputs: ModelInputs, device, gaussians: bool, memory_limit_
     for k, a in enumerate(starts):
         b = min(a + window, S)
         stage = lambda name, fraction, k=k: progress(name, (k + fraction) / len(starts))
+        began = time.perf_counter()
         pred = run_model(net, _window_inputs(inputs, a, b), device, gaussians, memory_limit_gib, stage)
+        seconds = time.perf_counter() - began
         local = np.arange(a, b)
         shared = local[owner[local] >= 0]
         if k == 0:
@@ -115,6 +119,6 @@ def run_windows(net, inputs: ModelInputs, device, gaussians: bool, memory_limit_
                 splats[i] = {key: v[i - a] for key, v in per_view.items()}
         report.append({"views": [int(a), int(b)], "scale": float(sim.scale),
                        "rotation_residual_deg": float(sim.rotation_residual_deg),
-                       "centre_residual": float(sim.centre_residual)})
+                       "centre_residual": float(sim.centre_residual), "seconds": round(seconds, 3)})
     merged = None if splats[0] is None else {key: torch.cat([s[key] for s in splats]) for key in splats[0]}
     return Prediction(arrays, c2w, merged), report
