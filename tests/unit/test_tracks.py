@@ -241,3 +241,24 @@ def test_solve_shot_detects_a_nodal_pan_and_solves_it_about_one_centre(monkeypat
     truth = np.einsum("ij,sjk->sik", c2w[0, :3, :3].T, c2w[:, :3, :3])
     errors = rotation_angle_deg(np.einsum("sij,skj->sik", relative, truth))
     assert errors.max() < 0.1 and solve.solved.all() and solve.rms_px < 0.5, (errors, solve.rms_px)
+
+
+def test_a_restart_that_solves_more_frames_at_a_comparable_rms_is_kept():
+    """The restart's rule (shot._better): more frames solved wins at a comparable RMS (a first solve
+    that lost frames may fit the rest more tightly: on the benchmark's nodal pan from cameras turned
+    10 degrees, 16 frames at 0.041 px, 5.9 to 13 degrees off, against all 24 at 0.050 px); as many
+    frames win by a lower RMS on about as many observations."""
+    from wm_core.solve.bundle import CameraSolve, Lens
+    from wm_core.solve.shot import _better
+
+    def fit(frames, rms, per_frame=1000):
+        observations = np.zeros(24, int)
+        observations[:frames] = per_frame
+        return CameraSolve(np.tile(np.eye(4), (24, 1, 1)), Lens("SIMPLE_PINHOLE", {"f": 400.0, "cx": 320.0, "cy": 180.0}, (640, 360)),
+                           np.zeros((0, 3)), np.full(24, rms), observations, rms, 1, ["CONVERGENCE"])
+
+    lost = fit(16, 0.041)
+    assert _better(fit(24, 0.050), lost) and not _better(lost, fit(24, 0.050))
+    assert not _better(fit(24, 0.5), lost)  # more frames, but a far worse fit
+    assert _better(fit(24, 0.04), fit(24, 0.05)) and not _better(fit(24, 0.05), fit(24, 0.04))
+    assert not _better(fit(24, 0.04, per_frame=800), fit(24, 0.05))  # a lower RMS on fewer observations

@@ -18,7 +18,7 @@ None (the default) detects it, as a model selection: the first adjustment is run
 from the same start on the same tracks (on a long shot, ``NODAL_TRIAL_TRACKS`` of them drawn at
 random, and the chosen model then fitted to all), and the shot is nodal where the nodal fit keeps at least
 ``NODAL_KEPT`` of the free fit's observations (inside the same outlier thresholds) at an RMS within
-``NODAL_RMS`` of it (a factor and a tenth of a pixel: on the tests' plane the free fit kept the
+``COMPARABLE_RMS`` of it (a factor and a tenth of a pixel: on the tests' plane the free fit kept the
 tracks that triangulate at 0.01 px, the nodal fit 132 % of them at 0.02 px). On the benchmark's
 shots from the demo model's cameras the nodal fit kept 114 % of the free one's observations at
 0.038 against 0.036 px on the nodal pan-tilt, and 25 % (0.86 against 0.14 px) and 35 % (0.88
@@ -43,7 +43,11 @@ degrees off, the first solve settled at 0.46 px RMS turned 94 degrees from the c
 (CG-stick 83 / 207 px); restarted, 0.24 / 0.51 px. From the true cameras the chain is within 0.5 to
 1.4 degrees of them over 10 frames on the walk, the nodal pan, the hand-held walk and the orbit, 3.8
 on the dolly and 6.0 on the distorted walk (a pinhole chain on a barrel lens): a restart that is
-tried where it is not needed costs a first solve, and the better fit still decides.
+tried where it is not needed costs a first solve, and the better fit still decides. Better is more
+frames solved at a comparable RMS, else a lower RMS on about as many observations: on the nodal
+pan from cameras turned 10 degrees, the guided first solve lost 8 frames and kept 14 500
+observations at 0.041 px RMS, 5.9 to 13 degrees off, the restart all 24 frames and 39 800 at 0.050
+px, 0.01 degrees off (the RMS alone kept the first).
 """
 
 from __future__ import annotations
@@ -67,11 +71,11 @@ MIN_FOCAL_COVERAGE = 0.5  # share of those cells the first tracks must reach for
 MIN_LENS_TURN_DEG = 1.0  # the lens is held where the solved cameras turn less (see the module docstring)
 START_TURN_DEG = 3.0  # the first solve holds the focal where the starting cameras do (theirs are off by degrees)
 NODAL_KEPT = 0.9  # a shot is nodal where a nodal first fit keeps this share of the free fit's observations
-NODAL_RMS = 1.25, 0.1  # ... at an RMS at most this factor of the free fit's plus these px
+COMPARABLE_RMS = 1.25, 0.1  # an RMS at most this factor of another fit's plus these px is as good
 TWO_VIEW_MIN_INLIERS = 30  # inliers a neighbouring pair's own relative pose needs to restart the solve
 TWO_VIEW_AGREEMENT_DEG = 15.0  # a first solve turned further from the two-view chain is tried against a restart
 TWO_VIEW_SPAN = 10  # ... measured on the turns over this many frames
-TWO_VIEW_KEPT = 0.9  # the restart's fit must keep this share of the first solve's observations (and fit better)
+TWO_VIEW_KEPT = 0.9  # a restart solving as many frames must keep this share of the first's observations (and fit better)
 NODAL_TRIAL_TRACKS = 4000  # the two trial fits run on at most this many tracks (a long shot's would double its first fit)
 
 
@@ -226,10 +230,18 @@ def _turn_away_deg(c2w: np.ndarray, other: np.ndarray) -> float:
 
 
 def _better(candidate: CameraSolve, incumbent: CameraSolve) -> bool:
-    """Whether ``candidate`` fits its tracks better: a lower RMS with at least ``TWO_VIEW_KEPT`` of the
-    incumbent's observations."""
+    """Whether ``candidate`` is the better solve: more frames solved at a ``_comparable`` RMS, or as
+    many at a lower RMS with at least ``TWO_VIEW_KEPT`` of the incumbent's observations."""
+    frames, others = int(candidate.solved.sum()), int(incumbent.solved.sum())
+    if frames != others:
+        return frames > others and _comparable(candidate, incumbent)
     return bool(candidate.rms_px < incumbent.rms_px and
                 candidate.observations.sum() >= TWO_VIEW_KEPT * incumbent.observations.sum())
+
+
+def _comparable(fit: CameraSolve, other: CameraSolve) -> bool:
+    """Whether ``fit``'s RMS is as good as ``other``'s, within ``COMPARABLE_RMS``."""
+    return bool(fit.rms_px <= COMPARABLE_RMS[0] * other.rms_px + COMPARABLE_RMS[1])
 
 
 def two_view_start(features, matches: dict, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray,
@@ -305,7 +317,7 @@ def _detect_nodal(tracks, c2w, K, size, options: dict) -> tuple[CameraSolve, boo
         nodal, why = True, f"a nodal shot: a free fit failed ({failure})"
     else:
         kept = tripod.observations.sum() / max(free.observations.sum(), 1)
-        nodal = bool(kept >= NODAL_KEPT and tripod.rms_px <= NODAL_RMS[0] * free.rms_px + NODAL_RMS[1])
+        nodal = bool(kept >= NODAL_KEPT and _comparable(tripod, free))
         why = (f"{'a nodal' if nodal else 'not a nodal'} shot: a nodal fit kept {kept:.0%} of a free fit's "
                f"observations at {tripod.rms_px:.3f} px against {free.rms_px:.3f} px")
     if trial is not tracks:
