@@ -59,8 +59,8 @@ import numpy as np
 from ..contract import LENS_MODELS
 from ..geometry import distort_radial, rotation_angle_deg
 from .bundle import CameraSolve, SolveError, Tracks, bundle_adjust
-from .tracks import (RANSAC_PX, align_tracks, chain_tracks, detect, guided, match_pairs, overlapping_pairs,
-                     verified_matches)
+from .tracks import (RANSAC_PX, align_tracks, chain_tracks, descriptor_matches, detect, guided, match_pairs,
+                     overlapping_pairs, verified_matches)
 
 FIRST_GUIDE = 0.05  # of the image diagonal: feed-forward cameras are off by degrees
 GUIDES_PX = (16.0, 4.0)  # epipolar tolerance of the matches after each solve
@@ -130,7 +130,8 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
     features = detect(images, max_features)
     guide = FIRST_GUIDE * float(np.hypot(W, H))
     far = overlapping_pairs(features, window, c2w, K, depth, (W, H))
-    verified = verified_matches(features, window, far)  # the guided, two-view and restarted tracks all start here
+    candidates = descriptor_matches(features, window, far)  # every round's matches start here
+    verified = verified_matches(features, candidates)  # the guided, two-view and restarted tracks start here
     tracks = align_tracks(images, chain_tracks(features, guided(features, verified, c2w, K, depth, guide)))
     step()
 
@@ -187,7 +188,7 @@ def solve_shot(images, c2w: np.ndarray, K: np.ndarray, depth: np.ndarray, *, win
     for tolerance in GUIDES_PX:
         solved_K = np.repeat(solve.lens.K[None], len(c2w), axis=0)
         tracks = align_tracks(images, chain_tracks(features, match_pairs(
-            _undistorted(features, solve.lens), window, solve.c2w, solved_K, guide_depth, tolerance, far)))
+            _undistorted(features, solve.lens), candidates, solve.c2w, solved_K, guide_depth, tolerance)))
         step()
         solve = bundle_adjust(tracks, solve.c2w, solved_K, (W, H), lens=lens, fixed_poses=fixed_poses,
                               fixed_intrinsics=fixed_intrinsics, nodal=nodal, depth=scene_depth,

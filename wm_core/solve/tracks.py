@@ -143,24 +143,20 @@ def overlapping_pairs(features, window: int, c2w, K, depth, size: tuple[int, int
     return pairs
 
 
-def match_pairs(features, window: int = 5, c2w=None, K=None, depth=None, guide_px: float | None = None,
-                extra_pairs=()) -> dict:
-    """{(a, b): [M, 2] keypoint index pairs} for each frame a and the next ``window`` frames b, and
-    the ``extra_pairs`` (see the module docstring); the guide applies when ``c2w``, ``K`` and
-    ``guide_px`` are given (by the depth where ``depth`` is given, else by the epipolar lines)."""
-    matches = verified_matches(features, window, extra_pairs)
-    if guide_px is None or c2w is None or K is None:
-        return matches
-    return guided(features, matches, c2w, K, depth, guide_px)
-
-
-def verified_matches(features, window: int = 5, extra_pairs=()) -> dict:
-    """``match_pairs`` without a guide: mutual ratio-test matches that a RANSAC fundamental matrix keeps."""
+def descriptor_matches(features, window: int = 5, extra_pairs=()) -> dict:
+    """{(a, b): [M, 2] keypoint index pairs}: the mutual ratio-test matches of each frame a with the
+    next ``window`` frames b and of the ``extra_pairs`` (see the module docstring). They hold for any
+    keypoint positions of the same features (the descriptors do not move), so a solve matches once."""
     near = [(a, b) for a in range(len(features)) for b in range(a + 1, min(len(features), a + 1 + window))]
+    return {(a, b): _mutual_ratio_matches(features[a][1], features[b][1]) for a, b in sorted(set(near) | set(extra_pairs))}
+
+
+def verified_matches(features, candidates: dict) -> dict:
+    """The ``candidates`` (``descriptor_matches``) that a RANSAC fundamental matrix on ``features``'
+    keypoint positions keeps; pairs left with none are left out."""
     matches = {}
-    for a, b in sorted(set(near) | set(extra_pairs)):
-        (xa, da), (xb, db) = features[a], features[b]
-        pairs = _mutual_ratio_matches(da, db)
+    for (a, b), pairs in candidates.items():
+        xa, xb = features[a][0], features[b][0]
         if len(pairs) >= 8:
             _, inlier = cv2.findFundamentalMat(xa[pairs[:, 0]], xb[pairs[:, 1]], cv2.FM_RANSAC, RANSAC_PX, 0.999)
             pairs = pairs[inlier.ravel().astype(bool)] if inlier is not None else pairs[:0]
@@ -169,6 +165,16 @@ def verified_matches(features, window: int = 5, extra_pairs=()) -> dict:
         if len(pairs):
             matches[(a, b)] = pairs
     return matches
+
+
+def match_pairs(features, candidates: dict, c2w=None, K=None, depth=None, guide_px: float | None = None) -> dict:
+    """{(a, b): [M, 2] keypoint index pairs}: the ``candidates`` ``verified_matches`` keeps, guided where
+    ``c2w``, ``K`` and ``guide_px`` are given (by the depth where ``depth`` is given, else by the
+    epipolar lines; ``guided``)."""
+    matches = verified_matches(features, candidates)
+    if guide_px is None or c2w is None or K is None:
+        return matches
+    return guided(features, matches, c2w, K, depth, guide_px)
 
 
 def guided(features, matches: dict, c2w, K, depth, guide_px: float) -> dict:
@@ -319,4 +325,5 @@ def build_tracks(images, window: int = 5, c2w=None, K=None, depth=None, guide_px
     if len(sizes) != 1:
         raise ValueError(f"all frames of a shot must have one size, got {sorted(sizes)}")
     features = detect(images, max_features)
-    return align_tracks(images, chain_tracks(features, match_pairs(features, window, c2w, K, depth, guide_px)))
+    candidates = descriptor_matches(features, window)
+    return align_tracks(images, chain_tracks(features, match_pairs(features, candidates, c2w, K, depth, guide_px)))
