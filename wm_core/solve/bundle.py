@@ -185,9 +185,9 @@ def bundle_adjust(tracks: Tracks, c2w: np.ndarray, K: np.ndarray, size: tuple[in
                                image_id=i + 1)
         rec.add_image_with_trivial_frame(image, _rigid(c2w[i]))
     if nodal:  # anchors: frames without observations whose centres make the priors' alignment well posed
-        for j, axis in enumerate(np.eye(3)):
+        for j, direction in enumerate(_anchor_directions(S)):
             anchor = np.eye(4)
-            anchor[:3, 3] = c2w[0, :3, 3] + depth * axis
+            anchor[:3, 3] = c2w[0, :3, 3] + depth * direction
             rec.add_image_with_trivial_frame(pycolmap.Image(name=f"anchor_{j}", keypoints=np.zeros((0, 2)), camera_id=1,
                                                             image_id=S + 1 + j), _rigid(anchor))
     members: dict[int, list[tuple[int, int]]] = {}  # track id -> [(frame, point2D index)]
@@ -276,7 +276,7 @@ def _adjust(rec, options, fixed: np.ndarray, nodal_centre: np.ndarray | None = N
     std = NODAL_CENTRE_STD * depth
     S = len(fixed)
     priors = []
-    for image_id in range(2, S + 4):
+    for image_id in range(2, S + 1 + len(_anchor_directions(S))):
         image = rec.images[image_id]
         if image_id > S:  # the anchors (see bundle_adjust): constant, at their own centres
             config.add_image(image_id)
@@ -285,9 +285,25 @@ def _adjust(rec, options, fixed: np.ndarray, nodal_centre: np.ndarray | None = N
         priors.append(pycolmap.PosePrior(corr_data_id=image.data_id, position=position,
                                          position_covariance=np.eye(3) * std ** 2,
                                          coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN))
-    adjuster = pycolmap.create_pose_prior_bundle_adjuster(options, pycolmap.PosePriorBundleAdjustmentOptions(),
-                                                          config, priors, rec)
+    prior_options = pycolmap.PosePriorBundleAdjustmentOptions()
+    prior_options.alignment_ransac.random_seed = 0  # the same shot solves the same way every run
+    adjuster = pycolmap.create_pose_prior_bundle_adjuster(options, prior_options, config, priors, rec)
     return adjuster.solve().termination_type.name
+
+
+def _anchor_directions(frames: int) -> np.ndarray:
+    """[max(3, frames), 3] unit directions (a Fibonacci sphere) of a nodal solve's anchors, one per frame:
+    COLMAP's pose-prior adjuster first aligns the reconstruction to the priors by RANSAC on 3 centres,
+    and every frame's centre is the same point, so a sample needs two anchors to be well posed. With
+    three anchors on a 300-frame walk almost no sample had two: the alignment came out wrong or not at
+    all, and the 'nodal' trial fit moved its centres by 1.3 % of the depth (0.24 to 0.44 px RMS from one
+    run to the next, a walk taken for a tripod shot); with an anchor a frame half the samples do."""
+    n = max(3, frames)
+    k = np.arange(n) + 0.5
+    z = 1 - 2 * k / n
+    angle = np.pi * (1 + 5 ** 0.5) * k
+    r = np.sqrt(1 - z ** 2)
+    return np.column_stack([r * np.cos(angle), r * np.sin(angle), z])
 
 
 def _relocalize(rec, members: dict, point_of: dict, fixed: np.ndarray, threshold: float) -> list[int]:
