@@ -209,3 +209,37 @@ def test_a_nodal_solve_keeps_one_optical_centre_and_finds_rotations_and_lens(pan
     assert solve.rms_px < 1.5 * NOISE_PX * np.sqrt(2)
     with pytest.raises(SolveError, match="not with given poses"):
         bundle_adjust(tracks, start, K, (W, H), nodal=True, fixed_poses=np.r_[True, np.zeros(15, bool)])
+
+
+
+def test_a_long_nodal_solve_has_an_anchor_a_frame_and_keeps_one_optical_centre():
+    """Every frame's centre of a nodal solve is one point, so COLMAP's alignment of the priors
+    (RANSAC on 3 centres) needs two anchors in a sample to be well posed: one anchor a frame, in
+    distinct directions. On the 300-frame walk the trial fit with 3 anchors moved its centres by
+    1.3 % of the depth; this synthetic 120-frame pan held them with 3 as well, so it guards the
+    property, not that case."""
+    from wm_core.solve.bundle import _anchor_directions
+
+    directions = _anchor_directions(120)
+    assert directions.shape == (120, 3) and np.allclose(np.linalg.norm(directions, axis=1), 1)
+    cosines = directions @ directions.T
+    np.fill_diagonal(cosines, 0)
+    assert np.abs(cosines).max() < 0.999  # no two anchors on one line through the centre
+    assert _anchor_directions(2).shape == (3, 3)
+    rng = np.random.default_rng(2)
+    centre = np.array([0.5, -0.2, 0.3])
+    c2w = np.tile(np.eye(4), (120, 1, 1))
+    for i, a in enumerate(np.linspace(-20, 20, 120)):
+        c2w[i, :3, :3] = rotation([0, 1, 0], a)
+        c2w[i, :3, 3] = centre
+    directions = rng.normal(size=(200, 3)) * [0.5, 0.2, 0.0] + [0, 0, 1]
+    points = centre + directions / np.linalg.norm(directions, axis=1, keepdims=True) * rng.uniform(3, 20, (200, 1))
+    tracks = observe(points, c2w, rng)
+    start = c2w.copy()
+    for i in range(len(c2w)):
+        start[i, :3, :3] = rotation(rng.normal(size=3), 1.0) @ c2w[i, :3, :3]
+        start[i, :3, 3] += rng.normal(0, 0.05, 3)
+    K = np.tile(np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]]), (len(c2w), 1, 1))
+    solve = bundle_adjust(tracks, start, K, (W, H), lens="SIMPLE_PINHOLE", nodal=True, depth=8.0)
+    spread = np.linalg.norm(solve.c2w[:, :3, 3] - solve.c2w[:, :3, 3].mean(axis=0), axis=1).max()
+    assert spread < 1e-5 * 8.0 and solve.solved.all()

@@ -292,7 +292,8 @@ def _adjust(rec, options, fixed: np.ndarray, nodal_centre: np.ndarray | None = N
 
 
 def _anchor_directions(frames: int) -> np.ndarray:
-    """[max(3, frames), 3] unit directions (a Fibonacci sphere) of a nodal solve's anchors, one per frame:
+    """[max(3, frames), 3] unit directions (a Fibonacci half-sphere: no two on one line through the
+    centre) of a nodal solve's anchors, one per frame:
     COLMAP's pose-prior adjuster first aligns the reconstruction to the priors by RANSAC on 3 centres,
     and every frame's centre is the same point, so a sample needs two anchors to be well posed. With
     three anchors on a 300-frame walk almost no sample had two: the alignment came out wrong or not at
@@ -300,7 +301,7 @@ def _anchor_directions(frames: int) -> np.ndarray:
     run to the next, a walk taken for a tripod shot); with an anchor a frame half the samples do."""
     n = max(3, frames)
     k = np.arange(n) + 0.5
-    z = 1 - 2 * k / n
+    z = 1 - k / n
     angle = np.pi * (1 + 5 ** 0.5) * k
     r = np.sqrt(1 - z ** 2)
     return np.column_stack([r * np.cos(angle), r * np.sin(angle), z])
