@@ -179,21 +179,30 @@ def pan():
     """A nodal pan-tilt: 16 frames turning 50 degrees about one optical centre, 800 points 3 to 20
     units away, observations with 0.3 px noise; the start off by 3 degrees with its centres scattered
     by 0.2 units (as the network predicts a tripod shot) and the focal 8 % off."""
-    rng = np.random.default_rng(1)
+    tracks, c2w, start = nodal_pan(16, 25, 800, [0.6, 0.25], tilt=5, start_deg=3.0, scatter=0.2, seed=1)
+    K = np.tile(np.array([[F * 1.08, 0, W / 2], [0, F * 1.08, H / 2], [0, 0, 1]]), (len(c2w), 1, 1))
+    return tracks, c2w, start, K
+
+
+def nodal_pan(frames, half_turn, count, spread, tilt, start_deg, scatter, seed):
+    """(tracks, true c2w, start): ``frames`` turning from -``half_turn`` to ``half_turn`` degrees about
+    one centre (tilting ``tilt`` degrees on a sine), ``count`` points 3 to 20 units away spread by
+    ``spread`` (x, y) about the view axis, the start turned ``start_deg`` and its centres scattered by
+    ``scatter`` units."""
+    rng = np.random.default_rng(seed)
     centre = np.array([0.5, -0.2, 0.3])
-    c2w = np.tile(np.eye(4), (16, 1, 1))
-    for i, a in enumerate(np.linspace(-25, 25, 16)):
-        c2w[i, :3, :3] = rotation([0, 1, 0], a) @ rotation([1, 0, 0], 5 * np.sin(np.radians(4 * a)))
+    c2w = np.tile(np.eye(4), (frames, 1, 1))
+    for i, a in enumerate(np.linspace(-half_turn, half_turn, frames)):
+        c2w[i, :3, :3] = rotation([0, 1, 0], a) @ rotation([1, 0, 0], tilt * np.sin(np.radians(4 * a)))
         c2w[i, :3, 3] = centre
-    directions = rng.normal(size=(800, 3)) * [0.6, 0.25, 0.0] + [0, 0, 1]
-    points = centre + directions / np.linalg.norm(directions, axis=1, keepdims=True) * rng.uniform(3, 20, (800, 1))
+    directions = rng.normal(size=(count, 3)) * [*spread, 0.0] + [0, 0, 1]
+    points = centre + directions / np.linalg.norm(directions, axis=1, keepdims=True) * rng.uniform(3, 20, (count, 1))
     tracks = observe(points, c2w, rng)
     start = c2w.copy()
     for i in range(len(c2w)):
-        start[i, :3, :3] = rotation(rng.normal(size=3), 3.0) @ c2w[i, :3, :3]
-        start[i, :3, 3] += rng.normal(0, 0.2, 3)
-    K = np.tile(np.array([[F * 1.08, 0, W / 2], [0, F * 1.08, H / 2], [0, 0, 1]]), (len(c2w), 1, 1))
-    return tracks, c2w, start, K
+        start[i, :3, :3] = rotation(rng.normal(size=3), start_deg) @ c2w[i, :3, :3]
+        start[i, :3, 3] += rng.normal(0, scatter, 3)
+    return tracks, c2w, start
 
 
 def test_a_nodal_solve_keeps_one_optical_centre_and_finds_rotations_and_lens(pan):
@@ -226,19 +235,7 @@ def test_a_long_nodal_solve_has_an_anchor_a_frame_and_keeps_one_optical_centre()
     np.fill_diagonal(cosines, 0)
     assert np.abs(cosines).max() < 0.999  # no two anchors on one line through the centre
     assert _anchor_directions(2).shape == (3, 3)
-    rng = np.random.default_rng(2)
-    centre = np.array([0.5, -0.2, 0.3])
-    c2w = np.tile(np.eye(4), (120, 1, 1))
-    for i, a in enumerate(np.linspace(-20, 20, 120)):
-        c2w[i, :3, :3] = rotation([0, 1, 0], a)
-        c2w[i, :3, 3] = centre
-    directions = rng.normal(size=(200, 3)) * [0.5, 0.2, 0.0] + [0, 0, 1]
-    points = centre + directions / np.linalg.norm(directions, axis=1, keepdims=True) * rng.uniform(3, 20, (200, 1))
-    tracks = observe(points, c2w, rng)
-    start = c2w.copy()
-    for i in range(len(c2w)):
-        start[i, :3, :3] = rotation(rng.normal(size=3), 1.0) @ c2w[i, :3, :3]
-        start[i, :3, 3] += rng.normal(0, 0.05, 3)
+    tracks, c2w, start = nodal_pan(120, 20, 200, [0.5, 0.2], tilt=0, start_deg=1.0, scatter=0.05, seed=2)
     K = np.tile(np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]]), (len(c2w), 1, 1))
     solve = bundle_adjust(tracks, start, K, (W, H), lens="SIMPLE_PINHOLE", nodal=True, depth=8.0)
     spread = np.linalg.norm(solve.c2w[:, :3, 3] - solve.c2w[:, :3, 3].mean(axis=0), axis=1).max()
