@@ -439,8 +439,14 @@ def main(argv=None) -> int:
             parse_method(method)
         except ValueError as e:
             parser.error(str(e))
-    if args.window is not None and args.window <= WINDOW_OVERLAP:
-        parser.error(f"--window {args.window}: windows share {WINDOW_OVERLAP} frames, so one holds more")
+    if args.window is not None:
+        from ..reconstruction.run import ReconstructionError
+        from ..reconstruction.windows import check_window
+
+        try:
+            check_window(args.window, WINDOW_OVERLAP)
+        except ReconstructionError as e:
+            parser.error(f"--window {args.window}: {e}")
     blender = args.blender or os.environ.get("BLENDER") or f"{sys.executable} {REPO / 'tools' / 'blender'}"
     if not shot_folders(args.shots):
         parser.error(f"{args.shots}: no shot (a folder of *_rgb.png frames with _cam.npz and _depth.npy)")
